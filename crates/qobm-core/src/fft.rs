@@ -1,0 +1,335 @@
+//! The 3D FFT engine: rustfft along each axis, parallel over lines with rayon.
+//!
+//! * Forward transforms are unnormalised; inverse transforms are scaled by 1/N (DESIGN.md).
+//! * Plans are cached per (length, direction) and shared as `Arc<dyn Fft>`.
+//! * Results are bitwise identical for any `RAYON_NUM_THREADS`: every 1D line is
+//!   transformed by the same plan with the same arithmetic, whichever thread runs it.
+//! * Strided axes are gathered in blocks of [`BLOCK`] neighbouring lines, so each gather
+//!   reads whole cache lines.
+//!
+//! ```
+//! use qobm_core::fft::{self, Direction};
+//! use qobm_core::C32;
+//! let mut a = ndarray::Array3::<C32>::from_elem((3, 4, 5), C32::new(1.0, 0.0));
+//! fft::fft3(&mut a, Direction::Forward);
+//! assert!((a[[0, 0, 0]].re - 60.0).abs() < 1e-4);
+//! fft::fft3(&mut a, Direction::Inverse);
+//! assert!((a[[2, 3, 4]].re - 1.0).abs() < 1e-5);
+//! ```
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+use ndarray::{Array3, ArrayView3};
+use rayon::prelude::*;
+use realfft::{ComplexToReal, RealFftPlanner, RealToComplex};
+use rustfft::{Fft, FftPlanner};
+
+use crate::C32;
+
+/// Number of neighbouring strided lines gathered together.
+pub const BLOCK: usize = 16;
+
+/// Transform direction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Direction {
+    /// e^{-2πi kn/N}, unnormalised.
+    Forward,
+    /// e^{+2πi kn/N}, scaled by 1/N.
+    Inverse,
+}
+
+type C2R = Arc<dyn ComplexToReal<f32>>;
+type R2C = Arc<dyn RealToComplex<f32>>;
+
+/// Plan cache shared by the whole process.
+pub struct Planner {
+    complex: Mutex<(FftPlanner<f32>, HashMap<(usize, Direction), Arc<dyn Fft<f32>>>)>,
+    real: Mutex<(RealFftPlanner<f32>, HashMap<usize, (R2C, C2R)>)>,
+}
+
+impl Planner {
+    fn new() -> Self {
+        Planner {
+            complex: Mutex::new((FftPlanner::new(), HashMap::new())),
+            real: Mutex::new((RealFftPlanner::new(), HashMap::new())),
+        }
+    }
+
+    /// The cached complex plan of length `n`.
+    pub fn plan(&self, n: usize, dir: Direction) -> Arc<dyn Fft<f32>> {
+        let mut g = self.complex.lock().unwrap_or_else(|p| p.into_inner());
+        let (planner, cache) = &mut *g;
+        cache
+            .entry((n, dir))
+            .or_insert_with(|| match dir {
+                Direction::Forward => planner.plan_fft_forward(n),
+                Direction::Inverse => planner.plan_fft_inverse(n),
+            })
+            .clone()
+    }
+
+    /// The cached real plans (forward r2c, inverse c2r) of length `n`.
+    pub fn plan_real(&self, n: usize) -> (R2C, C2R) {
+        let mut g = self.real.lock().unwrap_or_else(|p| p.into_inner());
+        let (planner, cache) = &mut *g;
+        cache
+            .entry(n)
+            .or_insert_with(|| (planner.plan_fft_forward(n), planner.plan_fft_inverse(n)))
+            .clone()
+    }
+}
+
+/// The process-wide planner.
+pub fn planner() -> &'static Planner {
+    static P: OnceLock<Planner> = OnceLock::new();
+    P.get_or_init(Planner::new)
+}
+
+/// Raw pointer that may cross threads; every user touches disjoint elements.
+#[derive(Clone, Copy)]
+struct SyncPtr(*mut C32);
+unsafe impl Send for SyncPtr {}
+unsafe impl Sync for SyncPtr {}
+
+/// 1D transforms along `axis` (0 = z, 1 = y, 2 = x) of a C-order `[nz, ny, nx]` buffer,
+/// unnormalised in both directions. Does not allocate beyond per-task scratch.
+pub fn fft_axis_raw(buf: &mut [C32], shape: [usize; 3], axis: usize, dir: Direction) {
+    assert_eq!(buf.len(), shape.iter().product::<usize>(), "buffer/shape mismatch");
+    assert!(axis < 3, "axis must be 0, 1 or 2");
+    let len = shape[axis];
+    if len <= 1 || buf.is_empty() {
+        return;
+    }
+    let plan = planner().plan(len, dir);
+    let scratch_len = plan.get_inplace_scratch_len();
+    if axis == 2 {
+        // Contiguous rows: hand rustfft many rows at once.
+        let rows_per_task = (1 << 15) / len + 1;
+        buf.par_chunks_mut(len * rows_per_task).for_each_init(
+            || vec![C32::default(); scratch_len],
+            |scratch, chunk| plan.process_with_scratch(chunk, scratch),
+        );
+        return;
+    }
+    // Strided axis: lines indexed by (outer, inner); element k at outer*len*stride + k*stride + inner.
+    let stride: usize = shape[axis + 1..].iter().product();
+    let outer: usize = shape[..axis].iter().product();
+    let blocks_per_outer = stride.div_ceil(BLOCK);
+    let ptr = SyncPtr(buf.as_mut_ptr());
+    (0..outer * blocks_per_outer).into_par_iter().for_each_init(
+        || (vec![C32::default(); BLOCK * len], vec![C32::default(); scratch_len]),
+        |(line, scratch), unit| {
+            let p = ptr;
+            let o = unit / blocks_per_outer;
+            let i0 = (unit % blocks_per_outer) * BLOCK;
+            let nb = BLOCK.min(stride - i0);
+            let base = o * len * stride + i0;
+            // SAFETY: unit (o, i0..i0+nb) owns elements base + k*stride + b, disjoint from
+            // every other unit; all indices are < buf.len() by construction.
+            unsafe {
+                for k in 0..len {
+                    let src = p.0.add(base + k * stride);
+                    for b in 0..nb {
+                        *line.get_unchecked_mut(b * len + k) = *src.add(b);
+                    }
+                }
+            }
+            plan.process_with_scratch(&mut line[..nb * len], scratch);
+            unsafe {
+                for k in 0..len {
+                    let dst = p.0.add(base + k * stride);
+                    for b in 0..nb {
+                        *dst.add(b) = *line.get_unchecked(b * len + k);
+                    }
+                }
+            }
+        },
+    );
+}
+
+fn scale(buf: &mut [C32], s: f32) {
+    buf.par_chunks_mut(1 << 14).for_each(|c| c.iter_mut().for_each(|v| *v *= s));
+}
+
+fn as_slice(a: &mut Array3<C32>) -> &mut [C32] {
+    if !a.is_standard_layout() {
+        *a = a.as_standard_layout().into_owned();
+    }
+    // Standard layout was just ensured.
+    a.as_slice_mut().unwrap_or(&mut [])
+}
+
+/// In-place transform over the given axes; the inverse is scaled by 1/∏len.
+pub fn fft_axes(a: &mut Array3<C32>, axes: &[usize], dir: Direction) {
+    let shape = [a.shape()[0], a.shape()[1], a.shape()[2]];
+    let buf = as_slice(a);
+    let mut n = 1usize;
+    for &ax in axes {
+        fft_axis_raw(buf, shape, ax, dir);
+        n *= shape[ax];
+    }
+    if dir == Direction::Inverse && n > 1 {
+        scale(buf, 1.0 / n as f32);
+    }
+}
+
+/// In-place 3D transform (forward unnormalised, inverse 1/N).
+pub fn fft3(a: &mut Array3<C32>, dir: Direction) {
+    fft_axes(a, &[2, 1, 0], dir);
+}
+
+/// In-place 2D transform of every z-plane (axes y, x).
+pub fn fft2_planes(a: &mut Array3<C32>, dir: Direction) {
+    fft_axes(a, &[2, 1], dir);
+}
+
+/// Real-to-complex 3D transform: output `[nz, ny, nx/2 + 1]` (allocates it).
+pub fn rfft3(a: ArrayView3<f32>) -> Array3<C32> {
+    let (nz, ny, nx) = a.dim();
+    let nh = nx / 2 + 1;
+    let mut out = Array3::<C32>::zeros((nz, ny, nh));
+    if a.is_empty() {
+        return out;
+    }
+    let a = a.as_standard_layout();
+    let src = a.as_slice().unwrap_or(&[]);
+    let (r2c, _) = planner().plan_real(nx);
+    let scratch_len = r2c.get_scratch_len();
+    if let Some(dst) = out.as_slice_mut() {
+        dst.par_chunks_mut(nh).zip(src.par_chunks(nx)).for_each_init(
+            || (vec![0f32; nx], vec![C32::default(); scratch_len]),
+            |(row, scratch), (d, s)| {
+                row.copy_from_slice(s);
+                // Lengths match the plan by construction, so this cannot fail.
+                let _ = r2c.process_with_scratch(row, d, scratch);
+            },
+        );
+        fft_axis_raw(dst, [nz, ny, nh], 1, Direction::Forward);
+        fft_axis_raw(dst, [nz, ny, nh], 0, Direction::Forward);
+    }
+    out
+}
+
+/// Inverse of [`rfft3`]: `[nz, ny, nx/2 + 1]` spectrum to a real `[nz, ny, nx]` volume,
+/// scaled by 1/N. Consumes the spectrum as scratch.
+pub fn irfft3(mut spec: Array3<C32>, nx: usize) -> Array3<f32> {
+    let (nz, ny, nh) = spec.dim();
+    assert_eq!(nh, nx / 2 + 1, "spectrum width must be nx/2+1");
+    let mut out = Array3::<f32>::zeros((nz, ny, nx));
+    let buf = as_slice(&mut spec);
+    if buf.is_empty() {
+        return out;
+    }
+    fft_axis_raw(buf, [nz, ny, nh], 0, Direction::Inverse);
+    fft_axis_raw(buf, [nz, ny, nh], 1, Direction::Inverse);
+    let (_, c2r) = planner().plan_real(nx);
+    let scratch_len = c2r.get_scratch_len();
+    let s = 1.0 / (nz * ny * nx) as f32;
+    if let Some(dst) = out.as_slice_mut() {
+        dst.par_chunks_mut(nx).zip(buf.par_chunks_mut(nh)).for_each_init(
+            || vec![C32::default(); scratch_len],
+            |scratch, (d, row)| {
+                // c2r needs real DC (and Nyquist for even nx); the Hermitian part is real anyway.
+                row[0].im = 0.0;
+                if nx % 2 == 0 {
+                    row[nh - 1].im = 0.0;
+                }
+                let _ = c2r.process_with_scratch(row, d, scratch);
+                d.iter_mut().for_each(|v| *v *= s);
+            },
+        );
+    }
+    out
+}
+
+/// Complex forward 3D FFT of a real volume (allocates the complex copy).
+pub fn fft3_real(a: ArrayView3<f32>) -> Array3<C32> {
+    let mut c = a.map(|&v| C32::new(v, 0.0));
+    fft3(&mut c, Direction::Forward);
+    c
+}
+
+/// Smallest 2·3·5-smooth integer ≥ `n` (1 for 0).
+///
+/// ```
+/// assert_eq!(qobm_core::fft::next_smooth(97), 100);
+/// assert_eq!(qobm_core::fft::next_smooth(128), 128);
+/// ```
+pub fn next_smooth(n: usize) -> usize {
+    let mut m = n.max(1);
+    loop {
+        let mut r = m;
+        for p in [2, 3, 5] {
+            while r % p == 0 {
+                r /= p;
+            }
+        }
+        if r == 1 {
+            return m;
+        }
+        m += 1;
+    }
+}
+
+/// Padding mode for [`pad`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PadMode {
+    /// Zeros after the data.
+    Zero,
+    /// Mirror images of the data (edge sample repeated, as numpy's `symmetric`),
+    /// so the periodic extension has no jump at the seam.
+    Reflect,
+}
+
+/// Pads `a` to `shape` (each ≥ the input's), data at the origin (allocates the result).
+pub fn pad<T: Copy + Default + Send + Sync>(a: ArrayView3<T>, shape: [usize; 3], mode: PadMode) -> Array3<T> {
+    let (nz, ny, nx) = a.dim();
+    let src = [nz, ny, nx];
+    assert!((0..3).all(|i| shape[i] >= src[i]), "pad: target shape {shape:?} smaller than {src:?}");
+    let idx = |j: usize, n: usize| -> Option<usize> {
+        if j < n {
+            return Some(j);
+        }
+        match mode {
+            PadMode::Zero => None,
+            PadMode::Reflect => {
+                let period = 2 * n;
+                let m = j % period;
+                Some(if m < n { m } else { period - 1 - m })
+            }
+        }
+    };
+    let mut out = Array3::<T>::default((shape[0], shape[1], shape[2]));
+    out.axis_iter_mut(ndarray::Axis(0)).into_par_iter().enumerate().for_each(|(z, mut plane)| {
+        let Some(sz) = idx(z, nz) else { return };
+        for y in 0..shape[1] {
+            let Some(sy) = idx(y, ny) else { continue };
+            for x in 0..shape[2] {
+                if let Some(sx) = idx(x, nx) {
+                    plane[[y, x]] = a[[sz, sy, sx]];
+                }
+            }
+        }
+    });
+    out
+}
+
+/// The `[0..shape]` corner of `a` (allocates).
+pub fn crop<T: Copy>(a: ArrayView3<T>, shape: [usize; 3]) -> Array3<T> {
+    a.slice(ndarray::s![..shape[0], ..shape[1], ..shape[2]]).to_owned()
+}
+
+/// Moves the zero frequency to the centre (numpy's `fftshift`) on all three axes (allocates).
+pub fn fftshift<T: Copy>(a: ArrayView3<T>) -> Array3<T> {
+    let (nz, ny, nx) = a.dim();
+    Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
+        a[[(z + nz - nz / 2) % nz, (y + ny - ny / 2) % ny, (x + nx - nx / 2) % nx]]
+    })
+}
+
+/// Inverse of [`fftshift`] (allocates).
+pub fn ifftshift<T: Copy>(a: ArrayView3<T>) -> Array3<T> {
+    let (nz, ny, nx) = a.dim();
+    Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| a[[(z + nz / 2) % nz, (y + ny / 2) % ny, (x + nx / 2) % nx]])
+}
