@@ -41,11 +41,16 @@ pub enum Direction {
 
 type C2R = Arc<dyn ComplexToReal<f32>>;
 type R2C = Arc<dyn RealToComplex<f32>>;
+type ComplexCache = (
+    FftPlanner<f32>,
+    HashMap<(usize, Direction), Arc<dyn Fft<f32>>>,
+);
+type RealCache = (RealFftPlanner<f32>, HashMap<usize, (R2C, C2R)>);
 
 /// Plan cache shared by the whole process.
 pub struct Planner {
-    complex: Mutex<(FftPlanner<f32>, HashMap<(usize, Direction), Arc<dyn Fft<f32>>>)>,
-    real: Mutex<(RealFftPlanner<f32>, HashMap<usize, (R2C, C2R)>)>,
+    complex: Mutex<ComplexCache>,
+    real: Mutex<RealCache>,
 }
 
 impl Planner {
@@ -95,7 +100,11 @@ unsafe impl Sync for SyncPtr {}
 /// 1D transforms along `axis` (0 = z, 1 = y, 2 = x) of a C-order `[nz, ny, nx]` buffer,
 /// unnormalised in both directions. Does not allocate beyond per-task scratch.
 pub fn fft_axis_raw(buf: &mut [C32], shape: [usize; 3], axis: usize, dir: Direction) {
-    assert_eq!(buf.len(), shape.iter().product::<usize>(), "buffer/shape mismatch");
+    assert_eq!(
+        buf.len(),
+        shape.iter().product::<usize>(),
+        "buffer/shape mismatch"
+    );
     assert!(axis < 3, "axis must be 0, 1 or 2");
     let len = shape[axis];
     if len <= 1 || buf.is_empty() {
@@ -118,7 +127,12 @@ pub fn fft_axis_raw(buf: &mut [C32], shape: [usize; 3], axis: usize, dir: Direct
     let blocks_per_outer = stride.div_ceil(BLOCK);
     let ptr = SyncPtr(buf.as_mut_ptr());
     (0..outer * blocks_per_outer).into_par_iter().for_each_init(
-        || (vec![C32::default(); BLOCK * len], vec![C32::default(); scratch_len]),
+        || {
+            (
+                vec![C32::default(); BLOCK * len],
+                vec![C32::default(); scratch_len],
+            )
+        },
         |(line, scratch), unit| {
             let p = ptr;
             let o = unit / blocks_per_outer;
@@ -149,7 +163,8 @@ pub fn fft_axis_raw(buf: &mut [C32], shape: [usize; 3], axis: usize, dir: Direct
 }
 
 fn scale(buf: &mut [C32], s: f32) {
-    buf.par_chunks_mut(1 << 14).for_each(|c| c.iter_mut().for_each(|v| *v *= s));
+    buf.par_chunks_mut(1 << 14)
+        .for_each(|c| c.iter_mut().for_each(|v| *v *= s));
 }
 
 fn as_slice(a: &mut Array3<C32>) -> &mut [C32] {
@@ -197,14 +212,16 @@ pub fn rfft3(a: ArrayView3<f32>) -> Array3<C32> {
     let (r2c, _) = planner().plan_real(nx);
     let scratch_len = r2c.get_scratch_len();
     if let Some(dst) = out.as_slice_mut() {
-        dst.par_chunks_mut(nh).zip(src.par_chunks(nx)).for_each_init(
-            || (vec![0f32; nx], vec![C32::default(); scratch_len]),
-            |(row, scratch), (d, s)| {
-                row.copy_from_slice(s);
-                // Lengths match the plan by construction, so this cannot fail.
-                let _ = r2c.process_with_scratch(row, d, scratch);
-            },
-        );
+        dst.par_chunks_mut(nh)
+            .zip(src.par_chunks(nx))
+            .for_each_init(
+                || (vec![0f32; nx], vec![C32::default(); scratch_len]),
+                |(row, scratch), (d, s)| {
+                    row.copy_from_slice(s);
+                    // Lengths match the plan by construction, so this cannot fail.
+                    let _ = r2c.process_with_scratch(row, d, scratch);
+                },
+            );
         fft_axis_raw(dst, [nz, ny, nh], 1, Direction::Forward);
         fft_axis_raw(dst, [nz, ny, nh], 0, Direction::Forward);
     }
@@ -227,18 +244,20 @@ pub fn irfft3(mut spec: Array3<C32>, nx: usize) -> Array3<f32> {
     let scratch_len = c2r.get_scratch_len();
     let s = 1.0 / (nz * ny * nx) as f32;
     if let Some(dst) = out.as_slice_mut() {
-        dst.par_chunks_mut(nx).zip(buf.par_chunks_mut(nh)).for_each_init(
-            || vec![C32::default(); scratch_len],
-            |scratch, (d, row)| {
-                // c2r needs real DC (and Nyquist for even nx); the Hermitian part is real anyway.
-                row[0].im = 0.0;
-                if nx % 2 == 0 {
-                    row[nh - 1].im = 0.0;
-                }
-                let _ = c2r.process_with_scratch(row, d, scratch);
-                d.iter_mut().for_each(|v| *v *= s);
-            },
-        );
+        dst.par_chunks_mut(nx)
+            .zip(buf.par_chunks_mut(nh))
+            .for_each_init(
+                || vec![C32::default(); scratch_len],
+                |scratch, (d, row)| {
+                    // c2r needs real DC (and Nyquist for even nx); the Hermitian part is real anyway.
+                    row[0].im = 0.0;
+                    if nx.is_multiple_of(2) {
+                        row[nh - 1].im = 0.0;
+                    }
+                    let _ = c2r.process_with_scratch(row, d, scratch);
+                    d.iter_mut().for_each(|v| *v *= s);
+                },
+            );
     }
     out
 }
@@ -261,7 +280,7 @@ pub fn next_smooth(n: usize) -> usize {
     loop {
         let mut r = m;
         for p in [2, 3, 5] {
-            while r % p == 0 {
+            while r.is_multiple_of(p) {
                 r /= p;
             }
         }
@@ -283,10 +302,17 @@ pub enum PadMode {
 }
 
 /// Pads `a` to `shape` (each ≥ the input's), data at the origin (allocates the result).
-pub fn pad<T: Copy + Default + Send + Sync>(a: ArrayView3<T>, shape: [usize; 3], mode: PadMode) -> Array3<T> {
+pub fn pad<T: Copy + Default + Send + Sync>(
+    a: ArrayView3<T>,
+    shape: [usize; 3],
+    mode: PadMode,
+) -> Array3<T> {
     let (nz, ny, nx) = a.dim();
     let src = [nz, ny, nx];
-    assert!((0..3).all(|i| shape[i] >= src[i]), "pad: target shape {shape:?} smaller than {src:?}");
+    assert!(
+        (0..3).all(|i| shape[i] >= src[i]),
+        "pad: target shape {shape:?} smaller than {src:?}"
+    );
     let idx = |j: usize, n: usize| -> Option<usize> {
         if j < n {
             return Some(j);
@@ -301,35 +327,45 @@ pub fn pad<T: Copy + Default + Send + Sync>(a: ArrayView3<T>, shape: [usize; 3],
         }
     };
     let mut out = Array3::<T>::default((shape[0], shape[1], shape[2]));
-    out.axis_iter_mut(ndarray::Axis(0)).into_par_iter().enumerate().for_each(|(z, mut plane)| {
-        let Some(sz) = idx(z, nz) else { return };
-        for y in 0..shape[1] {
-            let Some(sy) = idx(y, ny) else { continue };
-            for x in 0..shape[2] {
-                if let Some(sx) = idx(x, nx) {
-                    plane[[y, x]] = a[[sz, sy, sx]];
+    out.axis_iter_mut(ndarray::Axis(0))
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(z, mut plane)| {
+            let Some(sz) = idx(z, nz) else { return };
+            for y in 0..shape[1] {
+                let Some(sy) = idx(y, ny) else { continue };
+                for x in 0..shape[2] {
+                    if let Some(sx) = idx(x, nx) {
+                        plane[[y, x]] = a[[sz, sy, sx]];
+                    }
                 }
             }
-        }
-    });
+        });
     out
 }
 
 /// The `[0..shape]` corner of `a` (allocates).
 pub fn crop<T: Copy>(a: ArrayView3<T>, shape: [usize; 3]) -> Array3<T> {
-    a.slice(ndarray::s![..shape[0], ..shape[1], ..shape[2]]).to_owned()
+    a.slice(ndarray::s![..shape[0], ..shape[1], ..shape[2]])
+        .to_owned()
 }
 
 /// Moves the zero frequency to the centre (numpy's `fftshift`) on all three axes (allocates).
 pub fn fftshift<T: Copy>(a: ArrayView3<T>) -> Array3<T> {
     let (nz, ny, nx) = a.dim();
     Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
-        a[[(z + nz - nz / 2) % nz, (y + ny - ny / 2) % ny, (x + nx - nx / 2) % nx]]
+        a[[
+            (z + nz - nz / 2) % nz,
+            (y + ny - ny / 2) % ny,
+            (x + nx - nx / 2) % nx,
+        ]]
     })
 }
 
 /// Inverse of [`fftshift`] (allocates).
 pub fn ifftshift<T: Copy>(a: ArrayView3<T>) -> Array3<T> {
     let (nz, ny, nx) = a.dim();
-    Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| a[[(z + nz / 2) % nz, (y + ny / 2) % ny, (x + nx / 2) % nx]])
+    Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
+        a[[(z + nz / 2) % nz, (y + ny / 2) % ny, (x + nx / 2) % nx]]
+    })
 }

@@ -1,0 +1,86 @@
+//! Bitwise-identical FFT output whatever the number of rayon threads (DESIGN.md,
+//! "Determinism"). Each transform runs inside local pools of 1, 2 and 3 threads and the
+//! results are compared bit for bit (f32::to_bits), not within a tolerance.
+
+use ndarray::Array3;
+use qobm_core::fft::{self, Direction};
+use qobm_core::C32;
+use rand::{Rng, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+fn in_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("thread pool")
+        .install(f)
+}
+
+fn bits_c(a: &Array3<C32>) -> Vec<(u32, u32)> {
+    a.iter().map(|v| (v.re.to_bits(), v.im.to_bits())).collect()
+}
+
+fn bits_r(a: &Array3<f32>) -> Vec<u32> {
+    a.iter().map(|v| v.to_bits()).collect()
+}
+
+/// Shapes whose passes span many work units: x rows in several chunks, strided z/y lines
+/// in many gather blocks with a partial last block, prime and smooth lengths.
+const SHAPES: [[usize; 3]; 3] = [[24, 40, 90], [9, 37, 131], [40, 64, 64]];
+
+fn input(sh: [usize; 3], seed: u64) -> Array3<C32> {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+    Array3::from_shape_simple_fn((sh[0], sh[1], sh[2]), || {
+        C32::new(rng.gen_range(-1.0..1.0), rng.gen_range(-1.0..1.0))
+    })
+}
+
+#[test]
+fn fft3_fft2_planes_and_fft_axes_are_bitwise_identical_for_1_2_3_threads() {
+    for (i, &sh) in SHAPES.iter().enumerate() {
+        let x = input(sh, 500 + i as u64);
+        let run = |t: usize| {
+            in_pool(t, || {
+                let mut a = x.clone();
+                fft::fft3(&mut a, Direction::Forward);
+                let f = bits_c(&a);
+                fft::fft3(&mut a, Direction::Inverse);
+                let b = bits_c(&a);
+                let mut p = x.clone();
+                fft::fft2_planes(&mut p, Direction::Forward);
+                let mut z = x.clone();
+                fft::fft_axes(&mut z, &[0], Direction::Inverse);
+                (f, b, bits_c(&p), bits_c(&z))
+            })
+        };
+        let r1 = run(1);
+        for t in [2, 3] {
+            let rt = run(t);
+            assert!(r1.0 == rt.0, "fft3 forward {sh:?}: 1 vs {t} threads differ");
+            assert!(r1.1 == rt.1, "fft3 inverse {sh:?}: 1 vs {t} threads differ");
+            assert!(r1.2 == rt.2, "fft2_planes {sh:?}: 1 vs {t} threads differ");
+            assert!(r1.3 == rt.3, "fft_axes [0] {sh:?}: 1 vs {t} threads differ");
+        }
+    }
+}
+
+#[test]
+fn rfft3_and_irfft3_are_bitwise_identical_for_1_2_3_threads() {
+    for (i, &sh) in SHAPES.iter().enumerate() {
+        let x = input(sh, 600 + i as u64).map(|v| v.re);
+        let run = |t: usize| {
+            in_pool(t, || {
+                let s = fft::rfft3(x.view());
+                let sb = bits_c(&s);
+                let back = fft::irfft3(s, sh[2]);
+                (sb, bits_r(&back))
+            })
+        };
+        let r1 = run(1);
+        for t in [2, 3] {
+            let rt = run(t);
+            assert!(r1.0 == rt.0, "rfft3 {sh:?}: 1 vs {t} threads differ");
+            assert!(r1.1 == rt.1, "irfft3 {sh:?}: 1 vs {t} threads differ");
+        }
+    }
+}
