@@ -41,6 +41,15 @@ pub enum CoreError {
         /// What is wrong, with offsets or values where known.
         reason: String,
     },
+    /// A TIFF file is malformed, lies about its content or uses an unsupported feature.
+    #[error("{path}: {kind}")]
+    Tiff {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong (typed, with offsets and values).
+        #[source]
+        kind: crate::tiff::TiffError,
+    },
     /// The operation was cancelled by the user.
     #[error("cancelled")]
     Cancelled,

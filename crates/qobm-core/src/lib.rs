@@ -28,6 +28,7 @@
 mod error;
 pub mod fft;
 pub mod progress;
+pub mod tiff;
 mod grid;
 mod optics;
 mod volume;
