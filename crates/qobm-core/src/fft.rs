@@ -4,8 +4,9 @@
 //! * Plans are cached per (length, direction) and shared as `Arc<dyn Fft>`.
 //! * Results are bitwise identical for any `RAYON_NUM_THREADS`: every 1D line is
 //!   transformed by the same plan with the same arithmetic, whichever thread runs it.
-//! * Strided axes are gathered in blocks of [`BLOCK`] neighbouring lines, so each gather
-//!   reads whole cache lines.
+//! * Strided axes are gathered in blocks of neighbouring lines (at least [`BLOCK`], about
+//!   256 KiB per block), so each gather reads long contiguous runs; gathered lines are
+//!   padded against 4 KiB cache aliasing. Work buffers are per-thread and reused.
 //!
 //! ```
 //! use qobm_core::fft::{self, Direction};
@@ -27,7 +28,7 @@ use rustfft::{Fft, FftPlanner};
 
 use crate::C32;
 
-/// Number of neighbouring strided lines gathered together.
+/// Minimum number of neighbouring strided lines gathered together.
 pub const BLOCK: usize = 16;
 
 /// Transform direction.
@@ -98,8 +99,73 @@ unsafe impl Send for SyncPtr {}
 unsafe impl Sync for SyncPtr {}
 
 /// 1D transforms along `axis` (0 = z, 1 = y, 2 = x) of a C-order `[nz, ny, nx]` buffer,
-/// unnormalised in both directions. Does not allocate beyond per-task scratch.
+/// unnormalised in both directions. Allocates nothing but reusable per-thread scratch.
 pub fn fft_axis_raw(buf: &mut [C32], shape: [usize; 3], axis: usize, dir: Direction) {
+    fft_axis_scaled(buf, shape, axis, dir, None);
+}
+
+thread_local! {
+    /// Per-thread work buffer (gathered lines + rustfft scratch), grown on demand and reused
+    /// across calls, so a pass does not allocate (and page-fault) per task. Its contents never
+    /// reach the output, so which thread's buffer is used cannot change a result.
+    static WORK: std::cell::RefCell<Vec<C32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` with a scratch slice of `n` elements from this thread's reusable buffer (a fresh
+/// allocation if the buffer is already in use on this thread).
+fn with_work<R>(n: usize, f: impl FnOnce(&mut [C32]) -> R) -> R {
+    WORK.with(|w| match w.try_borrow_mut() {
+        Ok(mut v) => {
+            if v.len() < n {
+                v.resize(n, C32::default());
+            }
+            f(&mut v[..n])
+        }
+        Err(_) => f(&mut vec![C32::default(); n]),
+    })
+}
+
+/// Target size of one gathered block of strided lines (fits in L2 with room to spare).
+const GATHER_BYTES: usize = 256 * 1024;
+
+/// Columns gathered per work unit for a strided pass: about [`GATHER_BYTES`] of data, at
+/// least [`BLOCK`], never more than the stride, and small enough to leave a few units per
+/// thread. Depends only on the shape, never on the thread count (determinism).
+fn gather_cols(len: usize, stride: usize, outer: usize) -> usize {
+    let mut nb = (GATHER_BYTES / (len * std::mem::size_of::<C32>())).max(BLOCK);
+    nb = nb.min(stride);
+    // Keep >= 16 units in total when the volume allows it (load balance on a few threads).
+    while nb > BLOCK && outer * stride.div_ceil(nb) < 16 {
+        nb /= 2;
+    }
+    nb.max(1)
+}
+
+/// Leading dimension of a gathered line: `len`, padded when `len` is a multiple of 64 so
+/// consecutive lines in the gather buffer do not alias to the same L1 sets (4 KiB aliasing).
+fn padded_len(len: usize) -> usize {
+    if len.is_multiple_of(64) {
+        len + 4
+    } else {
+        len
+    }
+}
+
+fn scale_slice(v: &mut [C32], s: Option<f32>) {
+    if let Some(s) = s {
+        v.iter_mut().for_each(|x| *x *= s);
+    }
+}
+
+/// [`fft_axis_raw`], then every element multiplied by `scale` (if given) while it is still in
+/// cache. The product is the same f32 operation as a separate scaling pass: identical bits.
+fn fft_axis_scaled(
+    buf: &mut [C32],
+    shape: [usize; 3],
+    axis: usize,
+    dir: Direction,
+    scale: Option<f32>,
+) {
     assert_eq!(
         buf.len(),
         shape.iter().product::<usize>(),
@@ -107,64 +173,85 @@ pub fn fft_axis_raw(buf: &mut [C32], shape: [usize; 3], axis: usize, dir: Direct
     );
     assert!(axis < 3, "axis must be 0, 1 or 2");
     let len = shape[axis];
-    if len <= 1 || buf.is_empty() {
+    if buf.is_empty() {
+        return;
+    }
+    if len <= 1 {
+        if let Some(s) = scale {
+            buf.par_chunks_mut(1 << 14)
+                .for_each(|c| scale_slice(c, Some(s)));
+        }
         return;
     }
     let plan = planner().plan(len, dir);
     let scratch_len = plan.get_inplace_scratch_len();
-    if axis == 2 {
-        // Contiguous rows: hand rustfft many rows at once.
-        let rows_per_task = (1 << 15) / len + 1;
-        buf.par_chunks_mut(len * rows_per_task).for_each_init(
-            || vec![C32::default(); scratch_len],
-            |scratch, chunk| plan.process_with_scratch(chunk, scratch),
-        );
-        return;
-    }
-    // Strided axis: lines indexed by (outer, inner); element k at outer*len*stride + k*stride + inner.
     let stride: usize = shape[axis + 1..].iter().product();
     let outer: usize = shape[..axis].iter().product();
-    let blocks_per_outer = stride.div_ceil(BLOCK);
+    if stride == 1 {
+        // Contiguous lines: hand rustfft many at once (~256 KiB per task).
+        let rows_per_task = (GATHER_BYTES / std::mem::size_of::<C32>()).div_ceil(len);
+        buf.par_chunks_mut(len * rows_per_task).for_each(|chunk| {
+            with_work(scratch_len, |scratch| {
+                plan.process_with_scratch(chunk, scratch)
+            });
+            scale_slice(chunk, scale);
+        });
+        return;
+    }
+    // Strided lines indexed by (outer o, column i): element k at o*len*stride + k*stride + i.
+    // A unit gathers `nb` neighbouring columns (contiguous runs of nb elements per k) into
+    // lines of leading dimension `ld`, transforms them and scatters them back.
+    let nb_max = gather_cols(len, stride, outer);
+    let blocks_per_outer = stride.div_ceil(nb_max);
+    let ld = padded_len(len);
     let ptr = SyncPtr(buf.as_mut_ptr());
-    (0..outer * blocks_per_outer).into_par_iter().for_each_init(
-        || {
-            (
-                vec![C32::default(); BLOCK * len],
-                vec![C32::default(); scratch_len],
-            )
-        },
-        |(line, scratch), unit| {
+    (0..outer * blocks_per_outer)
+        .into_par_iter()
+        .for_each(|unit| {
             let p = ptr;
             let o = unit / blocks_per_outer;
-            let i0 = (unit % blocks_per_outer) * BLOCK;
-            let nb = BLOCK.min(stride - i0);
+            let i0 = (unit % blocks_per_outer) * nb_max;
+            let nb = nb_max.min(stride - i0);
             let base = o * len * stride + i0;
-            // SAFETY: unit (o, i0..i0+nb) owns elements base + k*stride + b, disjoint from
-            // every other unit; all indices are < buf.len() by construction.
-            unsafe {
-                for k in 0..len {
-                    let src = p.0.add(base + k * stride);
-                    for b in 0..nb {
-                        *line.get_unchecked_mut(b * len + k) = *src.add(b);
+            with_work(nb_max * ld + scratch_len, |work| {
+                let (lines, scratch) = work.split_at_mut(nb_max * ld);
+                // SAFETY: unit (o, i0..i0+nb) owns the elements base + k*stride + b
+                // (k < len, b < nb), disjoint from every other unit's; all are < buf.len()
+                // by construction, and `lines` holds nb*ld >= (nb-1)*ld + len elements.
+                unsafe {
+                    for k in 0..len {
+                        let src = p.0.add(base + k * stride);
+                        for b in 0..nb {
+                            *lines.get_unchecked_mut(b * ld + k) = *src.add(b);
+                        }
                     }
                 }
-            }
-            plan.process_with_scratch(&mut line[..nb * len], scratch);
-            unsafe {
-                for k in 0..len {
-                    let dst = p.0.add(base + k * stride);
-                    for b in 0..nb {
-                        *dst.add(b) = *line.get_unchecked(b * len + k);
+                if ld == len {
+                    plan.process_with_scratch(&mut lines[..nb * len], scratch);
+                } else {
+                    for line in lines.chunks_exact_mut(ld).take(nb) {
+                        plan.process_with_scratch(&mut line[..len], scratch);
                     }
                 }
-            }
-        },
-    );
-}
-
-fn scale(buf: &mut [C32], s: f32) {
-    buf.par_chunks_mut(1 << 14)
-        .for_each(|c| c.iter_mut().for_each(|v| *v *= s));
+                unsafe {
+                    for k in 0..len {
+                        let dst = p.0.add(base + k * stride);
+                        match scale {
+                            None => {
+                                for b in 0..nb {
+                                    *dst.add(b) = *lines.get_unchecked(b * ld + k);
+                                }
+                            }
+                            Some(s) => {
+                                for b in 0..nb {
+                                    *dst.add(b) = *lines.get_unchecked(b * ld + k) * s;
+                                }
+                            }
+                        }
+                    }
+                }
+            });
+        });
 }
 
 fn as_slice(a: &mut Array3<C32>) -> &mut [C32] {
@@ -179,13 +266,12 @@ fn as_slice(a: &mut Array3<C32>) -> &mut [C32] {
 pub fn fft_axes(a: &mut Array3<C32>, axes: &[usize], dir: Direction) {
     let shape = [a.shape()[0], a.shape()[1], a.shape()[2]];
     let buf = as_slice(a);
-    let mut n = 1usize;
-    for &ax in axes {
-        fft_axis_raw(buf, shape, ax, dir);
-        n *= shape[ax];
-    }
-    if dir == Direction::Inverse && n > 1 {
-        scale(buf, 1.0 / n as f32);
+    let n: usize = axes.iter().map(|&ax| shape[ax]).product();
+    // The 1/N of the inverse is applied by the last pass while its data is in cache.
+    let s = (dir == Direction::Inverse && n > 1).then(|| 1.0 / n as f32);
+    for (i, &ax) in axes.iter().enumerate() {
+        let last = i + 1 == axes.len();
+        fft_axis_scaled(buf, shape, ax, dir, if last { s } else { None });
     }
 }
 

@@ -220,17 +220,23 @@ fn fft3_on_a_non_standard_layout_transforms_the_logical_array() {
 }
 
 #[test]
-fn fft3_medium_shape_across_chunks_and_blocks() {
+fn fft3_medium_shapes_across_chunks_blocks_and_padded_lines() {
     // 6·50·131 = 39300 elements: the x pass spans several rayon chunks, the y and z passes
-    // have strides (131, 6550) that are not multiples of the gather block, and 131 is prime.
-    let sh = [6, 50, 131];
-    let a = random_c32(sh, 7);
-    for dir in [Direction::Forward, Direction::Inverse] {
-        let want = naive_separable(a.view(), [true; 3], dir);
-        let mut got = a.clone();
-        fft::fft3(&mut got, dir);
-        let e = rel_l2(got.view(), want.view());
-        assert!(e < TOL, "fft3 {dir:?} {sh:?}: rel L2 error {e:e}");
+    // have strides (131, 6550) that split into several gather blocks with a partial last
+    // one, and 131 is prime. Lengths that are multiples of 64 on strided axes (y = 64,
+    // z = 128) take the padded gather-buffer path.
+    for (i, sh) in [[6, 50, 131], [3, 64, 5], [128, 3, 2], [64, 64, 3]]
+        .into_iter()
+        .enumerate()
+    {
+        let a = random_c32(sh, 7 + i as u64);
+        for dir in [Direction::Forward, Direction::Inverse] {
+            let want = naive_separable(a.view(), [true; 3], dir);
+            let mut got = a.clone();
+            fft::fft3(&mut got, dir);
+            let e = rel_l2(got.view(), want.view());
+            assert!(e < TOL, "fft3 {dir:?} {sh:?}: rel L2 error {e:e}");
+        }
     }
 }
 
