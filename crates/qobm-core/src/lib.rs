@@ -27,6 +27,7 @@
 
 mod error;
 pub mod fft;
+pub mod preview;
 pub mod progress;
 pub mod tiff;
 mod grid;
