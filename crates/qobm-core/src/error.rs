@@ -57,7 +57,15 @@ pub enum CoreError {
 
 impl CoreError {
     /// Shorthand for [`CoreError::InvalidParameter`].
-    pub fn invalid(field: &'static str, value: impl std::fmt::Display, reason: impl Into<String>) -> Self {
-        CoreError::InvalidParameter { field, value: value.to_string(), reason: reason.into() }
+    pub fn invalid(
+        field: &'static str,
+        value: impl std::fmt::Display,
+        reason: impl Into<String>,
+    ) -> Self {
+        CoreError::InvalidParameter {
+            field,
+            value: value.to_string(),
+            reason: reason.into(),
+        }
     }
 }

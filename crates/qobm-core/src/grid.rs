@@ -23,13 +23,19 @@ impl Grid {
                 return Err(CoreError::invalid(AXES[i], shape[i], "must be at least 1"));
             }
             if !(voxel_um[i].is_finite() && voxel_um[i] > 0.0) {
-                return Err(CoreError::invalid(VOX[i], voxel_um[i], "must be finite and > 0 µm"));
+                return Err(CoreError::invalid(
+                    VOX[i],
+                    voxel_um[i],
+                    "must be finite and > 0 µm",
+                ));
             }
         }
         shape
             .iter()
             .try_fold(1usize, |a, &b| a.checked_mul(b))
-            .ok_or_else(|| CoreError::invalid("shape", format!("{shape:?}"), "voxel count overflows"))?;
+            .ok_or_else(|| {
+                CoreError::invalid("shape", format!("{shape:?}"), "voxel count overflows")
+            })?;
         Ok(Grid { shape, voxel_um })
     }
 
@@ -76,7 +82,11 @@ pub fn fftfreq(n: usize, d: f64) -> Vec<f64> {
     let nf = n as f64;
     (0..n)
         .map(|k| {
-            let k = if k < n.div_ceil(2) { k as f64 } else { k as f64 - nf };
+            let k = if k < n.div_ceil(2) {
+                k as f64
+            } else {
+                k as f64 - nf
+            };
             k / (nf * d)
         })
         .collect()

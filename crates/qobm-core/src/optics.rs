@@ -19,7 +19,11 @@ impl Optics {
     /// Validates λ0 in (0, 100] µm, n0 in [1, 5], 0 < NA < n0.
     pub fn new(wavelength_um: f64, n0: f64, na: f64) -> Result<Optics> {
         if !(wavelength_um.is_finite() && wavelength_um > 0.0 && wavelength_um <= 100.0) {
-            return Err(CoreError::invalid("wavelength_um", wavelength_um, "must be in (0, 100] µm (vacuum wavelength)"));
+            return Err(CoreError::invalid(
+                "wavelength_um",
+                wavelength_um,
+                "must be in (0, 100] µm (vacuum wavelength)",
+            ));
         }
         if !(n0.is_finite() && (1.0..=5.0).contains(&n0)) {
             return Err(CoreError::invalid("n0", n0, "must be in [1, 5]"));
@@ -28,9 +32,17 @@ impl Optics {
             return Err(CoreError::invalid("na", na, "must be > 0"));
         }
         if na >= n0 {
-            return Err(CoreError::invalid("na", na, format!("must be below n0 = {n0}")));
+            return Err(CoreError::invalid(
+                "na",
+                na,
+                format!("must be below n0 = {n0}"),
+            ));
         }
-        Ok(Optics { wavelength_um, n0, na })
+        Ok(Optics {
+            wavelength_um,
+            n0,
+            na,
+        })
     }
     /// Vacuum wavelength λ0 in µm.
     pub fn wavelength_um(&self) -> f64 {

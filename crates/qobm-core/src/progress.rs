@@ -44,7 +44,9 @@ pub struct Job {
 
 impl std::fmt::Debug for Job {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Job").field("cancelled", &self.is_cancelled()).finish()
+        f.debug_struct("Job")
+            .field("cancelled", &self.is_cancelled())
+            .finish()
     }
 }
 
@@ -57,7 +59,10 @@ impl Default for Job {
 impl Job {
     /// No progress output, never cancelled unless [`Job::cancel`] is called.
     pub fn silent() -> Job {
-        Job { cancel: Arc::new(AtomicBool::new(false)), progress: Arc::new(Silent) }
+        Job {
+            cancel: Arc::new(AtomicBool::new(false)),
+            progress: Arc::new(Silent),
+        }
     }
     /// A job reporting to `progress`, sharing the cancellation flag `cancel`.
     pub fn new(cancel: Arc<AtomicBool>, progress: Arc<dyn Progress>) -> Job {

@@ -1,7 +1,7 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use ndarray::{Array3, ArcArray, ArrayView3, Ix3};
+use ndarray::{ArcArray, Array3, ArrayView3, Ix3};
 
 use crate::{CoreError, Grid, Result};
 
@@ -31,7 +31,11 @@ impl<T: Clone + num_traits::Zero> Volume<T> {
     /// A volume of zeros on `grid` (allocates `grid.len()` elements).
     pub fn zeros(grid: Grid) -> Self {
         let s = grid.shape();
-        Volume { grid, data: ArcArray::zeros((s[0], s[1], s[2])), meta: Arc::default() }
+        Volume {
+            grid,
+            data: ArcArray::zeros((s[0], s[1], s[2])),
+            meta: Arc::default(),
+        }
     }
 }
 
@@ -50,17 +54,23 @@ impl<T: Clone> Volume<T> {
                 got: data.shape().to_vec(),
             });
         }
-        Ok(Volume { grid, data, meta: Arc::default() })
+        Ok(Volume {
+            grid,
+            data,
+            meta: Arc::default(),
+        })
     }
 
     /// Builds a volume from a flat `[z, y, x]` C-order vector.
     pub fn from_vec(grid: Grid, v: Vec<T>) -> Result<Self> {
         let s = grid.shape();
         let n = v.len();
-        let a = Array3::from_shape_vec((s[0], s[1], s[2]), v).map_err(|_| CoreError::ShapeMismatch {
-            context: "Volume::from_vec".into(),
-            expected: vec![grid.len()],
-            got: vec![n],
+        let a = Array3::from_shape_vec((s[0], s[1], s[2]), v).map_err(|_| {
+            CoreError::ShapeMismatch {
+                context: "Volume::from_vec".into(),
+                expected: vec![grid.len()],
+                got: vec![n],
+            }
         })?;
         Self::new(grid, a)
     }
@@ -115,7 +125,10 @@ impl<T: Clone> Volume<T> {
     }
     /// A new volume with the same grid and metadata and data mapped element-wise.
     pub fn map<U: Clone, F: Fn(&T) -> U>(&self, f: F) -> Volume<U> {
-        Volume { grid: self.grid, data: self.data.map(f).into_shared(), meta: self.meta.clone() }
+        Volume {
+            grid: self.grid,
+            data: self.data.map(f).into_shared(),
+            meta: self.meta.clone(),
+        }
     }
 }
-
