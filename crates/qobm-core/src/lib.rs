@@ -27,11 +27,11 @@
 
 mod error;
 pub mod fft;
+mod grid;
+mod optics;
 pub mod preview;
 pub mod progress;
 pub mod tiff;
-mod grid;
-mod optics;
 mod volume;
 
 pub use error::CoreError;
