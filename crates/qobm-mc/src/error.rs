@@ -1,0 +1,55 @@
+use std::path::PathBuf;
+
+/// Errors raised by qobm-mc. Each variant names the offending field and value.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum McError {
+    /// A parameter is outside its allowed range.
+    #[error("invalid {field} = {value}: {reason}")]
+    InvalidParameter {
+        /// Name of the field, e.g. `layers[1].g`.
+        field: String,
+        /// The offending value, formatted.
+        value: String,
+        /// What was expected.
+        reason: String,
+    },
+    /// A layer specification string could not be parsed.
+    #[error("cannot parse layer spec {spec:?}: {reason}")]
+    BadLayerSpec {
+        /// The text that failed.
+        spec: String,
+        /// Why.
+        reason: String,
+    },
+    /// An error from qobm-core (grid, optics, cancellation, I/O).
+    #[error(transparent)]
+    Core(#[from] qobm_core::CoreError),
+    /// An I/O error on a named file (cache entries).
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+impl McError {
+    /// Shorthand for [`McError::InvalidParameter`].
+    pub fn invalid(
+        field: impl Into<String>,
+        value: impl std::fmt::Display,
+        reason: impl Into<String>,
+    ) -> Self {
+        McError::InvalidParameter {
+            field: field.into(),
+            value: value.to_string(),
+            reason: reason.into(),
+        }
+    }
+}
+
+/// Result alias for this crate.
+pub type Result<T, E = McError> = std::result::Result<T, E>;
