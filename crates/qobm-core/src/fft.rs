@@ -199,59 +199,149 @@ fn fft_axis_scaled(
         return;
     }
     // Strided lines indexed by (outer o, column i): element k at o*len*stride + k*stride + i.
-    // A unit gathers `nb` neighbouring columns (contiguous runs of nb elements per k) into
-    // lines of leading dimension `ld`, transforms them and scatters them back.
-    let nb_max = gather_cols(len, stride, outer);
-    let blocks_per_outer = stride.div_ceil(nb_max);
-    let ld = padded_len(len);
+    let g = Gather::new(plan, len, stride, gather_cols(len, stride, outer));
+    let blocks_per_outer = stride.div_ceil(g.nb_max);
     let ptr = SyncPtr(buf.as_mut_ptr());
     (0..outer * blocks_per_outer)
         .into_par_iter()
         .for_each(|unit| {
-            let p = ptr;
             let o = unit / blocks_per_outer;
-            let i0 = (unit % blocks_per_outer) * nb_max;
-            let nb = nb_max.min(stride - i0);
-            let base = o * len * stride + i0;
-            with_work(nb_max * ld + scratch_len, |work| {
-                let (lines, scratch) = work.split_at_mut(nb_max * ld);
-                // SAFETY: unit (o, i0..i0+nb) owns the elements base + k*stride + b
-                // (k < len, b < nb), disjoint from every other unit's; all are < buf.len()
-                // by construction, and `lines` holds nb*ld >= (nb-1)*ld + len elements.
-                unsafe {
-                    for k in 0..len {
-                        let src = p.0.add(base + k * stride);
-                        for b in 0..nb {
-                            *lines.get_unchecked_mut(b * ld + k) = *src.add(b);
-                        }
-                    }
-                }
-                if ld == len {
-                    plan.process_with_scratch(&mut lines[..nb * len], scratch);
-                } else {
-                    for line in lines.chunks_exact_mut(ld).take(nb) {
-                        plan.process_with_scratch(&mut line[..len], scratch);
-                    }
-                }
-                unsafe {
-                    for k in 0..len {
-                        let dst = p.0.add(base + k * stride);
-                        match scale {
-                            None => {
-                                for b in 0..nb {
-                                    *dst.add(b) = *lines.get_unchecked(b * ld + k);
-                                }
-                            }
-                            Some(s) => {
-                                for b in 0..nb {
-                                    *dst.add(b) = *lines.get_unchecked(b * ld + k) * s;
-                                }
-                            }
-                        }
-                    }
-                }
+            let i0 = (unit % blocks_per_outer) * g.nb_max;
+            let nb = g.nb_max.min(stride - i0);
+            with_work(g.work_len(), |work| {
+                // SAFETY: unit (o, i0..i0+nb) owns the elements o*len*stride + i0 + k*stride + b
+                // (k < len, b < nb), disjoint from every other unit's, all < buf.len().
+                unsafe { g.run(ptr, o * len * stride + i0, nb, work, scale) }
             });
         });
+}
+
+/// One strided 1D pass, done block by block: a block of `nb <= nb_max` neighbouring
+/// columns (contiguous runs of `nb` elements, `stride` apart, `len` of them) is gathered
+/// into lines of leading dimension `ld`, transformed, and scattered back.
+struct Gather {
+    plan: Arc<dyn Fft<f32>>,
+    len: usize,
+    stride: usize,
+    nb_max: usize,
+    ld: usize,
+    scratch_len: usize,
+}
+
+impl Gather {
+    fn new(plan: Arc<dyn Fft<f32>>, len: usize, stride: usize, nb_max: usize) -> Self {
+        let scratch_len = plan.get_inplace_scratch_len();
+        Gather {
+            plan,
+            len,
+            stride,
+            nb_max,
+            ld: padded_len(len),
+            scratch_len,
+        }
+    }
+
+    /// Work buffer length needed by [`Gather::run`].
+    fn work_len(&self) -> usize {
+        self.nb_max * self.ld + self.scratch_len
+    }
+
+    /// Transforms the `nb` lines starting at element `base` of `ptr`, multiplying the
+    /// output by `scale` if given.
+    ///
+    /// # Safety
+    /// The caller must own the elements `base + k*stride + b` (k < len, b < nb <= nb_max)
+    /// exclusively for the duration of the call, all in bounds; `work.len() >= work_len()`.
+    unsafe fn run(
+        &self,
+        ptr: SyncPtr,
+        base: usize,
+        nb: usize,
+        work: &mut [C32],
+        scale: Option<f32>,
+    ) {
+        let (len, stride, ld) = (self.len, self.stride, self.ld);
+        let (lines, scratch) = work.split_at_mut(self.nb_max * ld);
+        let p = ptr.0;
+        // Gather in tiles of T rows: each line receives T consecutive elements (a whole
+        // cache line) per visit, while the T source rows are read sequentially.
+        const T: usize = 8;
+        let kt = len - len % T;
+        for k0 in (0..kt).step_by(T) {
+            let src = p.add(base + k0 * stride);
+            for b in 0..nb {
+                let d = lines.as_mut_ptr().add(b * ld + k0);
+                for t in 0..T {
+                    *d.add(t) = *src.add(t * stride + b);
+                }
+            }
+        }
+        for k in kt..len {
+            let src = p.add(base + k * stride);
+            for b in 0..nb {
+                *lines.get_unchecked_mut(b * ld + k) = *src.add(b);
+            }
+        }
+        if ld == len {
+            self.plan
+                .process_with_scratch(&mut lines[..nb * len], &mut scratch[..self.scratch_len]);
+        } else {
+            for line in lines.chunks_exact_mut(ld).take(nb) {
+                self.plan
+                    .process_with_scratch(&mut line[..len], &mut scratch[..self.scratch_len]);
+            }
+        }
+        let s = scale.unwrap_or(1.0);
+        let scaled = scale.is_some();
+        for k0 in (0..kt).step_by(T) {
+            let dst = p.add(base + k0 * stride);
+            for b in 0..nb {
+                let l = lines.as_ptr().add(b * ld + k0);
+                for t in 0..T {
+                    let v = *l.add(t);
+                    *dst.add(t * stride + b) = if scaled { v * s } else { v };
+                }
+            }
+        }
+        for k in kt..len {
+            let dst = p.add(base + k * stride);
+            for b in 0..nb {
+                let v = *lines.get_unchecked(b * ld + k);
+                *dst.add(b) = if scaled { v * s } else { v };
+            }
+        }
+    }
+}
+
+/// Minimum number of z-planes for the fused x+y pass (fewer planes parallelise better
+/// with one pass per axis). The choice depends only on the shape.
+const FUSE_MIN_PLANES: usize = 4;
+
+/// The x pass then the y pass, one z-plane at a time (parallel over planes), so the y
+/// gathers read a plane the x pass has just left in cache instead of main memory. Each
+/// line goes through the same plan with the same arithmetic as in [`fft_axis_raw`], so
+/// the result is bitwise identical to the two separate passes.
+fn fft_xy_fused(buf: &mut [C32], shape: [usize; 3], dir: Direction, scale: Option<f32>) {
+    let [_, ny, nx] = shape;
+    let plan_x = planner().plan(nx, dir);
+    let sx = plan_x.get_inplace_scratch_len();
+    let g = Gather::new(planner().plan(ny, dir), ny, nx, gather_cols(ny, nx, 16));
+    let plane = ny * nx;
+    let need = g.work_len().max(sx);
+    buf.par_chunks_mut(plane).for_each(|pl| {
+        with_work(need, |work| {
+            plan_x.process_with_scratch(pl, &mut work[..sx]);
+            let ptr = SyncPtr(pl.as_mut_ptr());
+            let mut i0 = 0;
+            while i0 < nx {
+                let nb = g.nb_max.min(nx - i0);
+                // SAFETY: this task owns the whole plane `pl`; columns i0..i0+nb, rows < ny
+                // are inside it, and work.len() >= g.work_len().
+                unsafe { g.run(ptr, i0, nb, work, scale) };
+                i0 += nb;
+            }
+        });
+    });
 }
 
 fn as_slice(a: &mut Array3<C32>) -> &mut [C32] {
@@ -269,9 +359,23 @@ pub fn fft_axes(a: &mut Array3<C32>, axes: &[usize], dir: Direction) {
     let n: usize = axes.iter().map(|&ax| shape[ax]).product();
     // The 1/N of the inverse is applied by the last pass while its data is in cache.
     let s = (dir == Direction::Inverse && n > 1).then(|| 1.0 / n as f32);
-    for (i, &ax) in axes.iter().enumerate() {
-        let last = i + 1 == axes.len();
-        fft_axis_scaled(buf, shape, ax, dir, if last { s } else { None });
+    let mut i = 0;
+    while i < axes.len() {
+        let ax = axes[i];
+        let fuse = ax == 2
+            && axes.get(i + 1) == Some(&1)
+            && shape[0] >= FUSE_MIN_PLANES
+            && shape[1] > 1
+            && shape[2] > 1;
+        let step = if fuse { 2 } else { 1 };
+        let last = i + step == axes.len();
+        let si = if last { s } else { None };
+        if fuse {
+            fft_xy_fused(buf, shape, dir, si);
+        } else {
+            fft_axis_scaled(buf, shape, ax, dir, si);
+        }
+        i += step;
     }
 }
 

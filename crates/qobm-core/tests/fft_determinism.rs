@@ -84,3 +84,29 @@ fn rfft3_and_irfft3_are_bitwise_identical_for_1_2_3_threads() {
         }
     }
 }
+
+#[test]
+fn fused_xy_pass_is_bitwise_identical_to_one_pass_per_axis() {
+    // fft3 fuses the x and y passes per z-plane when there are enough planes; it must give
+    // exactly the bits of one unnormalised pass per axis followed by the 1/N scaling.
+    for (i, &sh) in SHAPES.iter().enumerate() {
+        let x = input(sh, 700 + i as u64);
+        for dir in [Direction::Forward, Direction::Inverse] {
+            let mut fused = x.clone();
+            fft::fft3(&mut fused, dir);
+            let mut sep = x.clone();
+            let buf = sep.as_slice_mut().expect("standard layout");
+            for ax in [2, 1, 0] {
+                fft::fft_axis_raw(buf, sh, ax, dir);
+            }
+            if dir == Direction::Inverse {
+                let s = 1.0 / (sh[0] * sh[1] * sh[2]) as f32;
+                buf.iter_mut().for_each(|v| *v *= s);
+            }
+            assert!(
+                bits_c(&fused) == bits_c(&sep),
+                "{dir:?} {sh:?}: fused != separate"
+            );
+        }
+    }
+}
