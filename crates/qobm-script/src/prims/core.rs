@@ -1,0 +1,444 @@
+//! Core primitives: constructors (`grid`, `optics`, `zeros`, `sphere`), file I/O (`open`,
+//! `save`, `preview`), inspection (`info`, `stats`), FFTs and small volume arithmetic
+//! (`add`, `sub`, `scale`, `crop`, `slice`, `real`, `imag`, `abs`), run parameters and
+//! provenance (`param`, `note`, `write_provenance`).
+
+use ndarray::{s, Array3, Axis, Zip};
+use qobm_core::fft::{self, Direction};
+use qobm_core::{CoreError, Grid, Optics, Volume, C32};
+use rhai::{Array, Dynamic, Engine, ImmutableString, Map, FLOAT, INT};
+
+use crate::registry::{OptType, OptionSpec, PrimitiveSpec, Registry, RhaiResult};
+use crate::runtime::dynamic_to_json;
+use crate::stats::stats;
+use crate::values::{
+    array_to_shape, array_to_vec3, float_array, rust_err, script_err, shape_array, CVol, Vol,
+};
+use crate::Ctx;
+
+/// Registers the core primitives.
+pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
+    constructors(engine, reg);
+    arithmetic(engine, reg, ctx);
+    inspection(engine, reg);
+    run_params(engine, reg, ctx);
+}
+
+fn constructors(engine: &mut Engine, reg: &mut Registry) {
+    reg.add(PrimitiveSpec::new(
+        "grid",
+        "grid(shape: [int; 3], voxel_um: [float; 3]) -> Grid",
+        "Sampling grid: shape [z, y, x] and voxel size [dz, dy, dx] in µm",
+    ));
+    engine.register_fn("grid", |shape: Array, voxel: Array| -> RhaiResult<Grid> {
+        let s = array_to_shape(&shape, "shape")?;
+        let v = array_to_vec3(&voxel, "voxel_um")?;
+        Grid::new(s, v).map_err(|e| rust_err(&e))
+    });
+
+    let spec = reg.add(
+        PrimitiveSpec::new(
+            "optics",
+            "optics(opts: Map) -> Optics",
+            "Optical parameters, validated (0 < NA < n0)",
+        )
+        .option(
+            OptionSpec::new("wavelength_um", OptType::Float, "vacuum wavelength λ0")
+                .default(0.72)
+                .unit("µm"),
+        )
+        .option(OptionSpec::new("n0", OptType::Float, "background refractive index").required())
+        .option(OptionSpec::new("na", OptType::Float, "detection numerical aperture").required()),
+    );
+    engine.register_fn("optics", move |m: Map| -> RhaiResult<Optics> {
+        let o = spec.parse(Some(m))?;
+        Optics::new(o.f64("wavelength_um")?, o.f64("n0")?, o.f64("na")?).map_err(|e| rust_err(&e))
+    });
+
+    reg.add(PrimitiveSpec::new(
+        "zeros",
+        "zeros(grid: Grid) -> Volume",
+        "A volume of zeros on a grid (allocates 4 bytes/voxel)",
+    ));
+    engine.register_fn("zeros", |g: Grid| Vol::zeros(g));
+
+    let spec = reg.add(
+        PrimitiveSpec::new(
+            "sphere",
+            "sphere(grid: Grid, opts: Map) -> Volume",
+            "Binary test sphere: dn inside radius_um of the centre, 0 outside (real phantoms: qobm-sim)",
+        )
+        .option(OptionSpec::new("radius_um", OptType::Float, "sphere radius").required().unit("µm"))
+        .option(OptionSpec::new("dn", OptType::Float, "value inside (index step n - n0)").default(0.01))
+        .option(OptionSpec::new("center_um", OptType::Vec3, "centre [z, y, x]; default: the grid centre").unit("µm")),
+    );
+    engine.register_fn("sphere", move |g: Grid, m: Map| -> RhaiResult<Vol> {
+        let o = spec.parse(Some(m))?;
+        let r = o.f64("radius_um")?;
+        if !(r.is_finite() && r > 0.0) {
+            return Err(rust_err(&CoreError::invalid(
+                "radius_um",
+                r,
+                "must be finite and > 0 µm",
+            )));
+        }
+        let dn = o.f64("dn")? as f32;
+        let ext = g.extent_um();
+        let c = match o.floats("center_um") {
+            Some(c) => [c[0], c[1], c[2]],
+            None => [0, 1, 2].map(|i| ext[i] / 2.0),
+        };
+        let d = g.voxel_um();
+        let s = g.shape();
+        let mut a = Array3::<f32>::zeros((s[0], s[1], s[2]));
+        a.indexed_iter_mut().for_each(|((z, y, x), v)| {
+            // voxel centres at (i + 0.5) d
+            let p = [
+                (z as f64 + 0.5) * d[0] - c[0],
+                (y as f64 + 0.5) * d[1] - c[1],
+                (x as f64 + 0.5) * d[2] - c[2],
+            ];
+            if p[0] * p[0] + p[1] * p[1] + p[2] * p[2] <= r * r {
+                *v = dn;
+            }
+        });
+        Vol::new(g, a).map_err(|e| rust_err(&e))
+    });
+}
+
+fn same_grid<T, U>(what: &str, a: &Volume<T>, b: &Volume<U>) -> RhaiResult<()>
+where
+    T: Clone,
+    U: Clone,
+{
+    if a.shape() != b.shape() {
+        return Err(rust_err(&CoreError::ShapeMismatch {
+            context: what.to_string(),
+            expected: a.shape().to_vec(),
+            got: b.shape().to_vec(),
+        }));
+    }
+    if a.grid().voxel_um() != b.grid().voxel_um() {
+        return Err(script_err(format!(
+            "{what}: voxel sizes differ: {:?} vs {:?} µm",
+            a.grid().voxel_um(),
+            b.grid().voxel_um()
+        )));
+    }
+    Ok(())
+}
+
+fn binary<T>(what: &str, a: &Volume<T>, b: &Volume<T>, f: fn(T, T) -> T) -> RhaiResult<Volume<T>>
+where
+    T: Clone + Copy + Send + Sync,
+{
+    same_grid(what, a, b)?;
+    let mut out = a.view().to_owned();
+    Zip::from(&mut out)
+        .and(&b.view())
+        .par_for_each(|o, &b| *o = f(*o, b));
+    let mut v = Volume::new(*a.grid(), out).map_err(|e| rust_err(&e))?;
+    for (k, val) in a.meta() {
+        v.set_meta(k.clone(), val.clone());
+    }
+    Ok(v)
+}
+
+fn scaled<T>(a: &Volume<T>, f: impl Fn(T) -> T + Sync + Send) -> RhaiResult<Volume<T>>
+where
+    T: Clone + Copy + Send + Sync,
+{
+    let mut out = a.view().to_owned();
+    out.par_map_inplace(|v| *v = f(*v));
+    let mut v = Volume::new(*a.grid(), out).map_err(|e| rust_err(&e))?;
+    for (k, val) in a.meta() {
+        v.set_meta(k.clone(), val.clone());
+    }
+    Ok(v)
+}
+
+fn arithmetic(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
+    reg.add(PrimitiveSpec::new(
+        "add",
+        "add(a: Volume, b: Volume) -> Volume\nadd(a: CVolume, b: CVolume) -> CVolume",
+        "Voxel-wise a + b (same grid; also the + operator; allocates the result)",
+    ));
+    reg.add(PrimitiveSpec::new(
+        "sub",
+        "sub(a: Volume, b: Volume) -> Volume\nsub(a: CVolume, b: CVolume) -> CVolume",
+        "Voxel-wise a - b (same grid; also the - operator; allocates the result)",
+    ));
+    reg.add(PrimitiveSpec::new(
+        "scale",
+        "scale(a: Volume, s: float) -> Volume\nscale(a: CVolume, s: float) -> CVolume",
+        "Voxel-wise s · a (also a * s; allocates the result)",
+    ));
+    let add_r = |a: Vol, b: Vol| binary("add", &a, &b, |x, y| x + y);
+    let sub_r = |a: Vol, b: Vol| binary("sub", &a, &b, |x, y| x - y);
+    let add_c = |a: CVol, b: CVol| binary("add", &a, &b, |x, y| x + y);
+    let sub_c = |a: CVol, b: CVol| binary("sub", &a, &b, |x, y| x - y);
+    for name in ["add", "+"] {
+        engine.register_fn(name, add_r);
+        engine.register_fn(name, add_c);
+    }
+    for name in ["sub", "-"] {
+        engine.register_fn(name, sub_r);
+        engine.register_fn(name, sub_c);
+    }
+    let scale_r = |a: Vol, s: FLOAT| scaled(&a, move |v| v * s as f32);
+    let scale_c = |a: CVol, s: FLOAT| scaled(&a, move |v| v * s as f32);
+    let scale_ri = |a: Vol, s: INT| scaled(&a, move |v| v * s as f32);
+    let scale_ci = |a: CVol, s: INT| scaled(&a, move |v| v * s as f32);
+    for name in ["scale", "*"] {
+        engine.register_fn(name, scale_r);
+        engine.register_fn(name, scale_c);
+        engine.register_fn(name, scale_ri);
+        engine.register_fn(name, scale_ci);
+    }
+    engine.register_fn("*", move |s: FLOAT, a: Vol| {
+        scaled(&a, move |v| v * s as f32)
+    });
+    engine.register_fn("*", move |s: FLOAT, a: CVol| {
+        scaled(&a, move |v| v * s as f32)
+    });
+
+    reg.add(PrimitiveSpec::new(
+        "fft",
+        "fft(vol: Volume) -> CVolume\nfft(vol: CVolume) -> CVolume",
+        "Forward 3D DFT, unnormalised, FFT order (DC at [0,0,0]); result on the same grid",
+    ));
+    reg.add(PrimitiveSpec::new(
+        "ifft",
+        "ifft(vol: CVolume) -> CVolume",
+        "Inverse 3D DFT scaled by 1/N (use real() for a real volume)",
+    ));
+    let c = ctx.clone();
+    engine.register_fn("fft", move |v: Vol| -> RhaiResult<CVol> {
+        c.job().check().map_err(|e| rust_err(&e))?;
+        let out = c.timed("fft", || fft::fft3_real(v.view()));
+        let mut r = CVol::new(*v.grid(), out).map_err(|e| rust_err(&e))?;
+        r.set_meta("domain", "fourier");
+        Ok(r)
+    });
+    let c = ctx.clone();
+    engine.register_fn("fft", move |v: CVol| -> RhaiResult<CVol> {
+        c.job().check().map_err(|e| rust_err(&e))?;
+        let mut a = v.view().to_owned();
+        c.timed("fft", || fft::fft3(&mut a, Direction::Forward));
+        let mut r = CVol::new(*v.grid(), a).map_err(|e| rust_err(&e))?;
+        r.set_meta("domain", "fourier");
+        Ok(r)
+    });
+    let c = ctx.clone();
+    engine.register_fn("ifft", move |v: CVol| -> RhaiResult<CVol> {
+        c.job().check().map_err(|e| rust_err(&e))?;
+        let mut a = v.view().to_owned();
+        c.timed("ifft", || fft::fft3(&mut a, Direction::Inverse));
+        let mut r = CVol::new(*v.grid(), a).map_err(|e| rust_err(&e))?;
+        r.set_meta("domain", "space");
+        Ok(r)
+    });
+
+    reg.add(PrimitiveSpec::new(
+        "real",
+        "real(vol: CVolume) -> Volume",
+        "Real part",
+    ));
+    reg.add(PrimitiveSpec::new(
+        "imag",
+        "imag(vol: CVolume) -> Volume",
+        "Imaginary part",
+    ));
+    reg.add(PrimitiveSpec::new(
+        "abs",
+        "abs(vol: CVolume) -> Volume\nabs(vol: Volume) -> Volume",
+        "Modulus |v|",
+    ));
+    engine.register_fn("real", |v: CVol| v.map(|z: &C32| z.re));
+    engine.register_fn("imag", |v: CVol| v.map(|z: &C32| z.im));
+    engine.register_fn("abs", |v: CVol| v.map(|z: &C32| z.norm()));
+    engine.register_fn("abs", |v: Vol| v.map(|x: &f32| x.abs()));
+
+    let spec = reg.add(
+        PrimitiveSpec::new(
+            "crop",
+            "crop(vol: Volume, opts: Map) -> Volume",
+            "Sub-volume by half-open index ranges [start, end) per axis; voxel size kept (copies)",
+        )
+        .option(OptionSpec::new(
+            "z",
+            OptType::Range,
+            "z index range [start, end); default: all",
+        ))
+        .option(OptionSpec::new(
+            "y",
+            OptType::Range,
+            "y index range [start, end); default: all",
+        ))
+        .option(OptionSpec::new(
+            "x",
+            OptType::Range,
+            "x index range [start, end); default: all",
+        )),
+    );
+    engine.register_fn("crop", move |v: Vol, m: Map| -> RhaiResult<Vol> {
+        let o = spec.parse(Some(m))?;
+        let sh = v.shape();
+        let mut r = [(0usize, 0usize); 3];
+        for (i, ax) in ["z", "y", "x"].iter().enumerate() {
+            r[i] = match o.range(ax) {
+                None => (0, sh[i]),
+                Some([a, b]) => {
+                    if a < 0 || b <= a || b as u64 > sh[i] as u64 {
+                        return Err(script_err(format!(
+                            "crop: {ax} range [{a}, {b}) must satisfy 0 <= start < end <= {} (the {ax} size)",
+                            sh[i]
+                        )));
+                    }
+                    (a as usize, b as usize)
+                }
+            };
+        }
+        let view = v.view();
+        let sub = view.slice(s![r[0].0..r[0].1, r[1].0..r[1].1, r[2].0..r[2].1]).to_owned();
+        let g = v.grid().with_shape([r[0].1 - r[0].0, r[1].1 - r[1].0, r[2].1 - r[2].0]).map_err(|e| rust_err(&e))?;
+        let mut out = Vol::new(g, sub).map_err(|e| rust_err(&e))?;
+        for (k, val) in v.meta() {
+            out.set_meta(k.clone(), val.clone());
+        }
+        Ok(out)
+    });
+
+    reg.add(PrimitiveSpec::new(
+        "slice",
+        "slice(vol: Volume, axis: \"z\"|\"y\"|\"x\"|int, index: int) -> Volume",
+        "One plane as a 1-page volume [1, rows, cols] (z: [y,x], y: [z,x], x: [z,y]); copies",
+    ));
+    engine.register_fn("slice", |v: Vol, axis: ImmutableString, index: INT| {
+        let a = match axis.as_str() {
+            "z" => 0,
+            "y" => 1,
+            "x" => 2,
+            other => {
+                return Err(script_err(format!(
+                    "slice: axis must be \"z\", \"y\" or \"x\", got \"{other}\""
+                )))
+            }
+        };
+        slice_plane(&v, a, index)
+    });
+    engine.register_fn("slice", |v: Vol, axis: INT, index: INT| {
+        if !(0..=2).contains(&axis) {
+            return Err(script_err(format!(
+                "slice: axis must be 0 (z), 1 (y) or 2 (x), got {axis}"
+            )));
+        }
+        slice_plane(&v, axis as usize, index)
+    });
+}
+
+fn slice_plane(v: &Vol, axis: usize, index: INT) -> RhaiResult<Vol> {
+    let n = v.shape()[axis];
+    if index < 0 || index as u64 >= n as u64 {
+        return Err(script_err(format!(
+            "slice: index {index} out of range 0..{n} along axis {}",
+            ["z", "y", "x"][axis]
+        )));
+    }
+    let plane = v.view().index_axis(Axis(axis), index as usize).to_owned();
+    let (rows, cols) = plane.dim();
+    let d = v.grid().voxel_um();
+    let others: Vec<usize> = (0..3).filter(|&i| i != axis).collect();
+    let g = Grid::new([1, rows, cols], [d[axis], d[others[0]], d[others[1]]])
+        .map_err(|e| rust_err(&e))?;
+    let mut out = Vol::new(g, plane.insert_axis(Axis(0))).map_err(|e| rust_err(&e))?;
+    out.set_meta("slice", format!("{}={index}", ["z", "y", "x"][axis]));
+    Ok(out)
+}
+
+/// The map `stats` returns.
+fn stats_map(v: &Vol) -> Map {
+    let s = stats(v.view());
+    let mut m = Map::new();
+    m.insert("count".into(), (s.count as INT).into());
+    m.insert("nonfinite".into(), (s.nonfinite as INT).into());
+    m.insert("min".into(), s.min.into());
+    m.insert("max".into(), s.max.into());
+    m.insert("sum".into(), s.sum.into());
+    m.insert("mean".into(), s.mean.into());
+    m.insert("std".into(), s.std.into());
+    m.insert("rms".into(), s.rms.into());
+    m
+}
+
+fn inspection(engine: &mut Engine, reg: &mut Registry) {
+    reg.add(PrimitiveSpec::new(
+        "stats",
+        "stats(vol: Volume) -> Map\nstats(vol: CVolume) -> Map",
+        "count, nonfinite, min, max, sum, mean, std, rms of the finite voxels (of |v| for CVolume)",
+    ));
+    engine.register_fn("stats", |v: Vol| stats_map(&v));
+    engine.register_fn("stats", |v: CVol| stats_map(&v.map(|z: &C32| z.norm())));
+
+    reg.add(PrimitiveSpec::new(
+        "info",
+        "info(vol: Volume) -> Map",
+        "shape, voxel (µm), extent (µm), min, max, mean and metadata of a volume",
+    ));
+    engine.register_fn("info", |v: Vol| {
+        let s = stats(v.view());
+        let mut m = Map::new();
+        m.insert("shape".into(), shape_array(v.shape()).into());
+        m.insert("voxel".into(), float_array(&v.grid().voxel_um()).into());
+        m.insert("extent".into(), float_array(&v.grid().extent_um()).into());
+        m.insert("min".into(), s.min.into());
+        m.insert("max".into(), s.max.into());
+        m.insert("mean".into(), s.mean.into());
+        let meta: Map = v
+            .meta()
+            .iter()
+            .map(|(k, v)| (k.as_str().into(), Dynamic::from(v.clone())))
+            .collect();
+        m.insert("meta".into(), meta.into());
+        m
+    });
+}
+
+fn run_params(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
+    reg.add(PrimitiveSpec::new(
+        "param",
+        "param(name: String, default: any) -> any",
+        "The --set value `name` (number, bool or string), else `default`",
+    ));
+    let c = ctx.clone();
+    engine.register_fn("param", move |name: ImmutableString, default: Dynamic| {
+        c.param(&name).unwrap_or(default)
+    });
+
+    reg.add(PrimitiveSpec::new(
+        "note",
+        "note(key: String, value: any)",
+        "Records a parameter in the run's provenance record",
+    ));
+    let c = ctx.clone();
+    engine.register_fn("note", move |key: ImmutableString, value: Dynamic| {
+        c.provenance()
+            .param(key.to_string(), dynamic_to_json(&value));
+    });
+
+    reg.add(PrimitiveSpec::new(
+        "write_provenance",
+        "write_provenance(path: String)",
+        "Writes the run's provenance record (script, version, parameters, file hashes, seeds, timings) as JSON",
+    ));
+    let c = ctx.clone();
+    engine.register_fn(
+        "write_provenance",
+        move |path: ImmutableString| -> RhaiResult<()> {
+            let p = std::path::Path::new(path.as_str());
+            c.provenance()
+                .write(p)
+                .map_err(|e| script_err(format!("{}: {e}", p.display())))
+        },
+    );
+}
