@@ -389,7 +389,12 @@ pub fn fft2_planes(a: &mut Array3<C32>, dir: Direction) {
     fft_axes(a, &[2, 1], dir);
 }
 
-/// Real-to-complex 3D transform: output `[nz, ny, nx/2 + 1]` (allocates it).
+/// Real-to-complex 3D transform: output `[nz, ny, nx/2 + 1]` (allocates it, and nothing
+/// else of volume size).
+///
+/// With enough z-planes the r2c rows and the y pass run one plane at a time (parallel over
+/// planes, the plane still in cache for the y gathers); every line sees the same plans
+/// and arithmetic either way, so results do not depend on the schedule.
 pub fn rfft3(a: ArrayView3<f32>) -> Array3<C32> {
     let (nz, ny, nx) = a.dim();
     let nh = nx / 2 + 1;
@@ -400,26 +405,63 @@ pub fn rfft3(a: ArrayView3<f32>) -> Array3<C32> {
     let a = a.as_standard_layout();
     let src = a.as_slice().unwrap_or(&[]);
     let (r2c, _) = planner().plan_real(nx);
-    let scratch_len = r2c.get_scratch_len();
-    if let Some(dst) = out.as_slice_mut() {
-        dst.par_chunks_mut(nh)
-            .zip(src.par_chunks(nx))
-            .for_each_init(
-                || (vec![0f32; nx], vec![C32::default(); scratch_len]),
-                |(row, scratch), (d, s)| {
-                    row.copy_from_slice(s);
-                    // Lengths match the plan by construction, so this cannot fail.
-                    let _ = r2c.process_with_scratch(row, d, scratch);
-                },
-            );
+    let rs = r2c.get_scratch_len();
+    let Some(dst) = out.as_slice_mut() else {
+        return out;
+    };
+    // One r2c row: realfft overwrites its input, so the row is copied first.
+    let row_r2c = |row: &mut [f32], d: &mut [C32], s: &[f32], scratch: &mut [C32]| {
+        row.copy_from_slice(s);
+        // Lengths match the plan by construction, so this cannot fail.
+        let _ = r2c.process_with_scratch(row, d, scratch);
+    };
+    if nz >= FUSE_MIN_PLANES && ny > 1 {
+        let g = Gather::new(
+            planner().plan(ny, Direction::Forward),
+            ny,
+            nh,
+            gather_cols(ny, nh, 16),
+        );
+        let need = g.work_len().max(rs);
+        dst.par_chunks_mut(ny * nh)
+            .zip(src.par_chunks(ny * nx))
+            .for_each(|(dp, sp)| {
+                let mut row = vec![0f32; nx];
+                with_work(need, |work| {
+                    for (d, s) in dp.chunks_exact_mut(nh).zip(sp.chunks_exact(nx)) {
+                        row_r2c(&mut row, d, s, &mut work[..rs]);
+                    }
+                    let ptr = SyncPtr(dp.as_mut_ptr());
+                    let mut i0 = 0;
+                    while i0 < nh {
+                        let nb = g.nb_max.min(nh - i0);
+                        // SAFETY: this task owns the whole plane `dp`; columns i0..i0+nb,
+                        // rows < ny are inside it, and work.len() >= g.work_len().
+                        unsafe { g.run(ptr, i0, nb, work, None) };
+                        i0 += nb;
+                    }
+                });
+            });
+    } else {
+        let rows_per_task = (GATHER_BYTES / std::mem::size_of::<C32>()).div_ceil(nh);
+        dst.par_chunks_mut(nh * rows_per_task)
+            .zip(src.par_chunks(nx * rows_per_task))
+            .for_each(|(dc, sc)| {
+                let mut row = vec![0f32; nx];
+                with_work(rs, |scratch| {
+                    for (d, s) in dc.chunks_exact_mut(nh).zip(sc.chunks_exact(nx)) {
+                        row_r2c(&mut row, d, s, scratch);
+                    }
+                });
+            });
         fft_axis_raw(dst, [nz, ny, nh], 1, Direction::Forward);
-        fft_axis_raw(dst, [nz, ny, nh], 0, Direction::Forward);
     }
+    fft_axis_raw(dst, [nz, ny, nh], 0, Direction::Forward);
     out
 }
 
 /// Inverse of [`rfft3`]: `[nz, ny, nx/2 + 1]` spectrum to a real `[nz, ny, nx]` volume,
-/// scaled by 1/N. Consumes the spectrum as scratch.
+/// scaled by 1/N. Consumes the spectrum as scratch (allocates only the output).
 pub fn irfft3(mut spec: Array3<C32>, nx: usize) -> Array3<f32> {
     let (nz, ny, nh) = spec.dim();
     assert_eq!(nh, nx / 2 + 1, "spectrum width must be nx/2+1");
@@ -429,25 +471,60 @@ pub fn irfft3(mut spec: Array3<C32>, nx: usize) -> Array3<f32> {
         return out;
     }
     fft_axis_raw(buf, [nz, ny, nh], 0, Direction::Inverse);
-    fft_axis_raw(buf, [nz, ny, nh], 1, Direction::Inverse);
     let (_, c2r) = planner().plan_real(nx);
-    let scratch_len = c2r.get_scratch_len();
+    let cs = c2r.get_scratch_len();
     let s = 1.0 / (nz * ny * nx) as f32;
-    if let Some(dst) = out.as_slice_mut() {
-        dst.par_chunks_mut(nx)
-            .zip(buf.par_chunks_mut(nh))
-            .for_each_init(
-                || vec![C32::default(); scratch_len],
-                |scratch, (d, row)| {
-                    // c2r needs real DC (and Nyquist for even nx); the Hermitian part is real anyway.
-                    row[0].im = 0.0;
-                    if nx.is_multiple_of(2) {
-                        row[nh - 1].im = 0.0;
+    let Some(dst) = out.as_slice_mut() else {
+        return out;
+    };
+    let row_c2r = |d: &mut [f32], row: &mut [C32], scratch: &mut [C32]| {
+        // c2r needs a real DC (and Nyquist for even nx); for a Hermitian spectrum they
+        // are real up to rounding.
+        row[0].im = 0.0;
+        if nx.is_multiple_of(2) {
+            row[nh - 1].im = 0.0;
+        }
+        let _ = c2r.process_with_scratch(row, d, scratch);
+        d.iter_mut().for_each(|v| *v *= s);
+    };
+    if nz >= FUSE_MIN_PLANES && ny > 1 {
+        let g = Gather::new(
+            planner().plan(ny, Direction::Inverse),
+            ny,
+            nh,
+            gather_cols(ny, nh, 16),
+        );
+        let need = g.work_len().max(cs);
+        dst.par_chunks_mut(ny * nx)
+            .zip(buf.par_chunks_mut(ny * nh))
+            .for_each(|(dp, sp)| {
+                with_work(need, |work| {
+                    let ptr = SyncPtr(sp.as_mut_ptr());
+                    let mut i0 = 0;
+                    while i0 < nh {
+                        let nb = g.nb_max.min(nh - i0);
+                        // SAFETY: this task owns the whole plane `sp`; columns i0..i0+nb,
+                        // rows < ny are inside it, and work.len() >= g.work_len().
+                        unsafe { g.run(ptr, i0, nb, work, None) };
+                        i0 += nb;
                     }
-                    let _ = c2r.process_with_scratch(row, d, scratch);
-                    d.iter_mut().for_each(|v| *v *= s);
-                },
-            );
+                    for (d, row) in dp.chunks_exact_mut(nx).zip(sp.chunks_exact_mut(nh)) {
+                        row_c2r(d, row, &mut work[..cs]);
+                    }
+                });
+            });
+    } else {
+        fft_axis_raw(buf, [nz, ny, nh], 1, Direction::Inverse);
+        let rows_per_task = (GATHER_BYTES / std::mem::size_of::<C32>()).div_ceil(nh);
+        dst.par_chunks_mut(nx * rows_per_task)
+            .zip(buf.par_chunks_mut(nh * rows_per_task))
+            .for_each(|(dc, sc)| {
+                with_work(cs, |scratch| {
+                    for (d, row) in dc.chunks_exact_mut(nx).zip(sc.chunks_exact_mut(nh)) {
+                        row_c2r(d, row, scratch);
+                    }
+                });
+            });
     }
     out
 }

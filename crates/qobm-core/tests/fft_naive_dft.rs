@@ -322,3 +322,30 @@ fn empty_and_unit_arrays_are_left_alone() {
     fft::fft3(&mut one, Direction::Inverse);
     assert_eq!(one[[0, 0, 0]], C32::new(2.5, -1.0));
 }
+
+#[test]
+fn rfft3_and_irfft3_medium_shapes_against_separable_reference() {
+    // [2, 300, 130]: too few planes to fuse, r2c rows split over several tasks;
+    // [6, 64, 30] and [5, 27, 49]: fused per-plane r2c + y pass (y = 64 uses padded lines).
+    for (i, sh) in [[2, 300, 130], [6, 64, 30], [5, 27, 49]]
+        .into_iter()
+        .enumerate()
+    {
+        let r = random_f32(sh, 90 + i as u64);
+        let c = r.map(|&v| C32::new(v, 0.0));
+        let full = naive_separable(c.view(), [true; 3], Direction::Forward);
+        let nh = sh[2] / 2 + 1;
+        let want = full.slice(ndarray::s![.., .., ..nh]);
+        let got = fft::rfft3(r.view());
+        let e = rel_l2(got.view(), want);
+        assert!(e < TOL, "rfft3 {sh:?}: rel L2 error {e:e}");
+
+        let half = want.map(|v| C32::new(v.re as f32, v.im as f32));
+        let back = fft::irfft3(half, sh[2]);
+        let e = rel_l2(
+            back.map(|&v| C32::new(v, 0.0)).view(),
+            c.map(|v| Complex64::new(v.re as f64, 0.0)).view(),
+        );
+        assert!(e < TOL, "irfft3 {sh:?}: rel L2 error {e:e}");
+    }
+}
