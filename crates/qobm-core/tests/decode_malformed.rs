@@ -482,3 +482,47 @@ fn random_corruption_never_panics() {
     // Both outcomes occur (pixel-data corruption still reads; header corruption fails).
     assert!(ok > 0 && err > 0, "ok {ok}, err {err}");
 }
+
+#[test]
+fn imagej_units_convert_to_micrometres() {
+    let t = Tmp::new("units");
+    let data = vec![0u8; 2 * 40];
+    let dz = |desc: &str| {
+        let mut p0 = page(5, 4, 16, 1, 8, 40);
+        p0.insert(5, (270, Val::Ascii(desc.into())));
+        let f = build(&[p0, page(5, 4, 16, 1, 48, 40)], &data, &[]);
+        tiff::read_volume(&t.file("u.tif", &f))
+            .unwrap()
+            .grid()
+            .voxel_um()[0]
+    };
+    assert_eq!(
+        dz("ImageJ=1.11a\nimages=2\nslices=2\nunit=nm\nspacing=500\n"),
+        0.5
+    );
+    assert_eq!(
+        dz("ImageJ=1.11a\nimages=2\nslices=2\nunit=\\u00B5m\nspacing=0.25\n"),
+        0.25
+    );
+    assert_eq!(
+        dz("ImageJ=1.11a\nimages=2\nslices=2\nunit=mm\nspacing=0.002\n"),
+        2.0
+    );
+    // No unit: qobm's convention (µm). A non-length unit: uncalibrated.
+    assert_eq!(dz("ImageJ=1.11a\nimages=2\nslices=2\nspacing=2.5\n"), 2.5);
+    assert_eq!(
+        dz("ImageJ=1.11a\nimages=2\nslices=2\nunit=pixel\nspacing=3\n"),
+        1.0
+    );
+    // Lying ImageJ counts are typed errors.
+    let mut p0 = page(5, 4, 16, 1, 8, 40);
+    p0.insert(
+        5,
+        (
+            270,
+            Val::Ascii("ImageJ=1.11a\nimages=2\nchannels=3\n".into()),
+        ),
+    );
+    let f = build(&[p0, page(5, 4, 16, 1, 48, 40)], &data, &[]);
+    assert!(matches!(kind(&t.file("c.tif", &f)), TiffError::ImageJ(_)));
+}

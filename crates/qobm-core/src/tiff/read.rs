@@ -835,6 +835,12 @@ pub(crate) fn read(path: &Path) -> Result<Stack> {
 
     // Voxel size in µm.
     let unit_scale = match &ij {
+        Some(m) if m.unit.is_none() => {
+            // tifffile writes no unit unless asked; qobm's convention is µm.
+            tracing::warn!(path = %path.display(), "ImageJ description has no unit: assuming micron");
+            Some(1.0)
+        }
+        // A unit that is not a length (e.g. "pixel"): no calibration at all.
         Some(m) => m.unit_um(),
         // Centimetre; inch (the TIFF default, 72 dpi from most writers) and none: no scale.
         None => (p0.res_unit == 3).then_some(1e4),
@@ -861,7 +867,6 @@ pub(crate) fn read(path: &Path) -> Result<Stack> {
         {
             sp * s
         }
-        (Some(sp), None) if sp.is_finite() && sp > 0.0 => sp,
         _ => 1.0,
     };
 

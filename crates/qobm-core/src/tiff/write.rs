@@ -126,28 +126,9 @@ pub(crate) fn write(path: &Path, channels: &[&Volume<f32>], opts: &WriteOptions)
 
     let pages = (nc * nz) as u64;
     let page_bytes = nx as u64 * ny as u64 * bps;
-    let n_entries = |first_page: bool| if first_page { 15u64 } else { 14 };
-    let layout = |big: bool| -> Option<(u64, u64, u64, u64)> {
-        // (desc offset, rational offset, data offset, first IFD offset), total size.
-        let hdr = if big { 16 } else { 8 };
-        let desc_off = hdr;
-        let rat_off = desc_off + (desc.len() as u64).next_multiple_of(2);
-        let rat_len = if big { 0 } else { 16 };
-        let data_off = (rat_off + rat_len).next_multiple_of(16);
-        let ifd_off = data_off
-            .checked_add(pages.checked_mul(page_bytes)?)?
-            .next_multiple_of(2);
-        Some((desc_off, rat_off, data_off, ifd_off))
-    };
-    let ifd_size = |big: bool, first_page: bool| -> u64 {
-        let (c, e, n) = if big { (8, 20, 8) } else { (2, 12, 4) };
-        c + e * n_entries(first_page) + n
-    };
-    let classic_end = layout(false)
-        .and_then(|l| l.3.checked_add(ifd_size(false, true) * pages))
-        .ok_or_else(|| {
-            CoreError::invalid("shape", format!("{shape:?}"), "file size overflows 64 bits")
-        })?;
+    let classic_end = file_end(false, desc.len() as u64, pages, page_bytes).ok_or_else(|| {
+        CoreError::invalid("shape", format!("{shape:?}"), "file size overflows 64 bits")
+    })?;
     let big = match opts.bigtiff {
         Some(b) => b,
         None => classic_end > CLASSIC_MAX,
@@ -159,7 +140,7 @@ pub(crate) fn write(path: &Path, channels: &[&Volume<f32>], opts: &WriteOptions)
             format!("the file needs {classic_end} bytes, past the 4 GiB classic TIFF limit"),
         ));
     }
-    let (desc_off, rat_off, data_off, ifd_off) = layout(big)
+    let (desc_off, rat_off, data_off, ifd_off) = layout(big, desc.len() as u64, pages, page_bytes)
         .ok_or_else(|| CoreError::invalid("shape", format!("{shape:?}"), "file size overflows"))?;
 
     // Temporary file beside the target, renamed into place at the end.
@@ -211,16 +192,20 @@ pub(crate) fn write(path: &Path, channels: &[&Volume<f32>], opts: &WriteOptions)
         let mut bytes = Vec::with_capacity(page_bytes as usize);
         for z in 0..nz {
             for c in channels {
-                bytes.clear();
                 let v = c.view();
                 let plane = v.index_axis(ndarray::Axis(0), z);
+                bytes.resize(page_bytes as usize, 0);
                 match opts.format {
-                    PixelFormat::F32 => plane
-                        .iter()
-                        .for_each(|x| bytes.extend_from_slice(&x.to_le_bytes())),
-                    PixelFormat::U16 => plane
-                        .iter()
-                        .for_each(|&x| bytes.extend_from_slice(&to_u16(x).to_le_bytes())),
+                    PixelFormat::F32 => {
+                        for (b, x) in bytes.chunks_exact_mut(4).zip(plane.iter()) {
+                            b.copy_from_slice(&x.to_le_bytes());
+                        }
+                    }
+                    PixelFormat::U16 => {
+                        for (b, &x) in bytes.chunks_exact_mut(2).zip(plane.iter()) {
+                            b.copy_from_slice(&to_u16(x).to_le_bytes());
+                        }
+                    }
                 }
                 put(&mut w, &bytes, &mut pos)?;
             }
@@ -337,6 +322,40 @@ pub(crate) fn write(path: &Path, channels: &[&Volume<f32>], opts: &WriteOptions)
     Ok(())
 }
 
+/// IFD entries per page: 14, plus ImageDescription on the first page.
+fn n_entries(first_page: bool) -> u64 {
+    if first_page {
+        15
+    } else {
+        14
+    }
+}
+
+/// Bytes of one IFD.
+fn ifd_size(big: bool, first_page: bool) -> u64 {
+    let (c, e, n) = if big { (8, 20, 8) } else { (2, 12, 4) };
+    c + e * n_entries(first_page) + n
+}
+
+/// Offsets (description, rationals, pixel data, first IFD) for `pages` pages of
+/// `page_bytes` each and a description of `desc_len` bytes (with its NUL).
+fn layout(big: bool, desc_len: u64, pages: u64, page_bytes: u64) -> Option<(u64, u64, u64, u64)> {
+    let desc_off = if big { 16 } else { 8 };
+    let rat_off = desc_off + desc_len.next_multiple_of(2);
+    let rat_len = if big { 0 } else { 16 }; // BigTIFF keeps RATIONALs inline
+    let data_off = (rat_off + rat_len).next_multiple_of(16);
+    let ifd_off = data_off
+        .checked_add(pages.checked_mul(page_bytes)?)?
+        .next_multiple_of(2);
+    Some((desc_off, rat_off, data_off, ifd_off))
+}
+
+/// Total file size.
+fn file_end(big: bool, desc_len: u64, pages: u64, page_bytes: u64) -> Option<u64> {
+    let (.., ifd_off) = layout(big, desc_len, pages, page_bytes)?;
+    ifd_off.checked_add(ifd_size(big, true).checked_mul(pages)?)
+}
+
 /// Up to 8 bytes as a little-endian inline value.
 fn le_inline(b: &[u8]) -> u64 {
     let mut a = [0u8; 8];
@@ -350,5 +369,36 @@ fn to_u16(v: f32) -> u16 {
         0
     } else {
         v.round().clamp(0.0, 65535.0) as u16
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bigtiff_threshold_is_the_4_gib_offset_limit() {
+        // 1000 float32 pages of 1024 x 1024 (4.19e9 bytes) still fit a classic TIFF ...
+        let end = file_end(false, 200, 1000, 4 << 20).unwrap();
+        assert!(end <= CLASSIC_MAX && end > 1000 * (4 << 20));
+        // ... 1024 such pages (4 GiB of pixels) do not.
+        assert!(file_end(false, 200, 1024, 4 << 20).unwrap() > CLASSIC_MAX);
+        // The small-file layout: header 8, description, 16 bytes of rationals, data aligned.
+        assert_eq!(layout(false, 101, 2, 10), Some((8, 8 + 102, 128, 148)));
+        assert_eq!(
+            file_end(false, 101, 2, 10),
+            Some(148 + 2 * ifd_size(false, true))
+        );
+        assert_eq!(ifd_size(false, false), 2 + 14 * 12 + 4);
+        assert_eq!(ifd_size(true, true), 8 + 15 * 20 + 8);
+        assert_eq!(file_end(false, 1, u64::MAX / 2, 4), None);
+    }
+
+    #[test]
+    fn rationals_keep_precision() {
+        let (n, d) = rational(1.0 / 0.108);
+        assert!((d as f64 / n as f64 - 0.108).abs() < 1e-7);
+        let (n, d) = rational(1e7); // 0.1 nm pixels: denominator shrinks to fit 32 bits
+        assert!(((n as f64 / d as f64) - 1e7).abs() < 1.0);
     }
 }
