@@ -389,6 +389,89 @@ pub fn fft2_planes(a: &mut Array3<C32>, dir: Direction) {
     fft_axes(a, &[2, 1], dir);
 }
 
+/// Element types whose all-zero bit pattern is the value zero.
+///
+/// # Safety
+/// Implementors must be plain data for which every byte being 0 is a valid zero value.
+unsafe trait ZeroBits: Copy {
+    const ZERO: Self;
+}
+// SAFETY: IEEE-754 +0.0 is all zero bits; Complex<f32> is #[repr(C)] { re, im }.
+unsafe impl ZeroBits for f32 {
+    const ZERO: Self = 0.0;
+}
+unsafe impl ZeroBits for C32 {
+    const ZERO: Self = C32::new(0.0, 0.0);
+}
+
+/// Outputs at least this large (bytes) get the huge-page treatment of [`zeroed_output`].
+const HUGE_MIN: usize = 4 << 20;
+
+/// A zeroed `[nz, ny, nx]` array for a transform's output (allocates it).
+///
+/// The memory comes from `alloc_zeroed`, so a large buffer is fresh zero pages that nobody
+/// has touched yet; on Linux it is then advised to use transparent huge pages before the
+/// first write, as numpy does for its arrays. That cuts the page-fault cost of filling a
+/// 128 MiB output roughly fourfold and changes no value.
+fn zeroed_output<T: ZeroBits>(shape: (usize, usize, usize)) -> Array3<T> {
+    let n = shape.0 * shape.1 * shape.2;
+    let layout = match std::alloc::Layout::array::<T>(n) {
+        Ok(l) if l.size() >= HUGE_MIN => l,
+        _ => return Array3::from_elem(shape, T::ZERO),
+    };
+    // SAFETY: `layout` has non-zero size; the allocation is checked for null below.
+    let ptr = unsafe { std::alloc::alloc_zeroed(layout) } as *mut T;
+    if ptr.is_null() {
+        std::alloc::handle_alloc_error(layout);
+    }
+    advise_huge_pages(ptr as *mut u8, layout.size());
+    // SAFETY: `ptr` was allocated by the global allocator with the layout of [T; n], it
+    // holds n initialised (all-zero, valid by `ZeroBits`) elements, capacity n.
+    let v = unsafe { Vec::from_raw_parts(ptr, n, n) };
+    match Array3::from_shape_vec(shape, v) {
+        Ok(a) => a,
+        // The length is the product of the shape by construction.
+        Err(_) => unreachable!("shape and length agree"),
+    }
+}
+
+/// Asks the kernel to back `[p, p+len)` with transparent huge pages (Linux only, advisory:
+/// failure is ignored, other systems do nothing).
+fn advise_huge_pages(p: *mut u8, len: usize) {
+    // MADV_HUGEPAGE is 14 in <asm-generic/mman-common.h>, used by these architectures.
+    #[cfg(all(
+        target_os = "linux",
+        any(
+            target_arch = "x86_64",
+            target_arch = "aarch64",
+            target_arch = "riscv64"
+        )
+    ))]
+    {
+        const PAGE: usize = 4096;
+        const MADV_HUGEPAGE: i32 = 14; // <asm-generic/mman-common.h>
+        extern "C" {
+            fn madvise(addr: *mut std::ffi::c_void, len: usize, advice: i32) -> i32;
+        }
+        let start = (p as usize).next_multiple_of(PAGE);
+        let end = (p as usize + len) / PAGE * PAGE;
+        if end > start {
+            // SAFETY: the range lies inside an allocation we own; MADV_HUGEPAGE only
+            // changes how the kernel backs it, never its contents.
+            unsafe { madvise(start as *mut std::ffi::c_void, end - start, MADV_HUGEPAGE) };
+        }
+    }
+    #[cfg(not(all(
+        target_os = "linux",
+        any(
+            target_arch = "x86_64",
+            target_arch = "aarch64",
+            target_arch = "riscv64"
+        )
+    )))]
+    let _ = (p, len);
+}
+
 /// Real-to-complex 3D transform: output `[nz, ny, nx/2 + 1]` (allocates it, and nothing
 /// else of volume size).
 ///
@@ -398,7 +481,7 @@ pub fn fft2_planes(a: &mut Array3<C32>, dir: Direction) {
 pub fn rfft3(a: ArrayView3<f32>) -> Array3<C32> {
     let (nz, ny, nx) = a.dim();
     let nh = nx / 2 + 1;
-    let mut out = Array3::<C32>::zeros((nz, ny, nh));
+    let mut out = zeroed_output::<C32>((nz, ny, nh));
     if a.is_empty() {
         return out;
     }
@@ -465,7 +548,7 @@ pub fn rfft3(a: ArrayView3<f32>) -> Array3<C32> {
 pub fn irfft3(mut spec: Array3<C32>, nx: usize) -> Array3<f32> {
     let (nz, ny, nh) = spec.dim();
     assert_eq!(nh, nx / 2 + 1, "spectrum width must be nx/2+1");
-    let mut out = Array3::<f32>::zeros((nz, ny, nx));
+    let mut out = zeroed_output::<f32>((nz, ny, nx));
     let buf = as_slice(&mut spec);
     if buf.is_empty() {
         return out;

@@ -105,3 +105,28 @@ fn plane_round_trip_error_is_below_bound() {
     let e = rel_l2_c(&y, &x);
     assert!(e < b, "fft2_planes round trip: rel L2 {e:e} >= {b:e}");
 }
+
+#[test]
+fn large_real_transforms_agree_with_the_complex_transform() {
+    // Outputs of >= 4 MiB take the huge-page-advised allocation path; the r2c half
+    // spectrum must equal the first nx/2+1 columns of the complex FFT of the same data.
+    let sh = [8, 256, 512];
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(400);
+    let x = Array3::from_shape_simple_fn((sh[0], sh[1], sh[2]), || rng.gen_range(-1.0f32..1.0));
+    let half = fft::rfft3(x.view());
+    let nh = sh[2] / 2 + 1;
+    assert!(half.len() * 8 >= 4 << 20);
+    let full = fft::fft3_real(x.view());
+    let want = full.slice(ndarray::s![.., .., ..nh]).to_owned();
+    let e = rel_l2_c(&half, &want);
+    assert!(e < 2e-6, "rfft3 vs fft3_real: rel L2 {e:e}");
+    let back = fft::irfft3(half, sh[2]);
+    let mut num = 0.0f64;
+    let mut den = 0.0f64;
+    for (a, b) in back.iter().zip(x.iter()) {
+        num += ((a - b) as f64).powi(2);
+        den += (*b as f64).powi(2);
+    }
+    let e = (num / den).sqrt();
+    assert!(e < bound(sh), "irfft3 round trip {sh:?}: rel L2 {e:e}");
+}
