@@ -136,3 +136,33 @@ fn zlib_compressed_is_a_typed_unsupported_compression_error() {
         other => panic!("expected unsupported compression 8, got {other:?}"),
     }
 }
+
+#[test]
+fn bigtiff_big_endian_int32_strips() {
+    let s = tiff::read(&fixture("bigtiff_be_i32.tif")).unwrap();
+    assert!(s.bigtiff);
+    assert_eq!(s.sample, SampleType::I32);
+    let v = &s.channels[0];
+    assert_eq!(v.shape(), [2, 5, 6]);
+    for ((z, y, x), &val) in v.view().indexed_iter() {
+        assert_eq!(val as f64, pattern(0, z, y, x) - 2000.0);
+    }
+}
+
+#[test]
+fn imagej_frames_fold_into_z_after_slices() {
+    // T=2, Z=3, C=2; value = 1000 c + 1000 t + 100 z + 10 y + x.
+    let s = tiff::read(&fixture("ij_tzcyx_f32.tif")).unwrap();
+    assert_eq!(s.channels.len(), 2);
+    for (c, v) in s.channels.iter().enumerate() {
+        assert_eq!(v.shape(), [6, 4, 5]);
+        assert_eq!(v.meta().get("frames").map(String::as_str), Some("2"));
+        let [dz, dy, dx] = v.grid().voxel_um();
+        assert!(close(dz, 1.5) && close(dy, 0.5) && close(dx, 0.5));
+        for ((k, y, x), &val) in v.view().indexed_iter() {
+            let (t, z) = (k / 3, k % 3);
+            let want = 1000 * c + 1000 * t + 100 * z + 10 * y + x;
+            assert_eq!(val, want as f32, "channel {c} t {t} z {z} y {y} x {x}");
+        }
+    }
+}

@@ -1,0 +1,47 @@
+//! TIFF write/read throughput on a 128 x 512 x 1024 float32 volume (268 MB). Ignored in
+//! the normal suite; run with
+//! `cargo test -p qobm-core --release --test tiff_throughput -- --ignored --nocapture`.
+
+use std::time::Instant;
+
+use qobm_core::tiff::{self, PixelFormat, WriteOptions};
+use qobm_core::{Grid, Volume};
+
+#[test]
+#[ignore = "benchmark: writes 268 MB"]
+fn tiff_throughput() {
+    let (nz, ny, nx) = (128, 512, 1024);
+    let g = Grid::new([nz, ny, nx], [0.5, 0.1, 0.1]).unwrap();
+    let a = ndarray::Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
+        ((z * 7 + y * 3 + x) % 1000) as f32 * 0.5
+    });
+    let v = Volume::new(g, a).unwrap();
+    let dir = std::env::temp_dir().join(format!("qobm-tiff-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("bench.tif");
+    let mb = (nz * ny * nx * 4) as f64 / 1e6;
+    for format in [PixelFormat::F32, PixelFormat::U16] {
+        let opts = WriteOptions {
+            format,
+            ..Default::default()
+        };
+        let (mut best_w, mut best_r) = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..3 {
+            let t0 = Instant::now();
+            tiff::write(&p, &[&v], &opts).unwrap();
+            best_w = best_w.min(t0.elapsed().as_secs_f64());
+            let t0 = Instant::now();
+            let r = tiff::read_volume(&p).unwrap();
+            best_r = best_r.min(t0.elapsed().as_secs_f64());
+            assert_eq!(r.shape(), v.shape());
+        }
+        let bytes = std::fs::metadata(&p).unwrap().len();
+        println!(
+            "{format:?}: {nz}x{ny}x{nx} ({mb:.0} MB in memory, {bytes} B file): \
+             write {best_w:.3} s ({:.0} MB/s of f32), read {best_r:.3} s ({:.0} MB/s of f32), best of 3",
+            mb / best_w,
+            mb / best_r
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
