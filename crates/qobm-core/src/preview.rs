@@ -157,7 +157,7 @@ fn save_png(path: &Path, px: &[u8], w: usize, h: usize, ct: ExtendedColorType) -
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp{}", std::process::id()));
+    let tmp = path.with_file_name(crate::tiff::temp_name(&name));
     std::fs::write(&tmp, &buf).map_err(|e| CoreError::Io {
         path: tmp.clone(),
         source: e,
@@ -306,6 +306,8 @@ pub fn fourier_planes(vol: &Volume<f32>) -> (Array2<f32>, Array2<f32>) {
 
 /// Log-magnitude Fourier views (as the seed's Fig. 5 insets): kx–ky at qz = 0 on the left,
 /// kx–kz at qy = 0 on the right (kz downwards), fftshifted, aspect-corrected in cycles/µm.
+/// Grey levels span the 1st–99.9th percentile of `log10(1 + |F|)` over both planes (the
+/// DC peak would otherwise swamp the rest). See [`fourier_planes`].
 pub fn fourier_views(vol: &Volume<f32>, path: &Path) -> Result<()> {
     let [nz, ny, nx] = vol.shape();
     let [dz, dy, dx] = vol.grid().voxel_um();

@@ -311,3 +311,46 @@ fn tifffile_reads_qobm_files() {
         "True uint16 (3, 4, 5) 1 3 0.5 micron 0.108000 1"
     );
 }
+
+#[test]
+fn concurrent_writers_and_a_reader_never_see_half_a_file() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    let t = Tmp::new("concurrent");
+    let p = t.path("c.tif");
+    let make = |val: f32| vol([6, 32, 32], [1.0, 1.0, 1.0], move |_, _, _| val);
+    tiff::write_f32(&p, &make(1.0)).unwrap();
+    let done = Arc::new(AtomicBool::new(false));
+    let reader = {
+        let (p, done) = (p.clone(), done.clone());
+        std::thread::spawn(move || {
+            let mut reads = 0;
+            while !done.load(Ordering::Relaxed) || reads == 0 {
+                let v = tiff::read_volume(&p).expect("a reader saw an incomplete file");
+                let first = v.view()[[0, 0, 0]];
+                assert!(first == 1.0 || first == 2.0);
+                assert!(v.view().iter().all(|&x| x == first), "mixed content");
+                reads += 1;
+            }
+            reads
+        })
+    };
+    let writers: Vec<_> = [1.0f32, 2.0]
+        .into_iter()
+        .map(|val| {
+            let (p, v) = (p.clone(), make(val));
+            std::thread::spawn(move || {
+                for _ in 0..15 {
+                    tiff::write_f32(&p, &v).unwrap();
+                }
+            })
+        })
+        .collect();
+    for w in writers {
+        w.join().unwrap();
+    }
+    done.store(true, Ordering::Relaxed);
+    assert!(reader.join().unwrap() > 0);
+    let left: Vec<_> = std::fs::read_dir(&t.0).unwrap().collect();
+    assert_eq!(left.len(), 1, "temporary files left behind");
+}

@@ -152,7 +152,7 @@ pub(crate) fn write(path: &Path, channels: &[&Volume<f32>], opts: &WriteOptions)
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "out.tif".into());
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    let tmp = dir.join(temp_name(&name));
     let io = |e: std::io::Error| CoreError::Io {
         path: tmp.clone(),
         source: e,
@@ -354,6 +354,15 @@ fn layout(big: bool, desc_len: u64, pages: u64, page_bytes: u64) -> Option<(u64,
 fn file_end(big: bool, desc_len: u64, pages: u64, page_bytes: u64) -> Option<u64> {
     let (.., ifd_off) = layout(big, desc_len, pages, page_bytes)?;
     ifd_off.checked_add(ifd_size(big, true).checked_mul(pages)?)
+}
+
+/// A temporary file name unique to this process and call (`.NAME.tmpPID-N`), so two
+/// threads writing the same target never share a temporary file.
+pub(crate) fn temp_name(name: &str) -> String {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+    format!(".{name}.tmp{}-{n}", std::process::id())
 }
 
 /// Up to 8 bytes as a little-endian inline value.
