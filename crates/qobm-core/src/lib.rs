@@ -25,6 +25,7 @@
 
 #![warn(missing_docs)]
 
+pub mod acquisition;
 mod error;
 pub mod fft;
 mod grid;
