@@ -45,3 +45,49 @@ fn tiff_throughput() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The automatic switch to BigTIFF past 4 GiB, for real: 1040 float32 pages of
+/// 1024 x 1024 (4.36 GB). Peak memory ~4.4 GB (the volume is dropped before reading).
+/// `cargo test -p qobm-core --release --test tiff_throughput bigtiff -- --ignored --nocapture`
+#[test]
+#[ignore = "writes and reads a 4.4 GB file"]
+fn bigtiff_past_4_gib_is_automatic() {
+    let (nz, ny, nx) = (1040, 1024, 1024);
+    let dir = std::env::temp_dir().join(format!("qobm-tiff-4g-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("big.tif");
+    {
+        let g = Grid::new([nz, ny, nx], [0.5, 0.1, 0.1]).unwrap();
+        let a =
+            ndarray::Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| (z * 3 + y + x % 7) as f32);
+        let v = Volume::new(g, a).unwrap();
+        let t0 = Instant::now();
+        tiff::write_f32(&p, &v).unwrap();
+        println!(
+            "wrote {} bytes in {:.1} s",
+            std::fs::metadata(&p).unwrap().len(),
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    let head = {
+        use std::io::Read;
+        let mut h = [0u8; 8];
+        std::fs::File::open(&p).unwrap().read_exact(&mut h).unwrap();
+        h
+    };
+    assert_eq!(
+        &head, b"II\x2b\x00\x08\x00\x00\x00",
+        "BigTIFF chosen automatically"
+    );
+    let t0 = Instant::now();
+    let s = tiff::read(&p).unwrap();
+    println!("read in {:.1} s", t0.elapsed().as_secs_f64());
+    assert!(s.bigtiff);
+    let v = &s.channels[0];
+    assert_eq!(v.shape(), [nz, ny, nx]);
+    for (z, y, x) in [(0, 0, 0), (1039, 1023, 1023), (700, 5, 900)] {
+        assert_eq!(v.view()[[z, y, x]], (z * 3 + y + x % 7) as f32);
+    }
+    drop(s);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
