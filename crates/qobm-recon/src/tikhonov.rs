@@ -1,0 +1,574 @@
+//! Direct Tikhonov inversion over any number of difference stacks (seed Eq. 17), with the
+//! regularisation α fixed or chosen automatically (GCV or a discrepancy principle).
+//!
+//! Everything is diagonal in Fourier space, so a solve costs K real-to-complex forward
+//! transforms plus one inverse (≈ (K + 1)/2 complex 3D FFTs of the padded size), and the
+//! automatic choice of α works on a histogram of (Σ|T|², |Σ T*D|²) built in one pass.
+//! OTFs of real inputs are Hermitian, so only the half-spectrum `[pz, py, px/2 + 1]` of
+//! each OTF is kept: memory is 4 bytes per padded voxel per OTF plus 2 for Σ|T|².
+
+use ndarray::{s, Array3, ArrayView3};
+use rayon::prelude::*;
+
+use crate::util::{check_finite, half_weight, shape3, std_slice, CHUNK};
+use crate::{ReconError, Result};
+use qobm_core::fft::{self, PadMode};
+use qobm_core::progress::Job;
+use qobm_core::C32;
+
+/// How the Tikhonov regularisation α (units of |T|², as in seed Eq. 17) is set.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
+pub enum Alpha {
+    /// A fixed α ≥ 0 (0 = least squares; frequencies where Σ|T|² = 0 are set to 0).
+    Fixed(f64),
+    /// Generalised cross-validation, minimised over log α in Fourier space.
+    Gcv,
+    /// Morozov's discrepancy principle: the residual energy equals `tau` × the noise
+    /// energy, with the noise power measured from the data outside the OTF support.
+    Discrepancy {
+        /// Safety factor τ (1.0 is the classical choice).
+        tau: f64,
+    },
+}
+
+impl Default for Alpha {
+    /// GCV (see the crate docs for why).
+    fn default() -> Self {
+        Alpha::Gcv
+    }
+}
+
+/// The α actually used and how it was found.
+#[derive(Debug, Clone)]
+pub struct AlphaChoice {
+    /// α in units of |T|².
+    pub alpha: f64,
+    /// α / max Σ|T|² (dimensionless, comparable across OTF normalisations).
+    pub alpha_rel: f64,
+    /// The rule that produced it.
+    pub rule: Alpha,
+    /// Noise power per frequency sample, Σ_k |D_k(q)|² averaged outside the OTF support.
+    pub noise_power: f64,
+    /// (α, criterion) pairs evaluated on the coarse log grid (GCV value or residual/target).
+    pub curve: Vec<(f64, f64)>,
+}
+
+/// Fourier-space data of one solve: the back-projection b = Σ_k T_k* D_k and energies.
+#[derive(Debug)]
+pub struct Spectra {
+    /// Σ_k conj(T_k) · D_k on the half-spectrum grid.
+    pub(crate) b: Array3<C32>,
+    /// Σ_q Σ_k |D_k(q)|² over the full spectrum.
+    pub(crate) energy: f64,
+    /// Σ over out-of-support frequencies of Σ_k |D_k|², and their (weighted) count.
+    pub(crate) noise_sum: f64,
+    pub(crate) noise_count: f64,
+}
+
+/// OTFs prepared for repeated solves on one data shape (the "cached OTF" of the bench).
+#[derive(Debug, Clone)]
+pub struct TikhonovPlan {
+    data_shape: [usize; 3],
+    pad_shape: [usize; 3],
+    half: Vec<Array3<C32>>,
+    s: Array3<f32>,
+    s_max: f64,
+    support_rel: f64,
+    pad_mode: PadMode,
+}
+
+/// Relative level of Σ|T|² below which a frequency counts as outside the OTF support.
+pub const SUPPORT_REL: f64 = 1e-4;
+
+/// Frequencies with Σ|T|² + α below `FLOOR_REL · max Σ|T|²` are set to 0 (keeps α = 0 finite).
+pub const FLOOR_REL: f64 = 1e-12;
+
+impl TikhonovPlan {
+    /// Prepares `otfs` (full complex spectra in FFT order on the padded grid, all one shape,
+    /// each ≥ `data_shape`) for data stacks of shape `data_shape`, padded with `pad_mode`
+    /// (data at the origin, cropped back after the solve). Allocates K half-spectra and
+    /// Σ|T|² (4K + 2 bytes per padded voxel). Warns (tracing) when an OTF is not Hermitian.
+    pub fn new(
+        otfs: &[ArrayView3<C32>],
+        data_shape: [usize; 3],
+        pad_mode: PadMode,
+    ) -> Result<Self> {
+        let Some(first) = otfs.first() else {
+            return Err(ReconError::invalid("otfs", 0, "at least one OTF is needed"));
+        };
+        let pad_shape = shape3(first);
+        for (k, t) in otfs.iter().enumerate() {
+            if shape3(t) != pad_shape {
+                return Err(ReconError::ShapeMismatch {
+                    context: format!("Tikhonov: OTF {k} vs OTF 0"),
+                    expected: pad_shape.to_vec(),
+                    got: t.shape().to_vec(),
+                });
+            }
+        }
+        if (0..3).any(|i| data_shape[i] > pad_shape[i] || data_shape[i] == 0) {
+            return Err(ReconError::ShapeMismatch {
+                context: "Tikhonov: data larger than the OTF's padded grid".into(),
+                expected: pad_shape.to_vec(),
+                got: data_shape.to_vec(),
+            });
+        }
+        let ph = pad_shape[2] / 2 + 1;
+        let mut half = Vec::with_capacity(otfs.len());
+        for (k, t) in otfs.iter().enumerate() {
+            if let Some(((z, y, x), v)) = t
+                .indexed_iter()
+                .find(|(_, v)| !(v.re.is_finite() && v.im.is_finite()))
+            {
+                return Err(ReconError::NonFinite {
+                    source_name: format!("OTF {k}"),
+                    plane: z,
+                    y,
+                    x,
+                    value: v.re,
+                });
+            }
+            let dev = hermitian_deviation(t);
+            if dev > 1e-3 {
+                tracing::warn!("OTF {k} is not Hermitian (max |T(q) - T*(-q)| / max|T| = {dev:.2e}); its Hermitian part is used");
+            }
+            half.push(t.slice(s![.., .., ..ph]).as_standard_layout().into_owned());
+        }
+        let mut sarr = Array3::<f32>::zeros((pad_shape[0], pad_shape[1], ph));
+        {
+            let hs: Vec<&[C32]> = half.iter().map(|h| h.as_slice().unwrap_or(&[])).collect();
+            std_slice(&mut sarr)
+                .par_chunks_mut(CHUNK)
+                .enumerate()
+                .for_each(|(c, ch)| {
+                    for (j, o) in ch.iter_mut().enumerate() {
+                        let i = c * CHUNK + j;
+                        *o = hs.iter().map(|h| h[i].norm_sqr() as f64).sum::<f64>() as f32;
+                    }
+                });
+        }
+        let s_max = sarr.iter().fold(0f32, |m, &v| m.max(v)) as f64;
+        if s_max <= 0.0 {
+            return Err(ReconError::invalid(
+                "otfs",
+                "all zero",
+                "the OTFs carry no signal",
+            ));
+        }
+        Ok(TikhonovPlan {
+            data_shape,
+            pad_shape,
+            half,
+            s: sarr,
+            s_max,
+            support_rel: SUPPORT_REL,
+            pad_mode,
+        })
+    }
+
+    /// Shape of the data stacks this plan accepts.
+    pub fn data_shape(&self) -> [usize; 3] {
+        self.data_shape
+    }
+    /// The padded (computation) shape.
+    pub fn pad_shape(&self) -> [usize; 3] {
+        self.pad_shape
+    }
+    /// max_q Σ_k |T_k(q)|².
+    pub fn s_max(&self) -> f64 {
+        self.s_max
+    }
+    /// Number of OTFs / stacks.
+    pub fn len(&self) -> usize {
+        self.half.len()
+    }
+    /// Never true (a plan holds at least one OTF).
+    pub fn is_empty(&self) -> bool {
+        self.half.is_empty()
+    }
+    pub(crate) fn s(&self) -> &Array3<f32> {
+        &self.s
+    }
+
+    /// Pads, transforms and back-projects the data: b = Σ_k T_k* D_k (seed Eq. 17's
+    /// numerator), plus the energies the α rules need. Errors on a count or shape mismatch
+    /// or NaN/Inf (naming `stack k`).
+    pub fn spectra(&self, data: &[ArrayView3<f32>], job: &Job) -> Result<Spectra> {
+        if data.len() != self.half.len() {
+            return Err(ReconError::invalid(
+                "stacks",
+                data.len(),
+                format!("{} OTFs were given: one stack per OTF", self.half.len()),
+            ));
+        }
+        for (k, d) in data.iter().enumerate() {
+            if shape3(d) != self.data_shape {
+                return Err(ReconError::ShapeMismatch {
+                    context: format!("Tikhonov: stack {k}"),
+                    expected: self.data_shape.to_vec(),
+                    got: d.shape().to_vec(),
+                });
+            }
+            check_finite(d.view(), &format!("stack {k}"))?;
+        }
+        let mut specs = Vec::with_capacity(data.len());
+        for d in data {
+            job.check()?;
+            let padded = fft::pad(d.view(), self.pad_shape, self.pad_mode);
+            specs.push(fft::rfft3(padded.view()));
+            drop(padded);
+            job.inc(1);
+        }
+        let px = self.pad_shape[2];
+        let ph = px / 2 + 1;
+        let thr = (self.support_rel * self.s_max) as f32;
+        let mut it = specs.into_iter();
+        let Some(mut b) = it.next() else {
+            return Err(ReconError::invalid(
+                "stacks",
+                0,
+                "at least one stack is needed",
+            ));
+        };
+        let rest: Vec<Array3<C32>> = it.collect();
+        let rest_s: Vec<&[C32]> = rest.iter().map(|r| r.as_slice().unwrap_or(&[])).collect();
+        let hs: Vec<&[C32]> = self
+            .half
+            .iter()
+            .map(|h| h.as_slice().unwrap_or(&[]))
+            .collect();
+        let ss = self.s.as_slice().unwrap_or(&[]);
+        let parts: Vec<[f64; 3]> = std_slice(&mut b)
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .map(|(c, ch)| {
+                let mut acc = [0f64; 3];
+                for (j, v) in ch.iter_mut().enumerate() {
+                    let i = c * CHUNK + j;
+                    let w = half_weight(i % ph, px);
+                    // f64 accumulation of Σ_k conj(T_k) D_k (seed Eq. 17 numerator)
+                    let (mut br, mut bi, mut e) = (0f64, 0f64, 0f64);
+                    for k in 0..hs.len() {
+                        let d = if k == 0 { *v } else { rest_s[k - 1][i] };
+                        let t = hs[k][i];
+                        let (dr, di, tr, ti) = (d.re as f64, d.im as f64, t.re as f64, t.im as f64);
+                        br += tr * dr + ti * di;
+                        bi += tr * di - ti * dr;
+                        e += dr * dr + di * di;
+                    }
+                    *v = C32::new(br as f32, bi as f32);
+                    acc[0] += w * e;
+                    if ss[i] <= thr {
+                        acc[1] += w * e;
+                        acc[2] += w;
+                    }
+                }
+                acc
+            })
+            .collect();
+        let mut tot = [0f64; 3];
+        for p in &parts {
+            for i in 0..3 {
+                tot[i] += p[i];
+            }
+        }
+        Ok(Spectra {
+            b,
+            energy: tot[0],
+            noise_sum: tot[1],
+            noise_count: tot[2],
+        })
+    }
+
+    /// Chooses α for the back-projected data `sp` by `rule`.
+    pub fn choose_alpha(&self, sp: &Spectra, rule: Alpha) -> Result<AlphaChoice> {
+        let noise_power = if sp.noise_count > 0.0 {
+            sp.noise_sum / sp.noise_count
+        } else {
+            0.0
+        };
+        let mk = |alpha: f64, curve| AlphaChoice {
+            alpha,
+            alpha_rel: alpha / self.s_max,
+            rule,
+            noise_power,
+            curve,
+        };
+        match rule {
+            Alpha::Fixed(a) => {
+                if !(a.is_finite() && a >= 0.0) {
+                    return Err(ReconError::invalid("alpha", a, "must be finite and >= 0"));
+                }
+                Ok(mk(a, Vec::new()))
+            }
+            Alpha::Gcv => {
+                let h = Histogram::new(self, sp);
+                let n = self.pad_shape.iter().product::<usize>() as f64;
+                let m = n * self.half.len() as f64;
+                let f = |a: f64| {
+                    let (fit, tr) = h.fit_and_trace(a);
+                    let resid = ((sp.energy - fit) / n).max(0.0);
+                    let den = 1.0 - tr / m;
+                    (resid / m) / (den * den)
+                };
+                let (a, curve) = minimise_log(f, self.s_max * 1e-10, self.s_max * 10.0);
+                tracing::info!(
+                    alpha = a,
+                    alpha_rel = a / self.s_max,
+                    "Tikhonov: alpha by GCV"
+                );
+                Ok(mk(a, curve))
+            }
+            Alpha::Discrepancy { tau } => {
+                if !(tau.is_finite() && tau > 0.0) {
+                    return Err(ReconError::invalid("tau", tau, "must be finite and > 0"));
+                }
+                if sp.noise_count <= 0.0 || noise_power <= 0.0 {
+                    return Err(ReconError::invalid(
+                        "alpha",
+                        "discrepancy",
+                        "no frequencies outside the OTF support to measure the noise",
+                    ));
+                }
+                let h = Histogram::new(self, sp);
+                let n_full = self.pad_shape.iter().product::<usize>() as f64;
+                let target = tau * n_full * noise_power;
+                let g = |a: f64| (sp.energy - h.fit_and_trace(a).0) / target;
+                let (lo, hi) = (self.s_max * 1e-10, self.s_max * 10.0);
+                let mut curve = Vec::new();
+                let (mut l, mut u) = (lo.ln(), hi.ln());
+                for i in 0..=55 {
+                    let a = (l + (u - l) * i as f64 / 55.0).exp();
+                    curve.push((a, g(a)));
+                }
+                let a = if g(lo) >= 1.0 {
+                    tracing::warn!("discrepancy principle: residual exceeds the noise level even at the smallest alpha");
+                    lo
+                } else if g(hi) <= 1.0 {
+                    tracing::warn!("discrepancy principle: residual below the noise level even at the largest alpha");
+                    hi
+                } else {
+                    for _ in 0..80 {
+                        let mid = 0.5 * (l + u);
+                        if g(mid.exp()) > 1.0 {
+                            u = mid;
+                        } else {
+                            l = mid;
+                        }
+                    }
+                    (0.5 * (l + u)).exp()
+                };
+                tracing::info!(
+                    alpha = a,
+                    alpha_rel = a / self.s_max,
+                    noise_power,
+                    "Tikhonov: alpha by discrepancy"
+                );
+                Ok(mk(a, curve))
+            }
+        }
+    }
+
+    /// Seed Eq. 17 for back-projected data: x = F⁻¹{ b / (Σ|T|² + α) }, cropped to the data
+    /// shape. Frequencies with Σ|T|² + α ≤ [`FLOOR_REL`]·max Σ|T|² are set to 0.
+    pub fn solve_spectra(&self, mut sp: Spectra, alpha: f64) -> Array3<f32> {
+        let floor = (FLOOR_REL * self.s_max) as f32;
+        let a = alpha as f32;
+        let ss = self.s.as_slice().unwrap_or(&[]);
+        std_slice(&mut sp.b)
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, ch)| {
+                for (j, v) in ch.iter_mut().enumerate() {
+                    let den = ss[c * CHUNK + j] + a;
+                    *v = if den > floor {
+                        *v / den
+                    } else {
+                        C32::new(0.0, 0.0)
+                    };
+                }
+            });
+        let full = fft::irfft3(sp.b, self.pad_shape[2]);
+        fft::crop(full.view(), self.data_shape)
+    }
+
+    /// Like [`Self::solve_spectra`] but keeps `sp` and returns the full padded solution.
+    pub(crate) fn solve_padded(&self, sp: &Spectra, alpha: f64) -> Array3<f32> {
+        let floor = (FLOOR_REL * self.s_max) as f32;
+        let a = alpha as f32;
+        let ss = self.s.as_slice().unwrap_or(&[]);
+        let mut b = sp.b.clone();
+        std_slice(&mut b)
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, ch)| {
+                for (j, v) in ch.iter_mut().enumerate() {
+                    let den = ss[c * CHUNK + j] + a;
+                    *v = if den > floor {
+                        *v / den
+                    } else {
+                        C32::new(0.0, 0.0)
+                    };
+                }
+            });
+        fft::irfft3(b, self.pad_shape[2])
+    }
+
+    /// A complete solve: back-projection, α by `rule`, inversion (seed Eq. 17).
+    pub fn solve(
+        &self,
+        data: &[ArrayView3<f32>],
+        rule: Alpha,
+        job: &Job,
+    ) -> Result<(Array3<f32>, AlphaChoice)> {
+        job.start("tikhonov", data.len() as u64 + 1);
+        let sp = self.spectra(data, job)?;
+        let choice = self.choose_alpha(&sp, rule)?;
+        job.check()?;
+        let x = self.solve_spectra(sp, choice.alpha);
+        job.inc(1);
+        job.finish();
+        Ok((x, choice))
+    }
+}
+
+/// max |T(q) − conj T(−q)| / max |T| (0 for a Hermitian array).
+pub(crate) fn hermitian_deviation(t: &ArrayView3<C32>) -> f64 {
+    let [nz, ny, nx] = shape3(t);
+    let (dev, mx) = (0..nz)
+        .into_par_iter()
+        .map(|z| {
+            let zm = (nz - z) % nz;
+            let mut dev = 0f64;
+            let mut mx = 0f64;
+            for y in 0..ny {
+                let ym = (ny - y) % ny;
+                for x in 0..nx {
+                    let xm = (nx - x) % nx;
+                    let a = t[[z, y, x]];
+                    let b = t[[zm, ym, xm]].conj();
+                    dev = dev.max((a - b).norm() as f64);
+                    mx = mx.max(a.norm() as f64);
+                }
+            }
+            (dev, mx)
+        })
+        .reduce(|| (0.0, 0.0), |a, b| (a.0.max(b.0), a.1.max(b.1)));
+    if mx > 0.0 {
+        dev / mx
+    } else {
+        0.0
+    }
+}
+
+/// Σ_q w·|b|² and Σ_q w binned by log Σ|T|²: the α rules then cost O(bins) per α.
+struct Histogram {
+    /// (S at bin centre, Σ w·B, Σ w) per bin.
+    bins: Vec<(f64, f64, f64)>,
+}
+
+const BINS_PER_DECADE: f64 = 200.0;
+const DECADES: f64 = 14.0;
+
+impl Histogram {
+    fn new(plan: &TikhonovPlan, sp: &Spectra) -> Histogram {
+        let nb = (BINS_PER_DECADE * DECADES) as usize;
+        let lmax = plan.s_max.log10();
+        let lmin = lmax - DECADES;
+        let px = plan.pad_shape[2];
+        let ph = px / 2 + 1;
+        let ss = plan.s.as_slice().unwrap_or(&[]);
+        let bs = sp.b.as_slice().unwrap_or(&[]);
+        let bin_of = |s: f64| -> Option<usize> {
+            if s <= 0.0 {
+                return None;
+            }
+            let l = s.log10();
+            Some((((l - lmin) * BINS_PER_DECADE).floor().max(0.0) as usize).min(nb - 1))
+        };
+        // Deterministic: fixed chunks, partial histograms summed in chunk order.
+        let parts: Vec<Vec<(f64, f64)>> = ss
+            .par_chunks(CHUNK * 16)
+            .enumerate()
+            .map(|(c, ch)| {
+                let mut h = vec![(0f64, 0f64); nb];
+                for (j, &s) in ch.iter().enumerate() {
+                    let i = c * CHUNK * 16 + j;
+                    if let Some(k) = bin_of(s as f64) {
+                        let w = half_weight(i % ph, px);
+                        h[k].0 += w * bs[i].norm_sqr() as f64;
+                        h[k].1 += w;
+                    }
+                }
+                h
+            })
+            .collect();
+        let mut bins: Vec<(f64, f64, f64)> = (0..nb)
+            .map(|k| {
+                (
+                    10f64.powf(lmin + (k as f64 + 0.5) / BINS_PER_DECADE),
+                    0.0,
+                    0.0,
+                )
+            })
+            .collect();
+        for p in &parts {
+            for (b, q) in bins.iter_mut().zip(p) {
+                b.1 += q.0;
+                b.2 += q.1;
+            }
+        }
+        bins.retain(|b| b.2 > 0.0);
+        Histogram { bins }
+    }
+
+    /// (Σ w·B(S + 2α)/(S + α)², Σ w·S/(S + α)): the fitted energy removed from the
+    /// residual and the trace of the influence matrix.
+    fn fit_and_trace(&self, a: f64) -> (f64, f64) {
+        self.bins.iter().fold((0.0, 0.0), |(f, t), &(s, b, w)| {
+            let d = s + a;
+            (f + b * (s + 2.0 * a) / (d * d), t + w * s / d)
+        })
+    }
+}
+
+/// Minimises `f` over log α in [lo, hi]: a grid of 10 points per decade, then golden
+/// section around the best grid point. Returns the minimiser and the grid curve.
+fn minimise_log(f: impl Fn(f64) -> f64, lo: f64, hi: f64) -> (f64, Vec<(f64, f64)>) {
+    let (l0, l1) = (lo.ln(), hi.ln());
+    let n = ((l1 - l0) / std::f64::consts::LN_10 * 10.0).ceil().max(2.0) as usize;
+    let curve: Vec<(f64, f64)> = (0..=n)
+        .map(|i| (l0 + (l1 - l0) * i as f64 / n as f64).exp())
+        .map(|a| (a, f(a)))
+        .collect();
+    let best = curve
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.1.is_finite())
+        .min_by(|a, b| a.1 .1.total_cmp(&b.1 .1))
+        .map_or(0, |(i, _)| i);
+    let mut a = curve[best.saturating_sub(1)].0.ln();
+    let mut b = curve[(best + 1).min(n)].0.ln();
+    let g = (5f64.sqrt() - 1.0) / 2.0;
+    let fl = |x: f64| f(x.exp());
+    let mut c = b - g * (b - a);
+    let mut d = a + g * (b - a);
+    let (mut fc, mut fd) = (fl(c), fl(d));
+    for _ in 0..40 {
+        if fc < fd {
+            b = d;
+            d = c;
+            fd = fc;
+            c = b - g * (b - a);
+            fc = fl(c);
+        } else {
+            a = c;
+            c = d;
+            fc = fd;
+            d = a + g * (b - a);
+            fd = fl(d);
+        }
+    }
+    (((a + b) / 2.0).exp(), curve)
+}

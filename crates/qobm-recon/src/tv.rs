@@ -1,0 +1,412 @@
+//! Total-variation regularised, sign-constrained deconvolution by ADMM.
+//!
+//! Minimises J(x) = ½ Σ_k ‖T_k x − d_k‖² / S_max + λ · TV(x) subject to the sign
+//! constraint, on the padded grid with periodic boundaries (so the data step is diagonal
+//! in Fourier space), where S_max = max Σ|T_k|² makes λ independent of the OTF's scale.
+//! TV(x) = Σ_voxels |∇_w x| with forward differences weighted by h_min/h_axis (voxel-size
+//! weighting: a gradient is measured per smallest voxel size), isotropic (Euclidean norm of
+//! the three components) or anisotropic (sum of absolute values).
+//!
+//! Splitting: z₁ = ∇_w x, z₂ = x. Each iteration costs one real-to-complex forward and one
+//! inverse 3D FFT (≈ 1 complex FFT) plus three real-space passes.
+
+use ndarray::{Array3, ArrayView3};
+use rayon::prelude::*;
+
+use crate::tikhonov::{Alpha, Spectra, TikhonovPlan};
+use crate::util::{half_weight, std_slice, CHUNK};
+use crate::{ReconError, Result};
+use qobm_core::fft;
+use qobm_core::progress::Job;
+use qobm_core::C32;
+
+/// Sign constraint on the reconstructed quantity.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
+pub enum Constraint {
+    /// x ≥ 0 (Δn ≥ 0 for a Δn OTF).
+    #[default]
+    NonNegative,
+    /// x ≤ 0 (e.g. V ≤ 0 ⇔ Δn ≥ 0 for a V OTF).
+    NonPositive,
+    /// No constraint.
+    None,
+}
+
+/// Options of [`tv`].
+#[derive(Debug, Clone)]
+pub struct TvOptions {
+    /// TV weight λ (relative to the data term normalised by max Σ|T|²), in units of the
+    /// reconstructed quantity⁻¹… practically: 1e-4 – 1e-2 for Δn targets.
+    pub lambda: f64,
+    /// ADMM penalty ρ (same normalisation); 0 = automatic (10·λ / typical |∇x|).
+    pub rho: f64,
+    /// Iteration cap.
+    pub max_iter: usize,
+    /// Stop when ‖x_{k+1} − x_k‖ / ‖x_k‖ < `tol`.
+    pub tol: f64,
+    /// Isotropic (true) or anisotropic TV.
+    pub isotropic: bool,
+    /// Sign constraint (default x ≥ 0).
+    pub constraint: Constraint,
+    /// Voxel size `[dz, dy, dx]` in µm (for the gradient weights).
+    pub voxel_um: [f64; 3],
+    /// α of the Tikhonov warm start.
+    pub warm_alpha: Alpha,
+}
+
+impl Default for TvOptions {
+    fn default() -> Self {
+        TvOptions {
+            lambda: 1e-3,
+            rho: 0.0,
+            max_iter: 60,
+            tol: 2e-3,
+            isotropic: true,
+            constraint: Constraint::NonNegative,
+            voxel_um: [1.0, 1.0, 1.0],
+            warm_alpha: Alpha::Gcv,
+        }
+    }
+}
+
+/// Outcome of [`tv`].
+#[derive(Debug, Clone)]
+pub struct TvResult {
+    /// The reconstruction, cropped to the data shape.
+    pub x: Array3<f32>,
+    /// The Tikhonov warm start (cropped), for comparison.
+    pub warm: Array3<f32>,
+    /// α of the warm start.
+    pub warm_alpha: f64,
+    /// Iterations run.
+    pub iterations: usize,
+    /// Whether the relative-change tolerance was reached before `max_iter`.
+    pub converged: bool,
+    /// Objective J(x_k) after each iteration.
+    pub objective: Vec<f64>,
+    /// ‖x_{k+1} − x_k‖ / ‖x_k‖ after each iteration.
+    pub rel_change: Vec<f64>,
+    /// The ρ used.
+    pub rho: f64,
+}
+
+/// TV-ADMM deconvolution (see the module docs), warm-started from Tikhonov with
+/// `opts.warm_alpha`, stopping when the relative change drops below `opts.tol`.
+/// Logs the objective per iteration (tracing, debug level), reports progress per
+/// iteration and honours cancellation. Allocates ≈ 48 bytes per padded voxel.
+pub fn tv(
+    plan: &TikhonovPlan,
+    data: &[ArrayView3<f32>],
+    opts: &TvOptions,
+    job: &Job,
+) -> Result<TvResult> {
+    if !(opts.lambda.is_finite() && opts.lambda >= 0.0) {
+        return Err(ReconError::invalid(
+            "lambda",
+            opts.lambda,
+            "must be finite and >= 0",
+        ));
+    }
+    if !(opts.rho.is_finite() && opts.rho >= 0.0) {
+        return Err(ReconError::invalid(
+            "rho",
+            opts.rho,
+            "must be finite and >= 0 (0 = automatic)",
+        ));
+    }
+    if !(opts.tol.is_finite() && opts.tol >= 0.0) {
+        return Err(ReconError::invalid(
+            "tol",
+            opts.tol,
+            "must be finite and >= 0",
+        ));
+    }
+    if opts.voxel_um.iter().any(|h| !(h.is_finite() && *h > 0.0)) {
+        return Err(ReconError::invalid(
+            "voxel_um",
+            format!("{:?}", opts.voxel_um),
+            "must be finite and > 0",
+        ));
+    }
+    job.start("tv", opts.max_iter as u64 + 1);
+    let sp = plan.spectra(data, job)?;
+    let choice = plan.choose_alpha(&sp, opts.warm_alpha)?;
+    let x0 = plan.solve_padded(&sp, choice.alpha);
+    job.inc(1);
+    let warm = fft::crop(x0.view(), plan.data_shape());
+    let r = admm(plan, &sp, x0, opts, job)?;
+    job.finish();
+    Ok(TvResult {
+        x: fft::crop(r.0.view(), plan.data_shape()),
+        warm,
+        warm_alpha: choice.alpha,
+        iterations: r.1.len(),
+        converged: r.3,
+        objective: r.1,
+        rel_change: r.2,
+        rho: r.4,
+    })
+}
+
+type AdmmOut = (Array3<f32>, Vec<f64>, Vec<f64>, bool, f64);
+
+fn admm(
+    plan: &TikhonovPlan,
+    sp: &Spectra,
+    mut x: Array3<f32>,
+    opts: &TvOptions,
+    job: &Job,
+) -> Result<AdmmOut> {
+    let [pz, py, px] = plan.pad_shape();
+    let ph = px / 2 + 1;
+    let n = pz * py * px;
+    let plane = py * px;
+    let hmin = opts.voxel_um.iter().cloned().fold(f64::INFINITY, f64::min);
+    let w = [
+        hmin / opts.voxel_um[0],
+        hmin / opts.voxel_um[1],
+        hmin / opts.voxel_um[2],
+    ];
+    let smax = plan.s_max();
+    let lam = opts.lambda;
+    // Automatic ρ: scale of the gradient of the warm start (so λ/ρ is a fraction of it).
+    let rho = if opts.rho > 0.0 {
+        opts.rho
+    } else {
+        let g = grad_rms(&x, w);
+        if g > 0.0 {
+            (10.0 * lam / g).clamp(1e-6, 1e3)
+        } else {
+            1e-2
+        }
+    };
+    let (rho1, rho2) = (rho, rho);
+    // Fourier symbol of ∇_wᵀ∇_w: Σ_a w_a² · 4 sin²(π k_a / N_a).
+    let sym = |nn: usize, wa: f64| -> Vec<f64> {
+        (0..nn)
+            .map(|k| 4.0 * wa * wa * (std::f64::consts::PI * k as f64 / nn as f64).sin().powi(2))
+            .collect()
+    };
+    let (lz, ly, lx) = (sym(pz, w[0]), sym(py, w[1]), sym(px, w[2]));
+    // State per voxel: z₁ (3), u₁ (3), z₂, u₂.
+    let xs = std_slice(&mut x);
+    let mut state = vec![0f32; 8 * n];
+    {
+        let xr: &[f32] = xs;
+        state
+            .par_chunks_mut(8 * plane)
+            .enumerate()
+            .for_each(|(z, st)| {
+                for j in 0..plane {
+                    let i = z * plane + j;
+                    let g = grad_at(xr, i, [pz, py, px], w);
+                    let s = &mut st[8 * j..8 * j + 8];
+                    s[0] = g[0];
+                    s[1] = g[1];
+                    s[2] = g[2];
+                    s[6] = project(xr[i], opts.constraint);
+                }
+            });
+    }
+    let mut xprev = xs.to_vec();
+    let mut r = Array3::<f32>::zeros((pz, py, px));
+    let ss = plan.s().as_slice().unwrap_or(&[]);
+    let bs = sp.b.as_slice().unwrap_or(&[]);
+    let mut objective = Vec::new();
+    let mut rel = Vec::new();
+    let mut converged = false;
+    let mut x = x;
+    for it in 0..opts.max_iter {
+        job.check()?;
+        // 1. r = ρ₁ ∇ᵀ(z₁ − u₁) + ρ₂ (z₂ − u₂)
+        {
+            let st: &[f32] = &state;
+            std_slice(&mut r)
+                .par_chunks_mut(plane)
+                .enumerate()
+                .for_each(|(z, rp)| {
+                    for (j, o) in rp.iter_mut().enumerate() {
+                        let i = z * plane + j;
+                        *o = (rho1 * div_at(st, i, [pz, py, px], w)
+                            + rho2 * (st[8 * i + 6] - st[8 * i + 7]) as f64)
+                            as f32;
+                    }
+                });
+        }
+        // 2. data step, diagonal in Fourier space
+        let mut spec = fft::rfft3(r.view());
+        let parts: Vec<f64> = std_slice(&mut spec)
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .map(|(c, ch)| {
+                let mut acc = 0f64;
+                for (j, v) in ch.iter_mut().enumerate() {
+                    let i = c * CHUNK + j;
+                    let ix = i % ph;
+                    let iy = (i / ph) % py;
+                    let iz = i / (ph * py);
+                    let s = ss[i] as f64 / smax;
+                    let den = s + rho1 * (lz[iz] + ly[iy] + lx[ix]) + rho2;
+                    let b = bs[i];
+                    let (br, bi) = (b.re as f64 / smax, b.im as f64 / smax);
+                    let xr = (br + v.re as f64) / den;
+                    let xi = (bi + v.im as f64) / den;
+                    *v = C32::new(xr as f32, xi as f32);
+                    // ½‖Tx − d‖²/S_max in Fourier space: S|X|² − 2 Re(X b*) (+ ‖d‖², added below)
+                    acc +=
+                        half_weight(ix, px) * (s * (xr * xr + xi * xi) - 2.0 * (xr * br + xi * bi));
+                }
+                acc
+            })
+            .collect();
+        let data_term = 0.5 * (parts.iter().sum::<f64>() + sp.energy / smax) / n as f64;
+        x = fft::irfft3(spec, px);
+        let xs: &[f32] = x.as_slice().unwrap_or(&[]);
+        // 3. z₁ = shrink(∇x + u₁), z₂ = Π(x + u₂), dual updates, TV(x), change
+        let tau = (lam / rho1) as f32;
+        let parts: Vec<[f64; 3]> = state
+            .par_chunks_mut(8 * plane)
+            .enumerate()
+            .map(|(z, st)| {
+                let mut acc = [0f64; 3];
+                for j in 0..plane {
+                    let i = z * plane + j;
+                    let g = grad_at(xs, i, [pz, py, px], w);
+                    let s = &mut st[8 * j..8 * j + 8];
+                    acc[0] += if opts.isotropic {
+                        ((g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) as f64).sqrt()
+                    } else {
+                        (g[0].abs() + g[1].abs() + g[2].abs()) as f64
+                    };
+                    let v = [g[0] + s[3], g[1] + s[4], g[2] + s[5]];
+                    let zz = shrink(v, tau, opts.isotropic);
+                    for a in 0..3 {
+                        s[a] = zz[a];
+                        s[3 + a] = v[a] - zz[a];
+                    }
+                    let q = xs[i] + s[7];
+                    s[6] = project(q, opts.constraint);
+                    s[7] = q - s[6];
+                    let d = (xs[i] - xprev[i]) as f64;
+                    acc[1] += d * d;
+                    acc[2] += (xprev[i] as f64) * (xprev[i] as f64);
+                }
+                acc
+            })
+            .collect();
+        let mut tot = [0f64; 3];
+        for p in &parts {
+            for a in 0..3 {
+                tot[a] += p[a];
+            }
+        }
+        let obj = data_term + lam * tot[0];
+        let change = if tot[2] > 0.0 {
+            (tot[1] / tot[2]).sqrt()
+        } else {
+            tot[1].sqrt()
+        };
+        xprev.copy_from_slice(xs);
+        tracing::debug!(
+            iteration = it + 1,
+            objective = obj,
+            data = data_term,
+            tv = tot[0],
+            rel_change = change,
+            "tv-admm"
+        );
+        objective.push(obj);
+        rel.push(change);
+        job.inc(1);
+        if change < opts.tol {
+            converged = true;
+            break;
+        }
+    }
+    // Return the feasible iterate z₂ = Π(x + u₂) projected once more onto the constraint.
+    let xs = std_slice(&mut x);
+    xs.par_iter_mut()
+        .for_each(|v| *v = project(*v, opts.constraint));
+    tracing::info!(
+        iterations = objective.len(),
+        converged,
+        rho,
+        objective = objective.last().copied().unwrap_or(f64::NAN),
+        "tv-admm finished"
+    );
+    Ok((x, objective, rel, converged, rho))
+}
+
+#[inline]
+fn project(v: f32, c: Constraint) -> f32 {
+    match c {
+        Constraint::NonNegative => v.max(0.0),
+        Constraint::NonPositive => v.min(0.0),
+        Constraint::None => v,
+    }
+}
+
+#[inline]
+fn shrink(v: [f32; 3], tau: f32, iso: bool) -> [f32; 3] {
+    if iso {
+        let m = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        if m <= tau {
+            [0.0; 3]
+        } else {
+            let f = 1.0 - tau / m;
+            [v[0] * f, v[1] * f, v[2] * f]
+        }
+    } else {
+        v.map(|c| c.signum() * (c.abs() - tau).max(0.0))
+    }
+}
+
+/// Weighted forward differences at flat index `i` (periodic): w_a (x[i + e_a] − x[i]).
+#[inline]
+fn grad_at(x: &[f32], i: usize, [nz, ny, nx]: [usize; 3], w: [f64; 3]) -> [f32; 3] {
+    let ix = i % nx;
+    let iy = (i / nx) % ny;
+    let iz = i / (nx * ny);
+    let xp = i - ix + (ix + 1) % nx;
+    let yp = i - iy * nx + ((iy + 1) % ny) * nx;
+    let zp = i - iz * nx * ny + ((iz + 1) % nz) * nx * ny;
+    let v = x[i];
+    [
+        (w[0] as f32) * (x[zp] - v),
+        (w[1] as f32) * (x[yp] - v),
+        (w[2] as f32) * (x[xp] - v),
+    ]
+}
+
+/// ∇_wᵀ(z₁ − u₁) at flat index `i` from the interleaved state: Σ_a w_a (g_a[i − e_a] − g_a[i]).
+#[inline]
+fn div_at(st: &[f32], i: usize, [nz, ny, nx]: [usize; 3], w: [f64; 3]) -> f64 {
+    let ix = i % nx;
+    let iy = (i / nx) % ny;
+    let iz = i / (nx * ny);
+    let xm = i - ix + (ix + nx - 1) % nx;
+    let ym = i - iy * nx + ((iy + ny - 1) % ny) * nx;
+    let zm = i - iz * nx * ny + ((iz + nz - 1) % nz) * nx * ny;
+    let g = |j: usize, a: usize| (st[8 * j + a] - st[8 * j + 3 + a]) as f64;
+    w[0] * (g(zm, 0) - g(i, 0)) + w[1] * (g(ym, 1) - g(i, 1)) + w[2] * (g(xm, 2) - g(i, 2))
+}
+
+fn grad_rms(x: &Array3<f32>, w: [f64; 3]) -> f64 {
+    let s = x.shape();
+    let sh = [s[0], s[1], s[2]];
+    let Some(xs) = x.as_slice() else { return 0.0 };
+    let parts: Vec<f64> = xs
+        .par_chunks(CHUNK)
+        .enumerate()
+        .map(|(c, ch)| {
+            (0..ch.len())
+                .map(|j| {
+                    let g = grad_at(xs, c * CHUNK + j, sh, w);
+                    (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) as f64
+                })
+                .sum::<f64>()
+        })
+        .collect();
+    (parts.iter().sum::<f64>() / xs.len() as f64).sqrt()
+}

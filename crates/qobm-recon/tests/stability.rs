@@ -1,0 +1,234 @@
+//! Stability: α = 0, NaN/Inf inputs, a + b = 0, Nz = 1, mismatched shapes, prime sizes,
+//! exact to_ri inversion.
+
+mod common;
+
+use ndarray::{Array2, Array3};
+use qobm_core::{fft::PadMode, progress::Job, Grid, Optics, Volume, C32};
+use qobm_recon::{
+    dn_from_v, stack2d, subtract, to_ri, tv, v_from_n, Alpha, Quantity, ReconError, SubtractMode,
+    SubtractOptions, TikhonovPlan, TvOptions,
+};
+
+fn vol(shape: [usize; 3], f: impl Fn(usize, usize, usize) -> f32) -> Volume<f32> {
+    let g = Grid::new(shape, [0.5, 0.1, 0.1]).unwrap();
+    Volume::new(
+        g,
+        Array3::from_shape_fn((shape[0], shape[1], shape[2]), |(z, y, x)| f(z, y, x)),
+    )
+    .unwrap()
+}
+
+/// An OTF that is zero on most frequencies (a thin band around q_x = ±1 bin).
+fn sparse_otf(shape: [usize; 3]) -> Array3<C32> {
+    Array3::from_shape_fn((shape[0], shape[1], shape[2]), |(_, _, x)| {
+        if x == 1 {
+            C32::new(0.0, 2.0)
+        } else if x == shape[2] - 1 {
+            C32::new(0.0, -2.0)
+        } else {
+            C32::new(0.0, 0.0)
+        }
+    })
+}
+
+#[test]
+fn alpha_zero_gives_finite_output_where_the_otf_vanishes() {
+    let shape = [6, 8, 10];
+    let t = sparse_otf([8, 8, 10]);
+    let plan = TikhonovPlan::new(&[t.view()], shape, PadMode::Zero).unwrap();
+    let d = vol(shape, |z, y, x| {
+        ((z * 31 + y * 7 + x * 3) % 11) as f32 - 5.0
+    });
+    let (x, _) = plan
+        .solve(&[d.view()], Alpha::Fixed(0.0), &Job::silent())
+        .unwrap();
+    assert!(x.iter().all(|v| v.is_finite()));
+    assert!(
+        x.iter().any(|v| *v != 0.0),
+        "the band inside the support must come through"
+    );
+    let err = plan
+        .solve(&[d.view()], Alpha::Fixed(-1.0), &Job::silent())
+        .unwrap_err();
+    assert!(
+        matches!(err, ReconError::InvalidParameter { field: "alpha", .. }),
+        "{err}"
+    );
+}
+
+#[test]
+fn nan_and_inf_inputs_name_the_file_and_plane() {
+    let mut a = vol([4, 5, 6], |_, _, _| 100.0);
+    a.data_mut()[[2, 3, 1]] = f32::NAN;
+    a.set_meta("file", "led_a.tif");
+    let b = vol([4, 5, 6], |_, _, _| 100.0);
+    let e = subtract(&a, &b, &SubtractOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("led_a.tif") && e.contains("plane z = 2"), "{e}");
+    let mut c = vol([4, 5, 6], |_, _, _| 100.0);
+    c.data_mut()[[3, 0, 0]] = f32::INFINITY;
+    let e = subtract(&b, &c, &SubtractOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("stack b") && e.contains("plane z = 3") && e.contains("inf"),
+        "{e}"
+    );
+    // Deconvolution inputs too.
+    let t = sparse_otf([4, 5, 6]);
+    let plan = TikhonovPlan::new(&[t.view(), t.view()], [4, 5, 6], PadMode::Zero).unwrap();
+    let e = plan
+        .solve(&[b.view(), c.view()], Alpha::Gcv, &Job::silent())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("stack 1") && e.contains("plane z = 3"), "{e}");
+}
+
+#[test]
+fn zero_sum_pixels_are_masked_counted_never_nan() {
+    let a = vol([2, 3, 4], |z, y, x| {
+        if (z + y + x) % 3 == 0 {
+            10.0
+        } else {
+            30.0 + x as f32
+        }
+    });
+    let b = vol(
+        [2, 3, 4],
+        |z, y, x| if (z + y + x) % 3 == 0 { 10.0 } else { 20.0 },
+    );
+    let opts = SubtractOptions {
+        offset_adu: 10.0,
+        ..Default::default()
+    };
+    let d = subtract(&a, &b, &opts).unwrap();
+    let expected = (0..2)
+        .flat_map(|z| (0..3).flat_map(move |y| (0..4).map(move |x| (z, y, x))))
+        .filter(|(z, y, x)| (z + y + x) % 3 == 0)
+        .count();
+    assert_eq!(d.meta()["masked_pixels"], expected.to_string());
+    assert!(d.view().iter().all(|v| v.is_finite()));
+    // (30 + x − 10 − (20 − 10)) / (30 + x − 10 + 10) at a non-masked pixel
+    let v = d.view()[[0, 0, 1]];
+    assert!((v - 11.0 / 31.0).abs() < 1e-6, "{v}");
+    // A threshold masks more; a flat field of 2 halves the raw difference.
+    let d2 = subtract(
+        &a,
+        &b,
+        &SubtractOptions {
+            offset_adu: 10.0,
+            threshold: 1e6,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(d2.meta()["masked_pixels"], "24");
+    let flat = vol([1, 3, 4], |_, _, _| 2.0);
+    let o = SubtractOptions {
+        offset_adu: 10.0,
+        mode: SubtractMode::Difference,
+        flat: Some(flat),
+        threshold: 0.0,
+    };
+    let d3 = subtract(&a, &b, &o).unwrap();
+    assert!((d3.view()[[0, 0, 1]] - 5.5).abs() < 1e-6);
+    // Different shapes are an error.
+    let c = vol([2, 3, 5], |_, _, _| 1.0);
+    assert!(matches!(
+        subtract(&a, &c, &SubtractOptions::default()),
+        Err(ReconError::ShapeMismatch { .. })
+    ));
+}
+
+#[test]
+fn single_plane_stacks_work_in_every_method() {
+    let shape = [1, 8, 9];
+    let d = vol(shape, |_, y, x| ((y * 3 + x) % 5) as f32 * 0.01);
+    let t = sparse_otf([1, 8, 9]);
+    let plan = TikhonovPlan::new(&[t.view()], shape, PadMode::Zero).unwrap();
+    let (x, _) = plan.solve(&[d.view()], Alpha::Gcv, &Job::silent()).unwrap();
+    assert!(x.iter().all(|v| v.is_finite()));
+    let r = tv(
+        &plan,
+        &[d.view()],
+        &TvOptions {
+            voxel_um: [0.5, 0.1, 0.1],
+            max_iter: 5,
+            ..Default::default()
+        },
+        &Job::silent(),
+    )
+    .unwrap();
+    assert!(r.x.iter().all(|v| v.is_finite() && *v >= 0.0));
+    let t2 = Array2::from_shape_fn((8, 9), |(_, x)| t[[0, 0, x]]);
+    let (dn, _) = stack2d(
+        &[d.view()],
+        &[t2.view()],
+        Alpha::Fixed(0.0),
+        8.7,
+        0.5,
+        &Job::silent(),
+    )
+    .unwrap();
+    assert_eq!(dn.shape(), &[1, 8, 9]);
+    assert!(dn.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn stacks_of_different_shapes_are_an_error() {
+    let t = sparse_otf([8, 8, 10]);
+    let plan = TikhonovPlan::new(&[t.view(), t.view()], [6, 8, 10], PadMode::Zero).unwrap();
+    let a = vol([6, 8, 10], |_, _, _| 0.0);
+    let b = vol([5, 8, 10], |_, _, _| 0.0);
+    let e = plan
+        .solve(&[a.view(), b.view()], Alpha::Gcv, &Job::silent())
+        .unwrap_err();
+    assert!(
+        matches!(&e, ReconError::ShapeMismatch { context, .. } if context.contains("stack 1")),
+        "{e}"
+    );
+    // Wrong count, and data larger than the OTF grid.
+    assert!(plan.solve(&[a.view()], Alpha::Gcv, &Job::silent()).is_err());
+    assert!(TikhonovPlan::new(&[t.view()], [9, 8, 10], PadMode::Zero).is_err());
+    let t2 = sparse_otf([8, 8, 9]);
+    assert!(TikhonovPlan::new(&[t.view(), t2.view()], [6, 8, 9], PadMode::Zero).is_err());
+}
+
+#[test]
+fn cancellation_stops_tv() {
+    let shape = [4, 8, 10];
+    let t = sparse_otf(shape);
+    let plan = TikhonovPlan::new(&[t.view()], shape, PadMode::Zero).unwrap();
+    let d = vol(shape, |_, _, x| x as f32);
+    let job = Job::silent();
+    job.cancel();
+    let e = tv(&plan, &[d.view()], &TvOptions::default(), &job).unwrap_err();
+    assert!(e.is_cancelled(), "{e}");
+}
+
+#[test]
+fn to_ri_inverts_the_scattering_potential_exactly() {
+    let o = Optics::new(0.72, 1.533, 0.7).unwrap();
+    let ns = [1.533, 1.581, 1.40, 1.70, 1.0];
+    let g = Grid::new([1, 1, ns.len()], [1.0; 3]).unwrap();
+    let v = Volume::from_vec(g, ns.iter().map(|&n| v_from_n(n, &o) as f32).collect()).unwrap();
+    let n = to_ri(&v, Quantity::V, &o).unwrap();
+    for (a, b) in n.view().iter().zip(ns) {
+        assert!((*a as f64 - b).abs() < 2e-6, "{a} vs {b}");
+    }
+    // Not only the linear approximation: V for Δn = 0.048 differs from −2k0²n0Δn by ~1.6 %.
+    let dn = 0.048;
+    let lin = -2.0 * o.k0().powi(2) * o.n0() * dn;
+    let exact = v_from_n(o.n0() + dn, &o);
+    assert!(((exact - lin) / lin).abs() > 0.01);
+    assert!((dn_from_v(exact, &o).unwrap() - dn).abs() < 1e-12);
+    let d = Volume::from_vec(g, vec![0.01, -0.02, 0.0, 0.1, 0.048]).unwrap();
+    let n = to_ri(&d, Quantity::Dn, &o).unwrap();
+    assert!((n.view()[[0, 0, 1]] - (1.533 - 0.02) as f32).abs() < 1e-6);
+    // No real index → an error naming the voxel.
+    let bad = Volume::from_vec(g, vec![0.0, 0.0, 1e6, 0.0, 0.0]).unwrap();
+    let e = to_ri(&bad, Quantity::V, &o).unwrap_err().to_string();
+    assert!(e.contains("[0, 0, 2]"), "{e}");
+}
