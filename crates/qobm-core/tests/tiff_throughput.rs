@@ -1,6 +1,6 @@
 //! TIFF write/read throughput on a 128 x 512 x 1024 float32 volume (268 MB). Ignored in
 //! the normal suite; run with
-//! `cargo test -p qobm-core --release --test tiff_throughput -- --ignored --nocapture`.
+//! `cargo test -p qobm-core --release --test tiff_throughput -- --ignored --nocapture --exact tiff_throughput`.
 
 use std::time::Instant;
 
