@@ -3,9 +3,11 @@
 //! (`add`, `sub`, `scale`, `crop`, `slice`, `real`, `imag`, `abs`), run parameters and
 //! provenance (`param`, `note`, `write_provenance`).
 
+use std::path::Path;
+
 use ndarray::{s, Array3, Axis, Zip};
 use qobm_core::fft::{self, Direction};
-use qobm_core::{CoreError, Grid, Optics, Volume, C32};
+use qobm_core::{preview, tiff, CoreError, Grid, Optics, Volume, C32};
 use rhai::{Array, Dynamic, Engine, ImmutableString, Map, FLOAT, INT};
 
 use crate::registry::{OptType, OptionSpec, PrimitiveSpec, Registry, RhaiResult};
@@ -19,6 +21,7 @@ use crate::Ctx;
 /// Registers the core primitives.
 pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     constructors(engine, reg);
+    files(engine, reg, ctx);
     arithmetic(engine, reg, ctx);
     inspection(engine, reg);
     run_params(engine, reg, ctx);
@@ -103,6 +106,181 @@ fn constructors(engine: &mut Engine, reg: &mut Registry) {
             }
         });
         Vol::new(g, a).map_err(|e| rust_err(&e))
+    });
+}
+
+fn record_input(ctx: &Ctx, path: &Path) {
+    if let Err(e) = ctx.provenance().input_file(path) {
+        tracing::warn!("provenance: cannot hash {}: {e}", path.display());
+    }
+}
+
+fn record_output(ctx: &Ctx, path: &Path) {
+    if let Err(e) = ctx.provenance().output_file(path) {
+        tracing::warn!("provenance: cannot hash {}: {e}", path.display());
+    }
+}
+
+fn make_parent(path: &Path) -> RhaiResult<()> {
+    match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => std::fs::create_dir_all(d)
+            .map_err(|e| script_err(format!("cannot create folder {}: {e}", d.display()))),
+        _ => Ok(()),
+    }
+}
+
+fn files(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
+    reg.add(PrimitiveSpec::new(
+        "open",
+        "open(path: String) -> Volume",
+        "Reads a single-channel TIFF stack (8/16/32-bit, ImageJ, BigTIFF) with its voxel size",
+    ));
+    let c = ctx.clone();
+    engine.register_fn("open", move |path: ImmutableString| -> RhaiResult<Vol> {
+        let p = Path::new(path.as_str());
+        let mut v = c
+            .timed("open", || tiff::read_volume(p))
+            .map_err(|e| rust_err(&e))?;
+        v.set_meta("source_file", path.to_string());
+        record_input(&c, p);
+        Ok(v)
+    });
+
+    reg.add(PrimitiveSpec::new(
+        "open_channels",
+        "open_channels(path: String) -> [Volume]",
+        "Reads every channel of a TIFF hyperstack as an array of volumes",
+    ));
+    let c = ctx.clone();
+    engine.register_fn(
+        "open_channels",
+        move |path: ImmutableString| -> RhaiResult<Array> {
+            let p = Path::new(path.as_str());
+            let st = c
+                .timed("open", || tiff::read(p))
+                .map_err(|e| rust_err(&e))?;
+            record_input(&c, p);
+            Ok(st.channels.into_iter().map(Dynamic::from).collect())
+        },
+    );
+
+    let spec = reg.add(
+        PrimitiveSpec::new(
+            "save",
+            "save(vol: Volume, path: String, opts?: Map)\nsave(vol: CVolume, path: String, opts?: Map)",
+            "Writes an ImageJ hyperstack TIFF with the voxel size (CVolume: 2 channels, real and imaginary)",
+        )
+        .option(
+            OptionSpec::new("format", OptType::Choice(&["f32", "u16"]), "pixel format (u16 rounds and clamps to 0..65535)")
+                .default("f32"),
+        )
+        .option(
+            OptionSpec::new("bigtiff", OptType::Choice(&["auto", "yes", "no"]), "BigTIFF container (auto: past 4 GiB)")
+                .default("auto"),
+        ),
+    );
+    fn write_opts(spec: &PrimitiveSpec, m: Option<Map>) -> RhaiResult<tiff::WriteOptions> {
+        let o = spec.parse(m)?;
+        let format = match o.str("format")?.as_str() {
+            "u16" => tiff::PixelFormat::U16,
+            _ => tiff::PixelFormat::F32,
+        };
+        let bigtiff = match o.str("bigtiff")?.as_str() {
+            "yes" => Some(true),
+            "no" => Some(false),
+            _ => None,
+        };
+        Ok(tiff::WriteOptions {
+            format,
+            bigtiff,
+            ..Default::default()
+        })
+    }
+    fn save_real(
+        spec: &PrimitiveSpec,
+        c: &Ctx,
+        v: &Vol,
+        path: &str,
+        m: Option<Map>,
+    ) -> RhaiResult<()> {
+        let w = write_opts(spec, m)?;
+        let p = Path::new(path);
+        make_parent(p)?;
+        c.timed("save", || tiff::write(p, &[v], &w))
+            .map_err(|e| rust_err(&e))?;
+        record_output(c, p);
+        Ok(())
+    }
+    fn save_complex(
+        spec: &PrimitiveSpec,
+        c: &Ctx,
+        v: &CVol,
+        path: &str,
+        m: Option<Map>,
+    ) -> RhaiResult<()> {
+        let w = write_opts(spec, m)?;
+        let p = Path::new(path);
+        make_parent(p)?;
+        let (re, im) = (v.map(|z: &C32| z.re), v.map(|z: &C32| z.im));
+        c.timed("save", || tiff::write(p, &[&re, &im], &w))
+            .map_err(|e| rust_err(&e))?;
+        record_output(c, p);
+        Ok(())
+    }
+    let (s, c) = (spec.clone(), ctx.clone());
+    engine.register_fn("save", move |v: Vol, p: ImmutableString, m: Map| {
+        save_real(&s, &c, &v, &p, Some(m))
+    });
+    let (s, c) = (spec.clone(), ctx.clone());
+    engine.register_fn("save", move |v: Vol, p: ImmutableString| {
+        save_real(&s, &c, &v, &p, None)
+    });
+    let (s, c) = (spec.clone(), ctx.clone());
+    engine.register_fn("save", move |v: CVol, p: ImmutableString, m: Map| {
+        save_complex(&s, &c, &v, &p, Some(m))
+    });
+    let (s, c) = (spec, ctx.clone());
+    engine.register_fn("save", move |v: CVol, p: ImmutableString| {
+        save_complex(&s, &c, &v, &p, None)
+    });
+
+    let spec = reg.add(
+        PrimitiveSpec::new("preview", "preview(vol: Volume, path: String, opts?: Map)", "Writes a PNG preview of a volume")
+            .option(
+                OptionSpec::new(
+                    "kind",
+                    OptType::Choice(&["ortho", "mip", "fourier"]),
+                    "ortho: xy/xz/yz through the centre; mip: depth-coded max projection; fourier: log|FFT| kx-ky, kx-kz",
+                )
+                .default("ortho"),
+            ),
+    );
+    fn preview(
+        spec: &PrimitiveSpec,
+        c: &Ctx,
+        v: &Vol,
+        path: &str,
+        m: Option<Map>,
+    ) -> RhaiResult<()> {
+        let o = spec.parse(m)?;
+        let p = Path::new(path);
+        make_parent(p)?;
+        let r = c.timed("preview", || match o.str("kind").as_deref() {
+            Ok("mip") => preview::depth_mip(v, p),
+            Ok("fourier") => preview::fourier_views(v, p),
+            _ => preview::orthoslices(v, p),
+        });
+        r.map_err(|e| rust_err(&e))?;
+        record_output(c, p);
+        Ok(())
+    }
+    let (s, c) = (spec.clone(), ctx.clone());
+    engine.register_fn("preview", move |v: Vol, p: ImmutableString, m: Map| {
+        preview(&s, &c, &v, &p, Some(m))
+    });
+    let (s, c) = (spec, ctx.clone());
+    engine.register_fn("preview", move |v: Vol, p: ImmutableString| {
+        preview(&s, &c, &v, &p, None)
     });
 }
 

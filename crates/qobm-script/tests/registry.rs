@@ -1,0 +1,183 @@
+//! The registry and the engine agree, and option maps are parsed by the spec.
+
+use std::collections::BTreeSet;
+
+use qobm_core::progress::Job;
+use qobm_script::{ErrorKind, Runtime};
+
+/// Names of the functions registered directly on the engine (not Rhai's packages).
+fn engine_fn_names(rt: &Runtime) -> BTreeSet<String> {
+    rt.engine()
+        .gen_fn_signatures(false)
+        .into_iter()
+        .filter_map(|sig| sig.split('(').next().map(|s| s.trim().to_string()))
+        .collect()
+}
+
+#[test]
+fn every_registered_primitive_is_callable() {
+    let rt = Runtime::new();
+    let names = engine_fn_names(&rt);
+    assert!(
+        rt.registry().len() >= 20,
+        "only {} primitives",
+        rt.registry().len()
+    );
+    for p in rt.registry().iter() {
+        assert!(
+            names.contains(p.name),
+            "primitive '{}' is in the registry but not in the engine",
+            p.name
+        );
+    }
+}
+
+#[test]
+fn every_engine_function_is_in_the_registry() {
+    // Getters (get$x), operators and to_string/to_debug are not primitives; everything
+    // else a script can call must be described in the registry.
+    let rt = Runtime::new();
+    for name in engine_fn_names(&rt) {
+        let is_op = !name
+            .chars()
+            .next()
+            .is_some_and(|c| c.is_alphabetic() || c == '_');
+        if is_op
+            || name.starts_with("get$")
+            || name.starts_with("set$")
+            || name == "to_string"
+            || name == "to_debug"
+        {
+            continue;
+        }
+        assert!(
+            rt.registry().get(&name).is_some(),
+            "engine function '{name}' has no registry entry"
+        );
+    }
+}
+
+#[test]
+fn render_lists_options_with_type_default_and_unit() {
+    let rt = Runtime::new();
+    let text = rt.registry().render();
+    assert!(
+        text.contains("sphere(grid: Grid, opts: Map) -> Volume"),
+        "{text}"
+    );
+    assert!(text.contains("- radius_um: float, required [µm]"), "{text}");
+    assert!(
+        text.contains("- format: \"f32\"|\"u16\" = \"f32\""),
+        "{text}"
+    );
+    assert!(
+        text.contains("- wavelength_um: float = 0.72 [µm]"),
+        "{text}"
+    );
+}
+
+fn run_err(src: &str) -> qobm_script::ScriptError {
+    let mut rt = Runtime::new();
+    rt.run_source("t.rhai", src, &[], &Job::silent())
+        .expect_err("script should fail")
+}
+
+#[test]
+fn unknown_option_key_lists_the_accepted_keys() {
+    let e =
+        run_err("let g = grid([4, 4, 4], [1.0, 1.0, 1.0]);\nlet v = sphere(g, #{ radius: 1.0 });");
+    let msg = e.to_string();
+    assert_eq!((e.line, e.column), (Some(2), Some(9)), "{msg}");
+    assert!(msg.contains("sphere: unknown option 'radius'"), "{msg}");
+    assert!(
+        msg.contains("accepted options: radius_um, dn, center_um"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn wrong_option_type_is_reported_with_expected_and_given_type() {
+    let e = run_err(
+        "let g = grid([4, 4, 4], [1.0, 1.0, 1.0]);\nlet v = sphere(g, #{ radius_um: \"big\" });",
+    );
+    let msg = e.to_string();
+    assert!(
+        msg.contains("option 'radius_um' must be float, got string \"big\""),
+        "{msg}"
+    );
+    let e = run_err("let o = optics(#{ n0: 1.33, na: true });");
+    assert!(
+        e.to_string()
+            .contains("option 'na' must be float, got bool true"),
+        "{e}"
+    );
+    let e = run_err(
+        "let g = grid([4, 4, 4], [1.0, 1.0, 1.0]);\nlet v = crop(zeros(g), #{ z: [0, 1.5] });",
+    );
+    assert!(
+        e.to_string().contains("option 'z' must be [int, int]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn bad_choice_and_missing_required_option() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("v.tif");
+    let src = format!(
+        "let v = zeros(grid([2, 2, 2], [1.0, 1.0, 1.0]));\nsave(v, \"{}\", #{{ format: \"u8\" }});",
+        p.display()
+    );
+    let e = run_err(&src);
+    assert!(
+        e.to_string()
+            .contains("option 'format' = \"u8\" is not one of f32, u16"),
+        "{e}"
+    );
+    assert!(
+        !p.exists(),
+        "nothing may be written when the options are wrong"
+    );
+    let e = run_err("let o = optics(#{ n0: 1.33 });");
+    assert!(
+        e.to_string().contains("missing required option 'na'"),
+        "{e}"
+    );
+}
+
+#[test]
+fn defaults_are_applied() {
+    let mut rt = Runtime::new();
+    let r = rt
+        .run_source(
+            "t.rhai",
+            "optics(#{ n0: 1.33, na: 0.5 }).wavelength_um",
+            &[],
+            &Job::silent(),
+        )
+        .unwrap();
+    assert_eq!(r.value.as_float().unwrap(), 0.72);
+    // integers are accepted where a float is expected
+    let r = rt
+        .run_source(
+            "t.rhai",
+            "optics(#{ n0: 2, na: 1 }).n0",
+            &[],
+            &Job::silent(),
+        )
+        .unwrap();
+    assert_eq!(r.value.as_float().unwrap(), 2.0);
+}
+
+#[test]
+fn rust_errors_keep_their_message() {
+    // Optics::new rejects NA >= n0 with a message naming the field.
+    let e = run_err("let x = 1;\n  let o = optics(#{ n0: 1.0, na: 1.2 });");
+    assert_eq!(e.kind, ErrorKind::Runtime);
+    assert_eq!((e.line, e.column), (Some(2), Some(11)), "{e}");
+    assert!(
+        e.to_string()
+            .contains("invalid na = 1.2: must be below n0 = 1"),
+        "{e}"
+    );
+}
