@@ -211,6 +211,9 @@ pub fn orthoslices_scaled(vol: &Volume<f32>, path: &Path, scaling: Scaling) -> R
     c.save(path)
 }
 
+/// Height in pixels of the depth key under a [`depth_mip`] image.
+pub const DEPTH_KEY: usize = 24;
+
 /// Hue in degrees for depth index `z` of `nz`: red (0°) at the top, violet (270°) deepest.
 pub fn depth_hue(z: usize, nz: usize) -> f64 {
     if nz <= 1 {
@@ -259,7 +262,9 @@ pub fn mip_with_depth(vol: &Volume<f32>) -> (Array2<f32>, Array2<usize>) {
 
 /// Depth-coded maximum-intensity projection (as the seed's Fig. 4): brightness is the
 /// percentile-scaled maximum along z, hue the depth where it occurs ([`depth_hue`]).
-/// Aspect-corrected for dx/dy.
+/// Aspect-corrected for dx/dy. Below the image, a depth key [`DEPTH_KEY`] pixels tall: a
+/// hue bar from the first plane (left) to the last (right), labelled with their depths
+/// in µm (0 and `(nz - 1) dz`).
 pub fn depth_mip(vol: &Volume<f32>, path: &Path) -> Result<()> {
     let [nz, ny, nx] = vol.shape();
     let [_, dy, dx] = vol.grid().voxel_um();
@@ -270,7 +275,26 @@ pub fn depth_mip(vol: &Volume<f32>, path: &Path) -> Result<()> {
         ((nx as f64 * dx * s).round() as usize).max(1),
         ((ny as f64 * dy * s).round() as usize).max(1),
     );
-    let mut c = Canvas::new(w, h, [0; 3]);
+    let mut c = Canvas::new(w, h + DEPTH_KEY, [0; 3]);
+    for ox in 0..w {
+        let hue = if w > 1 {
+            270.0 * ox as f64 / (w - 1) as f64
+        } else {
+            0.0
+        };
+        for oy in h + 2..h + 10 {
+            c.set(ox, oy, hsv(hue, 1.0, 1.0));
+        }
+    }
+    let deepest = label((nz.saturating_sub(1)) as f64 * vol.grid().voxel_um()[0]);
+    text(&mut c, "0", 0, h + 12, [255; 3]);
+    text(
+        &mut c,
+        &deepest,
+        w.saturating_sub(deepest.len() * 8),
+        h + 12,
+        [255; 3],
+    );
     for oy in 0..h {
         let r = ((oy * ny) / h).min(ny - 1);
         for ox in 0..w {
@@ -380,14 +404,14 @@ fn glyph(ch: char) -> Option<[u8; 5]> {
 }
 
 /// Draws `s` with 3x5 glyphs scaled 2x, top-left at (x, y).
-fn text(c: &mut Canvas, s: &str, x: usize, y: usize) {
+fn text(c: &mut Canvas, s: &str, x: usize, y: usize, colour: [u8; 3]) {
     for (i, ch) in s.chars().enumerate() {
         let Some(g) = glyph(ch) else { continue };
         for (r, bits) in g.iter().enumerate() {
             for b in 0..3 {
                 if bits & (4 >> b) != 0 {
                     for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                        c.set(x + i * 8 + b * 2 + dx, y + r * 2 + dy, [0, 0, 0]);
+                        c.set(x + i * 8 + b * 2 + dx, y + r * 2 + dy, colour);
                     }
                 }
             }
@@ -454,11 +478,11 @@ pub fn line_plot_png(x: &[f64], ys: &[&[f64]], path: &Path) -> Result<()> {
         c.set(l, yy, [0; 3]);
         c.set(r, yy, [0; 3]);
     }
-    text(&mut c, &label(x0), l, b + 6);
+    text(&mut c, &label(x0), l, b + 6, [0; 3]);
     let xl = label(x1);
-    text(&mut c, &xl, r.saturating_sub(xl.len() * 8), b + 6);
-    text(&mut c, &label(y1), 2, t);
-    text(&mut c, &label(y0), 2, b - 10);
+    text(&mut c, &xl, r.saturating_sub(xl.len() * 8), b + 6, [0; 3]);
+    text(&mut c, &label(y1), 2, t, [0; 3]);
+    text(&mut c, &label(y0), 2, b - 10, [0; 3]);
     let to_px = |xv: f64, yv: f64| -> (f64, f64) {
         (
             l as f64 + (xv - x0) / (x1 - x0) * (r - l) as f64,

@@ -85,7 +85,13 @@ fn depth_mip_colour_encodes_depth() {
     });
     preview::depth_mip(&v, &p).unwrap();
     let img = rgb(&p);
-    assert_eq!((img.width(), img.height()), (32, 32));
+    assert_eq!(
+        (img.width(), img.height()),
+        (32, 32 + preview::DEPTH_KEY as u32)
+    );
+    // The depth key: red at the left (first plane), violet at the right (last plane).
+    assert!(hue(img.get_pixel(0, 36).0) < 2.0);
+    assert!((hue(img.get_pixel(31, 36).0) - 270.0).abs() < 2.0);
     let (h1, h2) = (hue(img.get_pixel(8, 8).0), hue(img.get_pixel(24, 24).0));
     let (w1, w2) = (preview::depth_hue(2, 16), preview::depth_hue(13, 16));
     assert!((h1 - w1).abs() < 4.0, "shallow blob hue {h1}, want {w1}");

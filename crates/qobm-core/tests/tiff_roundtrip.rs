@@ -265,7 +265,7 @@ with tifffile.TiffFile(sys.argv[1]) as t:
     ij = t.imagej_metadata
     p = t.pages[0]
     xr = p.tags['XResolution'].value
-    print(t.is_bigtiff, a.dtype, a.shape, ij.get('channels', 1), ij.get('slices', 1), ij.get('spacing'), ij.get('unit'), '%.6f' % (xr[1] / xr[0]), p.tags['ResolutionUnit'].value)
+    print(t.is_bigtiff, a.dtype, a.shape, ij.get('channels', 1), ij.get('slices', 1), ij.get('spacing'), ij.get('unit'), '%.6f' % (xr[1] / xr[0]), p.tags['ResolutionUnit'].value, '%.1f' % a.astype('float64').sum(), '%.1f' % a.ravel()[-1])
 "#;
     let out = std::process::Command::new(py)
         .args(["-c", script])
@@ -298,7 +298,7 @@ fn tifffile_reads_qobm_files() {
     // ImageJ axes TZCYX: shape (slices, channels, y, x).
     assert_eq!(
         python_reads(&py, &p),
-        "False float32 (3, 2, 4, 5) 2 3 0.5 micron 0.108000 1"
+        "False float32 (3, 2, 4, 5) 2 3 0.5 micron 0.108000 1 5310.0 118.0"
     );
     let opts = WriteOptions {
         format: PixelFormat::U16,
@@ -308,7 +308,7 @@ fn tifffile_reads_qobm_files() {
     tiff::write(&p, &[&a], &opts).unwrap();
     assert_eq!(
         python_reads(&py, &p),
-        "True uint16 (3, 4, 5) 1 3 0.5 micron 0.108000 1"
+        "True uint16 (3, 4, 5) 1 3 0.5 micron 0.108000 1 1770.0 59.0"
     );
 }
 
