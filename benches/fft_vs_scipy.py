@@ -2,14 +2,16 @@
 """3D FFT benchmark: qobm (Rust, rustfft + rayon) against scipy.fft (pocketfft) in one run.
 
     python3 benches/fft_vs_scipy.py                 # default shapes, 2 threads
-    python3 benches/fft_vs_scipy.py --reps 7 --wait-quiet 1.0 --markdown out.md
+    python3 benches/fft_vs_scipy.py --kind c2c --kind r2c --kind c2r --markdown out.md
 
 For each shape it times, back to back in the same run:
   c2c  qobm fft::fft3 (in place, forward)        vs scipy.fft.fftn(x, workers=2), complex64
   r2c  qobm fft::rfft3 (allocates its output)    vs scipy.fft.rfftn(x, workers=2), float32
   c2r  qobm fft::irfft3 (allocates its output)   vs scipy.fft.irfftn(X, s, workers=2)
-each with warm-up runs, then the median of --reps repetitions (wall clock, and CPU time of
-the whole process as a steadier second measure on a shared machine).
+in --rounds rounds that alternate which side runs first; each round is --warmup untimed runs
+then --reps timed ones. The table gives the median and the minimum over all timed runs
+(wall clock), and the median CPU time of the whole process (all threads) as a second
+measure on a shared machine, with the 1-minute load average during the measurement.
 
 numpy and scipy come from a virtual environment at benches/.venv, created on first use
 (`python3 -m venv benches/.venv && benches/.venv/bin/pip install numpy scipy threadpoolctl`).
@@ -131,7 +133,9 @@ def main() -> int:
                     help="transform kinds (repeatable); default: c2c r2c")
     ap.add_argument("--threads", type=int, default=2, help="qobm threads = scipy workers")
     ap.add_argument("--warmup", type=int, default=2)
-    ap.add_argument("--reps", type=int, default=7)
+    ap.add_argument("--reps", type=int, default=5, help="timed repetitions per round")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="alternating qobm/scipy rounds (each: warm-up + reps)")
     ap.add_argument("--no-build", action="store_true", help="use the existing binary")
     ap.add_argument("--wait-quiet", type=float, metavar="LOAD",
                     help="before each measurement wait until the 1-min load < LOAD")
@@ -180,12 +184,25 @@ def main() -> int:
             if args.wait_quiet is not None:
                 wait_quiet(args.wait_quiet, args.max_wait)
             l0 = loadavg()[0]
-            qw, qc = time_qobm(binary, kind, shape, args.warmup, args.reps, args.threads)
-            sw, sc = time_scipy(kind, shape, args.warmup, args.reps, args.threads)
+            # Rounds alternate which side goes first, so both see the same (shared)
+            # machine on average; the statistics pool the repetitions of all rounds.
+            qw, qc, sw, sc = [], [], [], []
+            for rnd in range(args.rounds):
+                sides = ["qobm", "scipy"] if rnd % 2 == 0 else ["scipy", "qobm"]
+                for side in sides:
+                    if side == "qobm":
+                        w, c = time_qobm(binary, kind, shape, args.warmup, args.reps,
+                                         args.threads)
+                        qw += w
+                        qc += c
+                    else:
+                        w, c = time_scipy(kind, shape, args.warmup, args.reps, args.threads)
+                        sw += w
+                        sc += c
             l1 = loadavg()[0]
             r = dict(shape="x".join(map(str, shape)), kind=kind, qobm_ms=median(qw),
-                     scipy_ms=median(sw), qobm_cpu_ms=median(qc), scipy_cpu_ms=median(sc),
-                     load=(l0 + l1) / 2)
+                     scipy_ms=median(sw), qobm_min_ms=min(qw), scipy_min_ms=min(sw),
+                     qobm_cpu_ms=median(qc), scipy_cpu_ms=median(sc), load=(l0 + l1) / 2)
             r["ratio"] = r["qobm_ms"] / r["scipy_ms"]
             rows.append(r)
             raw.append(dict(r, qobm_times_ms=qw, scipy_times_ms=sw, qobm_cpu=qc, scipy_cpu=sc))
@@ -194,17 +211,18 @@ def main() -> int:
                   f"(load {r['load']:.2f})", file=sys.stderr)
 
     lines = [
-        f"| shape (z×y×x) | transform | qobm ms | scipy ms | qobm/scipy | "
-        f"qobm CPU ms | scipy CPU ms | load avg |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| shape (z×y×x) | transform | qobm ms | scipy ms | qobm/scipy | qobm min | "
+        "scipy min | min ratio | qobm CPU ms | scipy CPU ms | load avg |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     names = {"c2c": "complex64 c2c", "r2c": "float32 r2c", "c2r": "c2r (inverse)"}
     ms = lambda v: f"{v:.1f}" if v >= 10 else f"{v:.2f}"  # noqa: E731
     for r in rows:
         lines.append(
             f"| {r['shape'].replace('x', '×')} | {names[r['kind']]} | {ms(r['qobm_ms'])} | "
-            f"{ms(r['scipy_ms'])} | {r['ratio']:.2f} | {r['qobm_cpu_ms']:.0f} | "
-            f"{r['scipy_cpu_ms']:.0f} | {r['load']:.2f} |")
+            f"{ms(r['scipy_ms'])} | {r['ratio']:.2f} | {ms(r['qobm_min_ms'])} | "
+            f"{ms(r['scipy_min_ms'])} | {r['qobm_min_ms'] / r['scipy_min_ms']:.2f} | "
+            f"{r['qobm_cpu_ms']:.0f} | {r['scipy_cpu_ms']:.0f} | {r['load']:.2f} |")
     table = "\n".join(lines)
     print(table)
     if args.markdown:

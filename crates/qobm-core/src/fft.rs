@@ -4,9 +4,18 @@
 //! * Plans are cached per (length, direction) and shared as `Arc<dyn Fft>`.
 //! * Results are bitwise identical for any `RAYON_NUM_THREADS`: every 1D line is
 //!   transformed by the same plan with the same arithmetic, whichever thread runs it.
+//!   Which lines are batched together depends only on the shape, never on the thread
+//!   count, and the fused paths below give the same bits as one pass per axis.
 //! * Strided axes are gathered in blocks of neighbouring lines (at least [`BLOCK`], about
-//!   256 KiB per block), so each gather reads long contiguous runs; gathered lines are
-//!   padded against 4 KiB cache aliasing. Work buffers are per-thread and reused.
+//!   256 KiB per block) in 8-row tiles, so each gather reads long contiguous runs; gathered
+//!   lines are padded against 4 KiB cache aliasing.
+//! * With at least 4 z-planes, the x and y passes (and rfft3's r2c rows and y pass) run
+//!   plane by plane, so the y pass reads a plane that is still in cache.
+//! * Memory: [`fft3`], [`fft_axes`], [`fft2_planes`] work in place; [`rfft3`]/[`irfft3`]
+//!   allocate only their output (fresh zero pages, advised to use huge pages on Linux).
+//!   Each rayon thread keeps one reusable work buffer (gathered lines + rustfft scratch,
+//!   typically ~260 KiB, at least 16 lines of the longest strided axis).
+//! * Performance against scipy.fft: see `BENCHMARKS.md` (`## 3D FFT`).
 //!
 //! ```
 //! use qobm_core::fft::{self, Direction};

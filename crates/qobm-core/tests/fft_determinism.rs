@@ -110,3 +110,53 @@ fn fused_xy_pass_is_bitwise_identical_to_one_pass_per_axis() {
         }
     }
 }
+
+#[test]
+fn fused_real_transforms_are_bitwise_identical_to_one_pass_per_axis() {
+    // rfft3/irfft3 fuse the r2c (c2r) rows with the y pass per plane; compare bit for bit
+    // with the unfused sequence built from the public plan cache and fft_axis_raw.
+    for (i, &sh) in SHAPES.iter().enumerate() {
+        let [nz, ny, nx] = sh;
+        let nh = nx / 2 + 1;
+        let x = input(sh, 800 + i as u64).map(|v| v.re);
+        let (r2c, c2r) = fft::planner().plan_real(nx);
+        let mut want = Array3::<C32>::zeros((nz, ny, nh));
+        let mut scratch = vec![C32::default(); r2c.get_scratch_len().max(c2r.get_scratch_len())];
+        for (mut d, s) in want.rows_mut().into_iter().zip(x.rows()) {
+            let mut row = s.to_vec();
+            r2c.process_with_scratch(&mut row, d.as_slice_mut().expect("row"), &mut scratch)
+                .expect("r2c lengths");
+        }
+        let buf = want.as_slice_mut().expect("standard layout");
+        fft::fft_axis_raw(buf, [nz, ny, nh], 1, Direction::Forward);
+        fft::fft_axis_raw(buf, [nz, ny, nh], 0, Direction::Forward);
+        let got = fft::rfft3(x.view());
+        assert!(
+            bits_c(&got) == bits_c(&want),
+            "rfft3 {sh:?}: fused != separate"
+        );
+
+        let mut spec = got.clone();
+        let buf = spec.as_slice_mut().expect("standard layout");
+        fft::fft_axis_raw(buf, [nz, ny, nh], 0, Direction::Inverse);
+        fft::fft_axis_raw(buf, [nz, ny, nh], 1, Direction::Inverse);
+        let s = 1.0 / (nz * ny * nx) as f32;
+        let mut back = Array3::<f32>::zeros((nz, ny, nx));
+        for (mut d, mut row) in back.rows_mut().into_iter().zip(spec.rows_mut()) {
+            let row = row.as_slice_mut().expect("row");
+            row[0].im = 0.0;
+            if nx % 2 == 0 {
+                row[nh - 1].im = 0.0;
+            }
+            let d = d.as_slice_mut().expect("row");
+            c2r.process_with_scratch(row, d, &mut scratch)
+                .expect("c2r lengths");
+            d.iter_mut().for_each(|v| *v *= s);
+        }
+        let got_back = fft::irfft3(got, nx);
+        assert!(
+            bits_r(&got_back) == bits_r(&back),
+            "irfft3 {sh:?}: fused != separate"
+        );
+    }
+}
