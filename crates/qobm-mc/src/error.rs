@@ -24,7 +24,10 @@ pub enum McError {
     },
     /// An error from qobm-core (grid, optics, cancellation, I/O).
     #[error(transparent)]
-    Core(#[from] qobm_core::CoreError),
+    Core(Box<qobm_core::CoreError>),
+    /// An error from qobm-optics (building the Source).
+    #[error(transparent)]
+    Optics(Box<qobm_optics::OpticsError>),
     /// An I/O error on a named file (cache entries).
     #[error("{path}: {source}")]
     Io {
@@ -53,3 +56,15 @@ impl McError {
 
 /// Result alias for this crate.
 pub type Result<T, E = McError> = std::result::Result<T, E>;
+
+impl From<qobm_core::CoreError> for McError {
+    fn from(e: qobm_core::CoreError) -> Self {
+        McError::Core(Box::new(e))
+    }
+}
+
+impl From<qobm_optics::OpticsError> for McError {
+    fn from(e: qobm_optics::OpticsError) -> Self {
+        McError::Optics(Box::new(e))
+    }
+}

@@ -28,15 +28,23 @@
 
 #![warn(missing_docs)]
 
+mod cache;
 mod error;
+mod geometry;
 mod medium;
 mod slab;
+mod source;
 mod stats;
 mod transport;
 
+pub use cache::{cache_dir, CODE_VERSION};
 pub use error::{McError, Result};
+pub use geometry::{Fibre, Tissue};
 pub use medium::{Layer, Stack};
 pub use slab::{run_slab, SlabOptions, SlabResult, SLAB_BATCH};
+pub use source::{
+    mc_source, McMethod, McSourceOptions, McSourceResult, McStats, StopReason, Visitation,
+};
 pub use stats::Estimate;
 pub use transport::{ROULETTE_CHANCE, ROULETTE_THRESHOLD};
 
