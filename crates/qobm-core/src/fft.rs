@@ -489,17 +489,51 @@ fn advise_huge_pages(p: *mut u8, len: usize) {
 /// and arithmetic either way, so results do not depend on the schedule.
 pub fn rfft3(a: ArrayView3<f32>) -> Array3<C32> {
     let (nz, ny, nx) = a.dim();
+    let mut out = zeroed_output::<C32>((nz, ny, nx / 2 + 1));
+    rfft3_into(a, &mut out);
+    out
+}
+
+/// [`rfft3`] into an existing `[nz, ny, nx/2 + 1]` array, every element of which is
+/// overwritten, so an iterative solver can reuse one spectrum buffer: allocates nothing of
+/// volume size (unless `out` is not in standard layout; it is then replaced by one that is).
+/// Same bits as [`rfft3`].
+///
+/// ```
+/// use qobm_core::fft;
+/// let x = ndarray::Array3::<f32>::from_elem((2, 3, 8), 1.0);
+/// let mut spec = fft::rfft3(x.view()); // allocate once ...
+/// let mut back = ndarray::Array3::<f32>::zeros((2, 3, 8));
+/// for _ in 0..3 {
+///     fft::rfft3_into(x.view(), &mut spec); // ... then reuse
+///     assert!((spec[[0, 0, 0]].re - 48.0).abs() < 1e-4); // DC = sum of 48 ones
+///     fft::irfft3_into(&mut spec, &mut back); // spec is scratch from here on
+///     assert!((back[[1, 2, 7]] - 1.0).abs() < 1e-6);
+/// }
+/// ```
+///
+/// # Panics
+/// If `out` does not have the shape `[nz, ny, nx/2 + 1]` of `a`'s spectrum.
+pub fn rfft3_into(a: ArrayView3<f32>, out: &mut Array3<C32>) {
+    let (nz, ny, nx) = a.dim();
     let nh = nx / 2 + 1;
-    let mut out = zeroed_output::<C32>((nz, ny, nh));
+    assert_eq!(
+        out.dim(),
+        (nz, ny, nh),
+        "rfft3_into: output must be [nz, ny, nx/2+1]"
+    );
     if a.is_empty() {
-        return out;
+        return;
+    }
+    if !out.is_standard_layout() {
+        *out = zeroed_output((nz, ny, nh));
     }
     let a = a.as_standard_layout();
     let src = a.as_slice().unwrap_or(&[]);
     let (r2c, _) = planner().plan_real(nx);
     let rs = r2c.get_scratch_len();
     let Some(dst) = out.as_slice_mut() else {
-        return out;
+        return;
     };
     // One r2c row: realfft overwrites its input, so the row is copied first.
     let row_r2c = |row: &mut [f32], d: &mut [C32], s: &[f32], scratch: &mut [C32]| {
@@ -549,7 +583,6 @@ pub fn rfft3(a: ArrayView3<f32>) -> Array3<C32> {
         fft_axis_raw(dst, [nz, ny, nh], 1, Direction::Forward);
     }
     fft_axis_raw(dst, [nz, ny, nh], 0, Direction::Forward);
-    out
 }
 
 /// Inverse of [`rfft3`]: `[nz, ny, nx/2 + 1]` spectrum to a real `[nz, ny, nx]` volume,
@@ -558,16 +591,39 @@ pub fn irfft3(mut spec: Array3<C32>, nx: usize) -> Array3<f32> {
     let (nz, ny, nh) = spec.dim();
     assert_eq!(nh, nx / 2 + 1, "spectrum width must be nx/2+1");
     let mut out = zeroed_output::<f32>((nz, ny, nx));
-    let buf = as_slice(&mut spec);
+    irfft3_into(&mut spec, &mut out);
+    out
+}
+
+/// [`irfft3`] into an existing real `[nz, ny, nx]` array (every element overwritten; `nx`
+/// is taken from it), using `spec` as scratch (its contents are destroyed). Allocates
+/// nothing of volume size unless an argument is not in standard layout. Same bits as
+/// [`irfft3`].
+///
+/// # Panics
+/// If `spec` is not `[nz, ny, nx/2 + 1]` for `out`'s `[nz, ny, nx]`.
+pub fn irfft3_into(spec: &mut Array3<C32>, out: &mut Array3<f32>) {
+    let (nz, ny, nh) = spec.dim();
+    let (oz, oy, nx) = out.dim();
+    assert!(
+        oz == nz && oy == ny && nh == nx / 2 + 1,
+        "irfft3_into: spectrum {:?} does not match output {:?}",
+        spec.dim(),
+        out.dim()
+    );
+    if !out.is_standard_layout() {
+        *out = zeroed_output((nz, ny, nx));
+    }
+    let buf = as_slice(spec);
     if buf.is_empty() {
-        return out;
+        return;
     }
     fft_axis_raw(buf, [nz, ny, nh], 0, Direction::Inverse);
     let (_, c2r) = planner().plan_real(nx);
     let cs = c2r.get_scratch_len();
     let s = 1.0 / (nz * ny * nx) as f32;
     let Some(dst) = out.as_slice_mut() else {
-        return out;
+        return;
     };
     let row_c2r = |d: &mut [f32], row: &mut [C32], scratch: &mut [C32]| {
         // c2r needs a real DC (and Nyquist for even nx); for a Hermitian spectrum they
@@ -618,7 +674,6 @@ pub fn irfft3(mut spec: Array3<C32>, nx: usize) -> Array3<f32> {
                 });
             });
     }
-    out
 }
 
 /// Complex forward 3D FFT of a real volume (allocates the complex copy).

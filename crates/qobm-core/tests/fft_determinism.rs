@@ -160,3 +160,46 @@ fn fused_real_transforms_are_bitwise_identical_to_one_pass_per_axis() {
         );
     }
 }
+
+#[test]
+fn into_variants_overwrite_reused_buffers_with_the_same_bits() {
+    use ndarray::ShapeBuilder;
+    for (i, &sh) in SHAPES.iter().chain(&[[2, 5, 7], [3, 1, 8]]).enumerate() {
+        let [nz, ny, nx] = sh;
+        let x = input(sh, 900 + i as u64).map(|v| v.re);
+        let want = fft::rfft3(x.view());
+        // A dirty buffer (NaN everywhere) must be fully overwritten.
+        let mut spec = Array3::from_elem((nz, ny, nx / 2 + 1), C32::new(f32::NAN, f32::NAN));
+        fft::rfft3_into(x.view(), &mut spec);
+        assert!(bits_c(&spec) == bits_c(&want), "rfft3_into {sh:?}");
+        // A Fortran-order buffer is replaced by a standard one with the same values.
+        let mut spec_f = Array3::<C32>::zeros((nz, ny, nx / 2 + 1).f());
+        fft::rfft3_into(x.view(), &mut spec_f);
+        assert!(
+            bits_c(&spec_f) == bits_c(&want),
+            "rfft3_into F-order {sh:?}"
+        );
+
+        let back = fft::irfft3(want.clone(), nx);
+        let mut out = Array3::from_elem((nz, ny, nx), f32::NAN);
+        let mut scratch = want.clone();
+        fft::irfft3_into(&mut scratch, &mut out);
+        assert!(bits_r(&out) == bits_r(&back), "irfft3_into {sh:?}");
+    }
+}
+
+#[test]
+#[should_panic(expected = "rfft3_into: output must be")]
+fn rfft3_into_rejects_a_wrong_output_shape() {
+    let x = Array3::<f32>::zeros((2, 3, 8));
+    let mut out = Array3::<C32>::zeros((2, 3, 4));
+    fft::rfft3_into(x.view(), &mut out);
+}
+
+#[test]
+#[should_panic(expected = "irfft3_into: spectrum")]
+fn irfft3_into_rejects_a_mismatched_spectrum() {
+    let mut spec = Array3::<C32>::zeros((2, 3, 5));
+    let mut out = Array3::<f32>::zeros((2, 3, 7));
+    fft::irfft3_into(&mut spec, &mut out);
+}
