@@ -10,8 +10,9 @@
 //! "median_ms":..,"min_ms":..,"times_ms":[..]}`. Kinds: `c2c` (in-place forward
 //! [`fft::fft3`] on complex64 data; the input is restored between repetitions, untimed),
 //! `r2c` ([`fft::rfft3`], allocates its `[z, y, x/2+1]` output like numpy does),
+//! `r2c_into` ([`fft::rfft3_into`], reusing one output buffer),
 //! `c2r` ([`fft::irfft3`] of an r2c spectrum; the clone of the spectrum it consumes
-//! is excluded from the timing).
+//! is excluded from the timing), `ax0`/`ax1`/`ax2` (one unnormalised pass along z/y/x).
 
 use std::time::Instant;
 
@@ -171,6 +172,19 @@ fn time_kind(
                 }
             }
         }
+        "r2c_into" => {
+            let a = Array3::from_shape_vec(dim, noise(n, 3)).map_err(|e| e.to_string())?;
+            let mut s = fft::rfft3(a.view());
+            for r in 0..warmup + reps {
+                let (t, c0) = (Instant::now(), cpu_ms());
+                fft::rfft3_into(a.view(), &mut s);
+                let dt = (t.elapsed().as_secs_f64() * 1e3, cpu_ms() - c0);
+                std::hint::black_box(&s);
+                if r >= warmup {
+                    times.push(dt);
+                }
+            }
+        }
         "c2r" => {
             let a = Array3::from_shape_vec(dim, noise(n, 4)).map_err(|e| e.to_string())?;
             let spec = fft::rfft3(a.view());
@@ -189,7 +203,7 @@ fn time_kind(
         }
         _ => {
             return Err(format!(
-                "unknown kind {kind:?} (c2c, r2c, c2r, ax0, ax1, ax2)"
+                "unknown kind {kind:?} (c2c, r2c, r2c_into, c2r, ax0, ax1, ax2)"
             ))
         }
     }
