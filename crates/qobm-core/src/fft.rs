@@ -715,71 +715,126 @@ pub enum PadMode {
     Reflect,
 }
 
-/// Pads `a` to `shape` (each ≥ the input's), data at the origin (allocates the result).
+/// Pads `a` to `shape` (each ≥ the input's), data at the origin (allocates the result;
+/// also a standard-layout copy of `a` if it is not in standard layout). Parallel over
+/// output planes, row by row. An axis of length 0 has nothing to mirror and is zero-padded
+/// whatever the mode.
+///
+/// # Panics
+/// If `shape` is smaller than `a`'s shape on some axis.
 pub fn pad<T: Copy + Default + Send + Sync>(
     a: ArrayView3<T>,
     shape: [usize; 3],
     mode: PadMode,
 ) -> Array3<T> {
     let (nz, ny, nx) = a.dim();
-    let src = [nz, ny, nx];
+    let src_shape = [nz, ny, nx];
     assert!(
-        (0..3).all(|i| shape[i] >= src[i]),
-        "pad: target shape {shape:?} smaller than {src:?}"
+        (0..3).all(|i| shape[i] >= src_shape[i]),
+        "pad: target shape {shape:?} smaller than {src_shape:?}"
     );
-    let idx = |j: usize, n: usize| -> Option<usize> {
-        if j < n {
-            return Some(j);
-        }
-        match mode {
-            PadMode::Zero => None,
-            PadMode::Reflect => {
-                let period = 2 * n;
-                let m = j % period;
-                Some(if m < n { m } else { period - 1 - m })
-            }
-        }
+    let [oz, oy, ox] = shape;
+    if oz * oy * ox == 0 {
+        return Array3::default((oz, oy, ox));
+    }
+    // Source index of output index j on an axis of n input samples (None: zero).
+    let map = |n_out: usize, n: usize| -> Vec<Option<usize>> {
+        (0..n_out)
+            .map(|j| {
+                if j < n {
+                    Some(j)
+                } else if mode == PadMode::Zero || n == 0 {
+                    None
+                } else {
+                    // numpy 'symmetric': period 2n, mirrored half with the edge repeated.
+                    let m = j % (2 * n);
+                    Some(if m < n { m } else { 2 * n - 1 - m })
+                }
+            })
+            .collect()
     };
-    let mut out = Array3::<T>::default((shape[0], shape[1], shape[2]));
-    out.axis_iter_mut(ndarray::Axis(0))
-        .into_par_iter()
-        .enumerate()
-        .for_each(|(z, mut plane)| {
-            let Some(sz) = idx(z, nz) else { return };
-            for y in 0..shape[1] {
-                let Some(sy) = idx(y, ny) else { continue };
-                for x in 0..shape[2] {
-                    if let Some(sx) = idx(x, nx) {
-                        plane[[y, x]] = a[[sz, sy, sx]];
+    let (mz, my, mx) = (map(oz, nz), map(oy, ny), map(ox, nx));
+    let a = a.as_standard_layout();
+    let src = a.as_slice().unwrap_or(&[]);
+    let mut out = Array3::<T>::uninit((oz, oy, ox));
+    let bytes = oz * oy * ox * std::mem::size_of::<T>();
+    if bytes >= HUGE_MIN {
+        advise_huge_pages(out.as_mut_ptr() as *mut u8, bytes);
+    }
+    if let Some(o) = out.as_slice_mut() {
+        o.par_chunks_mut(oy * ox)
+            .enumerate()
+            .for_each(|(z, plane)| {
+                for (y, row) in plane.chunks_exact_mut(ox).enumerate() {
+                    match (mz[z], my[y]) {
+                        (Some(sz), Some(sy)) => {
+                            let s = &src[(sz * ny + sy) * nx..][..nx];
+                            for (d, &v) in row[..nx].iter_mut().zip(s) {
+                                d.write(v);
+                            }
+                            for (d, m) in row[nx..].iter_mut().zip(&mx[nx..]) {
+                                d.write(m.map_or_else(T::default, |sx| s[sx]));
+                            }
+                        }
+                        _ => row.iter_mut().for_each(|d| {
+                            d.write(T::default());
+                        }),
                     }
                 }
-            }
-        });
-    out
+            });
+    }
+    // SAFETY: the uninit array is in standard layout (freshly made), so as_slice_mut
+    // returned Some and the loop above wrote every one of its oz*oy*ox elements.
+    unsafe { out.assume_init() }
 }
 
 /// The `[0..shape]` corner of `a` (allocates).
+///
+/// # Panics
+/// If `shape` exceeds `a`'s shape on some axis.
 pub fn crop<T: Copy>(a: ArrayView3<T>, shape: [usize; 3]) -> Array3<T> {
     a.slice(ndarray::s![..shape[0], ..shape[1], ..shape[2]])
         .to_owned()
 }
 
+/// Circular shift: `out[i] = a[(i + s) mod n]` on each axis, copied row by row (allocates).
+fn roll3<T: Copy>(a: ArrayView3<T>, s: [usize; 3]) -> Array3<T> {
+    let (nz, ny, nx) = a.dim();
+    if a.is_empty() {
+        return a.to_owned();
+    }
+    let a = a.as_standard_layout();
+    let src = a.as_slice().unwrap_or(&[]);
+    let mut out = Array3::<T>::uninit((nz, ny, nx));
+    let bytes = nz * ny * nx * std::mem::size_of::<T>();
+    if bytes >= HUGE_MIN {
+        advise_huge_pages(out.as_mut_ptr() as *mut u8, bytes);
+    }
+    let k = s[2] % nx;
+    if let Some(o) = out.as_slice_mut() {
+        for (r, row) in o.chunks_exact_mut(nx).enumerate() {
+            let (z, y) = (r / ny, r % ny);
+            let start = (((z + s[0]) % nz) * ny + (y + s[1]) % ny) * nx;
+            let srow = &src[start..start + nx];
+            // out[x] = srow[(x + k) mod nx]
+            for (d, &v) in row.iter_mut().zip(srow[k..].iter().chain(&srow[..k])) {
+                d.write(v);
+            }
+        }
+    }
+    // SAFETY: standard layout (fresh), non-empty: every row of length nx was written.
+    unsafe { out.assume_init() }
+}
+
 /// Moves the zero frequency to the centre (numpy's `fftshift`) on all three axes (allocates).
 pub fn fftshift<T: Copy>(a: ArrayView3<T>) -> Array3<T> {
     let (nz, ny, nx) = a.dim();
-    Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
-        a[[
-            (z + nz - nz / 2) % nz,
-            (y + ny - ny / 2) % ny,
-            (x + nx - nx / 2) % nx,
-        ]]
-    })
+    // numpy: roll by n//2, i.e. out[k] = a[(k - n//2) mod n] = a[(k + n - n//2) mod n].
+    roll3(a, [nz - nz / 2, ny - ny / 2, nx - nx / 2])
 }
 
 /// Inverse of [`fftshift`] (allocates).
 pub fn ifftshift<T: Copy>(a: ArrayView3<T>) -> Array3<T> {
     let (nz, ny, nx) = a.dim();
-    Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
-        a[[(z + nz / 2) % nz, (y + ny / 2) % ny, (x + nx / 2) % nx]]
-    })
+    roll3(a, [nz / 2, ny / 2, nx / 2])
 }

@@ -190,3 +190,63 @@ fn fftshift_is_per_axis_numpy_definition_in_3d() {
         assert_eq!(v, a[[mz[z], my[y], mx[x]]]);
     }
 }
+
+#[test]
+fn pad_and_shifts_accept_non_standard_layouts() {
+    use ndarray::ShapeBuilder;
+    let a = sample([3, 4, 5]);
+    let mut f = Array3::<f32>::zeros((3, 4, 5).f());
+    f.assign(&a);
+    for mode in [PadMode::Zero, PadMode::Reflect] {
+        assert_eq!(
+            fft::pad(f.view(), [5, 6, 11], mode),
+            fft::pad(a.view(), [5, 6, 11], mode)
+        );
+    }
+    assert_eq!(fft::fftshift(f.view()), fft::fftshift(a.view()));
+    assert_eq!(fft::ifftshift(f.view()), fft::ifftshift(a.view()));
+    // A strided view (every other x sample) is shifted as the logical array it is.
+    let wide = sample([3, 4, 10]);
+    let v = wide.slice(ndarray::s![.., .., ..;2]);
+    assert_eq!(fft::fftshift(v), fft::fftshift(v.to_owned().view()));
+    let s = fft::fftshift(v);
+    assert_eq!(s[[1, 2, 2]], v[[0, 0, 0]]); // DC moves to [n/2, n/2, n/2] = [1, 2, 2]
+}
+
+#[test]
+fn pad_of_empty_axis_is_zero_in_both_modes() {
+    let a = Array3::<f32>::zeros((0, 3, 4));
+    for mode in [PadMode::Zero, PadMode::Reflect] {
+        let p = fft::pad(a.view(), [2, 3, 4], mode);
+        assert_eq!(p.shape(), &[2, 3, 4]);
+        assert!(p.iter().all(|&v| v == 0.0));
+        assert_eq!(fft::pad(a.view(), [0, 5, 4], mode).shape(), &[0, 5, 4]);
+    }
+}
+
+#[test]
+fn large_pad_and_shift_match_the_references() {
+    // Outputs >= 4 MiB take the huge-page-advised allocation path.
+    let src = [9, 100, 130];
+    let dst = [20, 256, 256];
+    let a = sample(src);
+    let p = fft::pad(a.view(), dst, PadMode::Reflect);
+    let (iz, iy, ix) = (
+        symmetric_1d(src[0], dst[0]),
+        symmetric_1d(src[1], dst[1]),
+        symmetric_1d(src[2], dst[2]),
+    );
+    for ((z, y, x), &v) in p.indexed_iter() {
+        assert_eq!(v, a[[iz[z], iy[y], ix[x]]], "at {:?}", (z, y, x));
+    }
+    let s = fft::fftshift(p.view());
+    let (mz, my, mx) = (
+        np_fftshift_1d(dst[0]),
+        np_fftshift_1d(dst[1]),
+        np_fftshift_1d(dst[2]),
+    );
+    for ((z, y, x), &v) in s.indexed_iter() {
+        assert_eq!(v, p[[mz[z], my[y], mx[x]]]);
+    }
+    assert_eq!(fft::ifftshift(s.view()), p);
+}
