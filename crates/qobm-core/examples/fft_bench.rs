@@ -12,7 +12,9 @@
 //! `r2c` ([`fft::rfft3`], allocates its `[z, y, x/2+1]` output like numpy does),
 //! `r2c_into` ([`fft::rfft3_into`], reusing one output buffer),
 //! `c2r` ([`fft::irfft3`] of an r2c spectrum; the clone of the spectrum it consumes
-//! is excluded from the timing), `ax0`/`ax1`/`ax2` (one unnormalised pass along z/y/x).
+//! is excluded from the timing), `ax0`/`ax1`/`ax2` (one unnormalised pass along z/y/x),
+//! `pad` ([`fft::pad`] Reflect of f32 data to the next smooth size >= 1.25x per axis),
+//! `fftshift` ([`fft::fftshift`] of complex data).
 
 use std::time::Instant;
 
@@ -185,6 +187,36 @@ fn time_kind(
                 }
             }
         }
+        "pad" => {
+            // Reflect-pad to the next 2·3·5-smooth size >= 1.25x on every axis (f32).
+            let a = Array3::from_shape_vec(dim, noise(n, 6)).map_err(|e| e.to_string())?;
+            let to = sh.map(|v| fft::next_smooth(v + v / 4));
+            for r in 0..warmup + reps {
+                let (t, c0) = (Instant::now(), cpu_ms());
+                let p = fft::pad(a.view(), to, fft::PadMode::Reflect);
+                let dt = (t.elapsed().as_secs_f64() * 1e3, cpu_ms() - c0);
+                std::hint::black_box(&p);
+                drop(p);
+                if r >= warmup {
+                    times.push(dt);
+                }
+            }
+        }
+        "fftshift" => {
+            let a: Array3<C32> = Array3::from_shape_vec(dim, noise(n, 7))
+                .map_err(|e| e.to_string())?
+                .mapv(|v| C32::new(v, -v));
+            for r in 0..warmup + reps {
+                let (t, c0) = (Instant::now(), cpu_ms());
+                let s = fft::fftshift(a.view());
+                let dt = (t.elapsed().as_secs_f64() * 1e3, cpu_ms() - c0);
+                std::hint::black_box(&s);
+                drop(s);
+                if r >= warmup {
+                    times.push(dt);
+                }
+            }
+        }
         "c2r" => {
             let a = Array3::from_shape_vec(dim, noise(n, 4)).map_err(|e| e.to_string())?;
             let spec = fft::rfft3(a.view());
@@ -203,7 +235,7 @@ fn time_kind(
         }
         _ => {
             return Err(format!(
-                "unknown kind {kind:?} (c2c, r2c, r2c_into, c2r, ax0, ax1, ax2)"
+                "unknown kind {kind:?} (c2c, r2c, r2c_into, c2r, ax0, ax1, ax2, pad, fftshift)"
             ))
         }
     }
