@@ -1,0 +1,50 @@
+//! Subcommands, one per file. **To add one** (e.g. `otf`):
+//!
+//! 1. Create `cmd/otf.rs` with
+//!    ```ignore
+//!    /// Arguments of `qobm otf` (the doc comment of each field is its --help text).
+//!    #[derive(clap::Args, Debug)]
+//!    pub struct Args { #[arg(long)] pub out: std::path::PathBuf, /* ... */ }
+//!
+//!    pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
+//!        // long kernels take &g.job (progress bar + Ctrl-C); errors bubble up with
+//!        // context (`.with_context(|| format!("writing {}", path.display()))`).
+//!        Ok(())
+//!    }
+//!    ```
+//! 2. Add one line to the `subcommands!` list below: a doc comment (the one-line help)
+//!    and `Otf => otf,`. Nothing else: the macro declares the module, the clap variant
+//!    and the dispatch.
+//!
+//! Exit codes are the binary's, not the subcommand's: `Ok` → 0, `Err` → 1 (printed with
+//! its cause chain), usage errors → 2 (clap).
+
+macro_rules! subcommands {
+    ($($(#[$doc:meta])* $variant:ident => $module:ident,)*) => {
+        $(pub mod $module;)*
+
+        /// Every subcommand.
+        #[derive(clap::Subcommand, Debug)]
+        pub enum Command {
+            $($(#[$doc])* $variant($module::Args),)*
+        }
+
+        impl Command {
+            /// Runs the chosen subcommand.
+            pub fn run(self, g: &crate::Global) -> anyhow::Result<()> {
+                match self {
+                    $(Command::$variant(a) => $module::run(a, g),)*
+                }
+            }
+        }
+    };
+}
+
+subcommands! {
+    /// Run a Rhai script (protocol) with --set parameters
+    Run => run,
+    /// Show a TIFF file's shape, pixel type, voxel size, min/max/mean and metadata
+    Info => info,
+    /// List every script primitive with its signature, options and doc
+    Primitives => primitives,
+}

@@ -1,0 +1,41 @@
+//! Helpers shared by the CLI tests: run the built `qobm` binary.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The repository root (two levels above this crate).
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// Runs `qobm args...` with logs at error level, returns the output.
+pub fn qobm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_qobm"))
+        .args(args)
+        .env("RUST_LOG", "error")
+        .env_remove("RAYON_NUM_THREADS")
+        .output()
+        .expect("cannot start the qobm binary")
+}
+
+/// Exit code (panics if killed by a signal).
+pub fn code(o: &Output) -> i32 {
+    o.status.code().expect("qobm was killed by a signal")
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Writes a script file into `dir` and returns its path as a string.
+pub fn script(dir: &Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).unwrap();
+    p.display().to_string()
+}
