@@ -49,6 +49,7 @@ struct KeyOpts<'a> {
     method: crate::McMethod,
     rotation_samples: u32,
     mirror: bool,
+    roulette_threshold: f64,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -56,8 +57,9 @@ struct Payload {
     key: String,
     ny: usize,
     nx: usize,
-    flux: Vec<f64>,
-    flux_err: Vec<f64>,
+    /// f64 bit patterns (exact round trip)
+    flux: Vec<u64>,
+    flux_err: Vec<u64>,
     stats: McStats,
 }
 
@@ -93,6 +95,7 @@ pub(crate) fn key(o: &McSourceOptions, grid: &Grid, optics: &Optics) -> Result<S
             method: o.method,
             rotation_samples: o.rotation_samples,
             mirror: o.mirror,
+            roulette_threshold: o.roulette_threshold,
         },
         shape: grid.shape(),
         voxel_um: grid.voxel_um(),
@@ -146,8 +149,13 @@ pub(crate) fn load(
     {
         return bad("key or shape mismatch");
     }
-    let flux = Array2::from_shape_vec((ny, nx), p.flux).ok()?;
-    let err = Array2::from_shape_vec((ny, nx), p.flux_err).ok()?;
+    let flux =
+        Array2::from_shape_vec((ny, nx), p.flux.into_iter().map(f64::from_bits).collect()).ok()?;
+    let err = Array2::from_shape_vec(
+        (ny, nx),
+        p.flux_err.into_iter().map(f64::from_bits).collect(),
+    )
+    .ok()?;
     if flux
         .iter()
         .chain(err.iter())
@@ -177,8 +185,8 @@ pub(crate) fn store(
         key: key.to_string(),
         ny,
         nx,
-        flux: flux.iter().copied().collect(),
-        flux_err: flux_err.iter().copied().collect(),
+        flux: flux.iter().map(|v| v.to_bits()).collect(),
+        flux_err: flux_err.iter().map(|v| v.to_bits()).collect(),
         stats: stats.clone(),
     };
     let payload = serde_json::to_string(&p)

@@ -231,6 +231,8 @@ pub(crate) struct Medium {
     pub layers: Vec<KLayer>,
     /// Number of tissue layers N (layers[1..=N]).
     pub n_layers: usize,
+    /// Russian roulette threshold weight (MCML: 1e-4).
+    pub roulette_w: f64,
 }
 
 impl Medium {
@@ -264,6 +266,7 @@ impl Medium {
         Medium {
             n_layers: s.layers.len(),
             layers,
+            roulette_w: crate::transport::ROULETTE_THRESHOLD,
         }
     }
 }

@@ -102,6 +102,9 @@ pub struct McSourceOptions {
     pub rotation_samples: u32,
     /// Symmetrise S under u_y → −u_y (exact for this scene).
     pub mirror: bool,
+    /// Russian roulette threshold weight (unbiased for any value; MCML uses 1e-4). A higher
+    /// threshold ends long, heavily absorbed paths sooner.
+    pub roulette_threshold: f64,
     /// Forward packets traced for the photon-visitation picture (0: none).
     pub visitation_photons: u64,
     /// Use the result cache.
@@ -135,6 +138,7 @@ impl Default for McSourceOptions {
             method: McMethod::Adjoint,
             rotation_samples: 16,
             mirror: true,
+            roulette_threshold: 1e-2,
             visitation_photons: 0,
             cache: true,
             cache_dir: None,
@@ -441,7 +445,18 @@ impl Scene {
         if (t.n - optics.n0()).abs() > 1e-9 {
             tracing::warn!(tissue_n = t.n, n0 = optics.n0(), "mc_source: tissue index differs from the optics' n0; u is binned with the tissue index");
         }
-        let medium = Medium::from_stack(&stack);
+        if !(o.roulette_threshold.is_finite()
+            && o.roulette_threshold > 0.0
+            && o.roulette_threshold < 1.0)
+        {
+            return Err(McError::invalid(
+                "roulette_threshold",
+                o.roulette_threshold,
+                "must be in (0, 1)",
+            ));
+        }
+        let mut medium = Medium::from_stack(&stack);
+        medium.roulette_w = o.roulette_threshold;
         let fibre = FibreGeom::new(&o.fibre, o.n_above)?;
         let zf = cover + o.depth_um * 1e-4;
         let layer_f = medium.n_layers; // the tissue is the last layer

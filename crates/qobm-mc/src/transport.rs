@@ -264,7 +264,7 @@ pub(crate) fn trace<T: Tally>(m: &Medium, p: &mut Photon, rng: &mut Rng, t: &mut
                 spin(p, l.g, rng);
             }
         }
-        if !p.dead && p.w < ROULETTE_THRESHOLD {
+        if !p.dead && p.w < m.roulette_w {
             // MCML Roulette
             if p.w == 0.0 {
                 p.dead = true;
