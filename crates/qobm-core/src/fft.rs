@@ -677,8 +677,20 @@ pub fn irfft3_into(spec: &mut Array3<C32>, out: &mut Array3<f32>) {
 }
 
 /// Complex forward 3D FFT of a real volume (allocates the complex copy).
+///
+/// The copy is made in parallel into fresh (huge-page advised) memory.
 pub fn fft3_real(a: ArrayView3<f32>) -> Array3<C32> {
-    let mut c = a.map(|&v| C32::new(v, 0.0));
+    let mut c = zeroed_output::<C32>(a.dim());
+    let a = a.as_standard_layout();
+    if let (Some(dst), Some(src)) = (c.as_slice_mut(), a.as_slice()) {
+        dst.par_chunks_mut(1 << 15)
+            .zip(src.par_chunks(1 << 15))
+            .for_each(|(d, s)| {
+                for (o, &v) in d.iter_mut().zip(s) {
+                    o.re = v;
+                }
+            });
+    }
     fft3(&mut c, Direction::Forward);
     c
 }

@@ -349,3 +349,15 @@ fn rfft3_and_irfft3_medium_shapes_against_separable_reference() {
         assert!(e < TOL, "irfft3 {sh:?}: rel L2 error {e:e}");
     }
 }
+
+#[test]
+fn fft3_real_of_a_strided_view_matches_naive() {
+    // Every other x sample of a wider array: a non-contiguous view.
+    let wide = random_f32([3, 5, 14], 95);
+    let v = wide.slice(ndarray::s![.., .., ..;2]);
+    let c = v.map(|&r| C32::new(r, 0.0));
+    let want = naive_dft(c.view(), [true; 3], Direction::Forward);
+    let got = fft::fft3_real(v);
+    let e = rel_l2(got.view(), want.view());
+    assert!(e < TOL, "fft3_real of a strided view: rel L2 error {e:e}");
+}
