@@ -11,8 +11,11 @@
 
 use std::f64::consts::PI;
 
+use std::path::Path;
+
 use ndarray::{Array2, ArrayView2};
-use qobm_core::{fftfreq, Grid, Optics};
+use qobm_core::tiff::{self, WriteOptions};
+use qobm_core::{fftfreq, Grid, Optics, Volume};
 use sha2::{Digest, Sha256};
 
 use crate::{OpticsError, Result};
@@ -500,6 +503,104 @@ impl Source {
         Array2::from_shape_fn((ny, nx), |(y, x)| {
             self.w[[(y + ny - ny / 2) % ny, (x + nx - nx / 2) % nx]]
         })
+    }
+
+    /// Writes `source.tif` (DESIGN.md): a 1-page 32-bit image in fftshift order (DC at
+    /// `[ny/2, nx/2]`). The pixel size is set to the frequency pitch (cycles/µm per
+    /// pixel) and the spatial grid's `dy`, `dx` are stored as `source_dy_um`/`source_dx_um`
+    /// in the ImageJ description so [`Source::read`] can resample exactly. Weights are
+    /// stored as f32.
+    pub fn write(&self, path: &Path) -> Result<()> {
+        let [ny, nx] = self.shape();
+        let [py, px] = self.pitch();
+        let g = Grid::new([1, ny, nx], [1.0, py, px])?;
+        let sh = self.shifted();
+        let vol = Volume::from_vec(g, sh.iter().map(|&v| v as f32).collect())?;
+        let mut opts = WriteOptions::default();
+        opts.extra.insert(
+            "qobm_kind".into(),
+            "source intensity weights S(u), fftshift order".into(),
+        );
+        opts.extra
+            .insert("source_dy_um".into(), format!("{:e}", self.voxel_yx_um[0]));
+        opts.extra
+            .insert("source_dx_um".into(), format!("{:e}", self.voxel_yx_um[1]));
+        tiff::write(path, &[&vol], &opts)?;
+        Ok(())
+    }
+
+    /// Reads `source.tif` (DESIGN.md: 2D, fftshift order, pitch 1/(N·dx)) for `grid`.
+    ///
+    /// The file's spatial pitch comes from `source_dy_um`/`source_dx_um` in its ImageJ
+    /// description when present (files written by [`Source::write`]), otherwise it is taken
+    /// to be `grid`'s. A file on another frequency grid is resampled with a warning. NaN,
+    /// ±Inf or negative pixels, more than one page or an all-zero image are errors naming
+    /// the file.
+    pub fn read(path: &Path, grid: &Grid) -> Result<Source> {
+        let bad = |reason: String| OpticsError::BadSource {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let stack = tiff::read(path)?;
+        if stack.channels.len() != 1 {
+            return Err(bad(format!(
+                "{} channels, a source image has one",
+                stack.channels.len()
+            )));
+        }
+        let vol = &stack.channels[0];
+        let [nz, ny, nx] = vol.shape();
+        if nz != 1 {
+            return Err(bad(format!("{nz} pages, a source image has one")));
+        }
+        let data = vol.view();
+        if let Some(((_, y, x), v)) = data
+            .indexed_iter()
+            .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
+        {
+            return Err(bad(format!(
+                "pixel [{y}, {x}] (fftshift order) is {v}: source weights must be finite and >= 0"
+            )));
+        }
+        if data.iter().all(|v| *v == 0.0) {
+            return Err(bad("all pixels are zero".into()));
+        }
+        let meta = stack
+            .description
+            .as_deref()
+            .and_then(tiff::ImageJMeta::parse);
+        let key = |k: &str| -> Result<Option<f64>> {
+            match meta.as_ref().and_then(|m| m.extra.get(k)) {
+                None => Ok(None),
+                Some(s) => s
+                    .trim()
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite() && *v > 0.0)
+                    .map(Some)
+                    .ok_or_else(|| bad(format!("{k} = {s:?} is not a positive number"))),
+            }
+        };
+        let v = grid.voxel_um();
+        let dy = key("source_dy_um")?.unwrap_or(v[1]);
+        let dx = key("source_dx_um")?.unwrap_or(v[2]);
+        // ifftshift: FFT-order index i holds shifted pixel (i + n/2) mod n
+        let w = Array2::from_shape_fn((ny, nx), |(iy, ix)| {
+            data[[0, (iy + ny / 2) % ny, (ix + nx / 2) % nx]] as f64
+        });
+        let src = Source {
+            voxel_yx_um: [dy, dx],
+            w,
+        };
+        if src.matches(grid) {
+            return Ok(src);
+        }
+        tracing::warn!(
+            file = %path.display(), file_shape = ?[ny, nx], file_voxel_yx_um = ?[dy, dx],
+            grid_shape = ?grid.shape(), grid_voxel_um = ?v,
+            "source file is on another frequency grid: resampling it bilinearly"
+        );
+        src.resampled(grid)
     }
 
     /// A SHA-256 of shape, pitch and weights (bit patterns): the source's identity in the

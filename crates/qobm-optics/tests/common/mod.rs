@@ -178,3 +178,29 @@ pub fn i0(grid: &Grid, optics: &Optics, w: &Array2<f64>) -> f64 {
         .map(|(_, v)| *v)
         .sum()
 }
+
+/// Runs `f` with a tracing subscriber that captures WARN+ output; returns (result, log).
+pub fn capture_warnings<R>(f: impl FnOnce() -> R) -> (R, String) {
+    use std::sync::{Arc, Mutex};
+    #[derive(Clone, Default)]
+    struct Buf(Arc<Mutex<Vec<u8>>>);
+    impl std::io::Write for Buf {
+        fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+            self.0.lock().unwrap().extend_from_slice(b);
+            Ok(b.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+    let buf = Buf::default();
+    let b2 = buf.clone();
+    let sub = tracing_subscriber::fmt()
+        .with_max_level(tracing::Level::WARN)
+        .with_ansi(false)
+        .with_writer(move || b2.clone())
+        .finish();
+    let r = tracing::subscriber::with_default(sub, f);
+    let log = String::from_utf8_lossy(&buf.0.lock().unwrap()).to_string();
+    (r, log)
+}
