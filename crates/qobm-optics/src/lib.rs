@@ -8,6 +8,7 @@
 //! * [`Pupil`] — the binary NA disc;
 //! * [`otf2d`] (seed Eq. 9) and [`otf3d`] (the non-paraxial first-Born 3D OTF, fast and
 //!   reference evaluations) with [`Otf::apply`], the first-Born forward model;
+//! * [`OtfCache`] / [`otf3d_cached`] — a content-addressed on-disk OTF cache;
 //! * [`focal_shift`] — the in-sample focal step of a stage step across an index mismatch.
 //!
 //! ```
@@ -26,12 +27,14 @@
 
 #![warn(missing_docs)]
 
+mod cache;
 mod error;
 mod focal;
 mod otf;
 mod pupil;
 mod source;
 
+pub use cache::{otf3d_cached, OtfCache, OTF_CODE_VERSION};
 pub use error::{OpticsError, Result};
 pub use focal::{focal_shift, FocalShift};
 pub use otf::{
