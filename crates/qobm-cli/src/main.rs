@@ -3,6 +3,10 @@
 //!
 //! Exit codes: 0 success, 1 failure (the error and its causes on stderr), 2 usage error.
 //! Logs go to stderr (`-v` more, `-q` only errors; `RUST_LOG` overrides).
+//!
+//! The workspace-level end-to-end tests (scripts, exit codes, `info`, `primitives`,
+//! Ctrl-C) are this crate's integration tests, `tests/cli_*.rs`; see `tests/README.md`
+//! at the repository root.
 
 use std::io::IsTerminal;
 use std::process::ExitCode;

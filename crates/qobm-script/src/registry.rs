@@ -398,6 +398,23 @@ impl Opts {
         let a = self.values.get(key)?.clone().into_array().ok()?;
         Some([a.first()?.as_int().ok()?, a.get(1)?.as_int().ok()?])
     }
+    /// An `Any` option holding a custom type (e.g. a `Source`), if given; an error naming
+    /// the option if it holds another type.
+    pub fn cast<T: Clone + Send + Sync + 'static>(&self, key: &str) -> RhaiResult<Option<T>> {
+        match self.values.get(key) {
+            None => Ok(None),
+            Some(v) => v.clone().try_cast::<T>().map(Some).ok_or_else(|| {
+                let want = std::any::type_name::<T>();
+                let want = want.rsplit("::").next().unwrap_or(want);
+                format!(
+                    "{}: option '{key}' must be {want}, got {}",
+                    self.primitive,
+                    describe(v)
+                )
+                .into()
+            }),
+        }
+    }
     /// A `FloatList` or `Vec3` option, if given.
     pub fn floats(&self, key: &str) -> Option<Vec<f64>> {
         let a = self.values.get(key)?.clone().into_array().ok()?;

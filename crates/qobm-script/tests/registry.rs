@@ -181,3 +181,27 @@ fn rust_errors_keep_their_message() {
         "{e}"
     );
 }
+
+#[test]
+fn any_options_cast_to_custom_types() {
+    use qobm_script::{OptType, OptionSpec, PrimitiveSpec};
+    let spec = PrimitiveSpec::new("p", "p(opts: Map)", "test").option(OptionSpec::new(
+        "grid",
+        OptType::Any("Grid"),
+        "a grid",
+    ));
+    let g = qobm_core::Grid::new([1, 2, 3], [1.0, 1.0, 1.0]).unwrap();
+    let mut m = rhai::Map::new();
+    m.insert("grid".into(), rhai::Dynamic::from(g));
+    let o = spec.parse(Some(m)).unwrap();
+    assert_eq!(o.cast::<qobm_core::Grid>("grid").unwrap(), Some(g));
+    let err = o.cast::<qobm_core::Optics>("grid").unwrap_err().to_string();
+    assert!(err.contains("option 'grid' must be Optics"), "{err}");
+    assert_eq!(
+        spec.parse(None)
+            .unwrap()
+            .cast::<qobm_core::Grid>("grid")
+            .unwrap(),
+        None
+    );
+}
