@@ -104,7 +104,10 @@ pub fn planner() -> &'static Planner {
 /// Raw pointer that may cross threads; every user touches disjoint elements.
 #[derive(Clone, Copy)]
 struct SyncPtr(*mut C32);
+// SAFETY: the pointer is only dereferenced inside `Gather::run`, whose callers guarantee
+// that concurrent users own disjoint elements of a buffer that outlives the parallel loop.
 unsafe impl Send for SyncPtr {}
+// SAFETY: as for Send: shared copies never touch the same element.
 unsafe impl Sync for SyncPtr {}
 
 /// 1D transforms along `axis` (0 = z, 1 = y, 2 = x) of a C-order `[nz, ny, nx]` buffer,
