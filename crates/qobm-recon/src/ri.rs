@@ -71,3 +71,45 @@ pub fn dn_from_v(v: f64, optics: &Optics) -> Option<f64> {
     let n2 = optics.n0() * optics.n0() - v / (k0 * k0);
     (n2 >= 0.0).then(|| n2.sqrt() - optics.n0())
 }
+
+/// Largest phase delay k0·|∫Δn dz| (rad) through a column above which [`born_warnings`]
+/// flags a reconstruction as beyond the first-Born regime the OTF assumes.
+pub const BORN_PHASE_LIMIT_RAD: f64 = std::f64::consts::FRAC_PI_4;
+
+/// Warnings (also logged) when a Δn reconstruction looks beyond first Born: the largest
+/// column phase delay k0·|∫Δn dz| exceeds [`BORN_PHASE_LIMIT_RAD`]. Empty when fine.
+pub fn born_warnings(
+    dn: ndarray::ArrayView3<f32>,
+    grid: &qobm_core::Grid,
+    optics: &Optics,
+) -> Vec<String> {
+    let dz = grid.voxel_um()[0];
+    let k0 = optics.k0();
+    let (_, ny, nx) = dn.dim();
+    let mut worst = (0f64, 0usize, 0usize);
+    for y in 0..ny {
+        for x in 0..nx {
+            let p = (k0
+                * dz
+                * dn.slice(ndarray::s![.., y, x])
+                    .iter()
+                    .map(|&v| v as f64)
+                    .sum::<f64>())
+            .abs();
+            if p > worst.0 {
+                worst = (p, y, x);
+            }
+        }
+    }
+    let mut w = Vec::new();
+    if worst.0 > BORN_PHASE_LIMIT_RAD {
+        let msg = format!(
+            "beyond first Born: phase delay k0·∫Δn dz = {:.2} rad at (y, x) = ({}, {}) exceeds {:.2} rad; \
+             linear inversion underestimates strong objects (multiple scattering, lensing)",
+            worst.0, worst.1, worst.2, BORN_PHASE_LIMIT_RAD
+        );
+        tracing::warn!("{msg}");
+        w.push(msg);
+    }
+    w
+}

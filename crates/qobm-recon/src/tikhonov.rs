@@ -215,7 +215,7 @@ impl TikhonovPlan {
         let mut specs = Vec::with_capacity(data.len());
         for d in data {
             job.check()?;
-            let padded = fft::pad(d.view(), self.pad_shape, self.pad_mode);
+            let padded = pad_data(d.view(), self.pad_shape, self.pad_mode);
             specs.push(fft::rfft3(padded.view()));
             drop(padded);
             job.inc(1);
@@ -303,12 +303,15 @@ impl TikhonovPlan {
                 Ok(mk(a, Vec::new()))
             }
             Alpha::Gcv => {
+                // GCV restricted to the OTF's support (Σ|T|² > SUPPORT_REL·max): outside it the
+                // residual does not depend on α and the influence matrix is 0, and counting
+                // those samples makes the GCV denominator ≈ 1, so its minimum runs to α → 0.
                 let h = Histogram::new(self, sp);
-                let n = self.pad_shape.iter().product::<usize>() as f64;
-                let m = n * self.half.len() as f64;
+                let e_in = sp.energy - sp.noise_sum;
+                let m = h.count * self.half.len() as f64;
                 let f = |a: f64| {
                     let (fit, tr) = h.fit_and_trace(a);
-                    let resid = ((sp.energy - fit) / n).max(0.0);
+                    let resid = (e_in - fit).max(0.0);
                     let den = 1.0 - tr / m;
                     (resid / m) / (den * den)
                 };
@@ -331,10 +334,11 @@ impl TikhonovPlan {
                         "no frequencies outside the OTF support to measure the noise",
                     ));
                 }
+                // Over the support: residual energy = τ × the noise energy expected there.
                 let h = Histogram::new(self, sp);
-                let n_full = self.pad_shape.iter().product::<usize>() as f64;
-                let target = tau * n_full * noise_power;
-                let g = |a: f64| (sp.energy - h.fit_and_trace(a).0) / target;
+                let target = tau * h.count * noise_power;
+                let e_in = sp.energy - sp.noise_sum;
+                let g = |a: f64| (e_in - h.fit_and_trace(a).0) / target;
                 let (lo, hi) = (self.s_max * 1e-10, self.s_max * 10.0);
                 let mut curve = Vec::new();
                 let (mut l, mut u) = (lo.ln(), hi.ln());
@@ -433,6 +437,31 @@ impl TikhonovPlan {
     }
 }
 
+/// Pads a data stack to the OTF grid, data at the origin. `PadMode::Reflect` mirrors along
+/// z only (an opposed pair's PSF is even in z, so a mirrored object gives mirrored data) and
+/// zero-pads laterally (the difference signal is odd along the shear, so a lateral mirror
+/// would flip its sign); `PadMode::Zero` zero-pads every axis.
+pub(crate) fn pad_data(d: ArrayView3<f32>, shape: [usize; 3], mode: PadMode) -> Array3<f32> {
+    match mode {
+        PadMode::Zero => fft::pad(d, shape, PadMode::Zero),
+        _ => {
+            let (nz, ny, nx) = d.dim();
+            let mut out = Array3::<f32>::zeros((shape[0], shape[1], shape[2]));
+            out.axis_iter_mut(ndarray::Axis(0))
+                .into_par_iter()
+                .enumerate()
+                .for_each(|(z, mut plane)| {
+                    let m = z % (2 * nz);
+                    let sz = if m < nz { m } else { 2 * nz - 1 - m };
+                    plane
+                        .slice_mut(s![..ny, ..nx])
+                        .assign(&d.slice(s![sz, .., ..]));
+                });
+            out
+        }
+    }
+}
+
 /// max |T(q) − conj T(−q)| / max |T| (0 for a Hermitian array).
 pub(crate) fn hermitian_deviation(t: &ArrayView3<C32>) -> f64 {
     let [nz, ny, nx] = shape3(t);
@@ -466,10 +495,12 @@ pub(crate) fn hermitian_deviation(t: &ArrayView3<C32>) -> f64 {
 struct Histogram {
     /// (S at bin centre, Σ w·B, Σ w) per bin.
     bins: Vec<(f64, f64, f64)>,
+    /// Σ w over the support (number of full-spectrum frequencies in it).
+    count: f64,
 }
 
 const BINS_PER_DECADE: f64 = 200.0;
-const DECADES: f64 = 14.0;
+const DECADES: f64 = 5.0;
 
 impl Histogram {
     fn new(plan: &TikhonovPlan, sp: &Spectra) -> Histogram {
@@ -480,8 +511,9 @@ impl Histogram {
         let ph = px / 2 + 1;
         let ss = plan.s.as_slice().unwrap_or(&[]);
         let bs = sp.b.as_slice().unwrap_or(&[]);
+        let thr = plan.support_rel * plan.s_max;
         let bin_of = |s: f64| -> Option<usize> {
-            if s <= 0.0 {
+            if s <= thr {
                 return None;
             }
             let l = s.log10();
@@ -520,7 +552,8 @@ impl Histogram {
             }
         }
         bins.retain(|b| b.2 > 0.0);
-        Histogram { bins }
+        let count = bins.iter().map(|b| b.2).sum();
+        Histogram { bins, count }
     }
 
     /// (Σ w·B(S + 2α)/(S + α)², Σ w·S/(S + α)): the fitted energy removed from the

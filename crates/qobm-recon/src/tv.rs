@@ -36,10 +36,10 @@ pub enum Constraint {
 /// Options of [`tv`].
 #[derive(Debug, Clone)]
 pub struct TvOptions {
-    /// TV weight λ (relative to the data term normalised by max Σ|T|²), in units of the
-    /// reconstructed quantity⁻¹… practically: 1e-4 – 1e-2 for Δn targets.
+    /// TV weight λ (the data term is normalised by max Σ|T|²); default 3e-5, tuned on a
+    /// 3 µm Δn 0.01 bead (first-Born data, Δn target) — not an automatic choice.
     pub lambda: f64,
-    /// ADMM penalty ρ (same normalisation); 0 = automatic (10·λ / typical |∇x|).
+    /// ADMM penalty ρ (same normalisation), default 0.1; 0 = 10·λ / rms|∇x| of the warm start.
     pub rho: f64,
     /// Iteration cap.
     pub max_iter: usize,
@@ -58,9 +58,9 @@ pub struct TvOptions {
 impl Default for TvOptions {
     fn default() -> Self {
         TvOptions {
-            lambda: 1e-3,
-            rho: 0.0,
-            max_iter: 60,
+            lambda: 3e-5,
+            rho: 0.1,
+            max_iter: 80,
             tol: 2e-3,
             isotropic: true,
             constraint: Constraint::NonNegative,
