@@ -47,4 +47,6 @@ subcommands! {
     Info => info,
     /// List every script primitive with its signature, options and doc
     Primitives => primitives,
+    /// Monte Carlo: MCML slab validation (`mc slab`) and the qOBM source S(u) (`mc source`)
+    Mc => mc,
 }

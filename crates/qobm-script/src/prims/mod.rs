@@ -49,6 +49,7 @@ use rhai::Engine;
 use crate::{Ctx, Registry};
 
 pub mod core;
+pub mod mc;
 
 /// A module's registration function.
 pub type RegisterFn = fn(&mut Engine, &mut Registry, &Ctx);
@@ -58,7 +59,7 @@ pub const MODULES: &[(&str, RegisterFn)] = &[
     ("core", core::register),
     // ("optics", optics::register),
     // ("sim", sim::register),
-    // ("mc", mc::register),
+    ("mc", mc::register),
     // ("recon", recon::register),
 ];
 
