@@ -8,7 +8,8 @@
 let out = param("out", "out/fft_roundtrip");
 
 let g = grid([24, 40, 60], [0.5, 0.108, 0.108]);       // 2·3·5-smooth, not powers of two
-let v = sphere(g, #{ radius_um: 1.5, dn: 0.01 });
+// a bead on seeded white noise: every frequency of the grid carries signal
+let v = sphere(g, #{ radius_um: 1.5, dn: 0.01 }) + noise(g, #{ sigma: 0.001, seed: 1 });
 
 let spec = fft(v);
 let back = real(ifft(spec));

@@ -204,3 +204,72 @@ fn sha256_matches_the_fips_test_vector() {
         "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
     );
 }
+
+#[test]
+fn noise_is_seeded_gaussian_and_thread_count_independent() {
+    let src = "let v = noise(grid([16, 32, 32], [1.0, 1.0, 1.0]), #{ sigma: 2.0, seed: 7 }); v";
+    let run = |threads: usize| -> Vol {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut rt = Runtime::new();
+            let r = rt.run_source("n.rhai", src, &[], &Job::silent()).unwrap();
+            assert_eq!(r.provenance.seeds["noise[0]"], 7);
+            r.value.cast::<Vol>()
+        })
+    };
+    let a = run(1);
+    let b = run(3);
+    assert_eq!(a.view(), b.view(), "noise depends on the thread count");
+    let s = qobm_script::stats::stats(a.view());
+    // 16384 samples: the sample mean has std 2/128 = 0.016, the sample std about 0.011
+    assert!(s.mean.abs() < 0.08, "mean {}", s.mean);
+    assert!((s.std - 2.0).abs() < 0.06, "std {}", s.std);
+    let mut rt = Runtime::new();
+    let other = rt
+        .run_source(
+            "n.rhai",
+            &src.replace("seed: 7", "seed: 8"),
+            &[],
+            &Job::silent(),
+        )
+        .unwrap()
+        .value
+        .cast::<Vol>();
+    assert_ne!(other.view(), a.view());
+}
+
+#[test]
+fn a_runtime_reused_for_several_runs_starts_each_clean() {
+    let mut rt = Runtime::new();
+    let sets = vec![("x".to_string(), "1".to_string())];
+    let r1 = rt
+        .run_source("a.rhai", "note(\"first\", 1); x", &sets, &Job::silent())
+        .unwrap();
+    assert_eq!(r1.value.as_int().unwrap(), 1);
+    let r2 = rt
+        .run_source("b.rhai", "param(\"x\", 5)", &[], &Job::silent())
+        .unwrap();
+    assert_eq!(
+        r2.value.as_int().unwrap(),
+        5,
+        "a --set value leaked into the next run"
+    );
+    assert!(
+        !r2.provenance.parameters.contains_key("first"),
+        "provenance leaked into the next run"
+    );
+    let cancelled = Job::silent();
+    cancelled.cancel();
+    assert!(rt.run_source("c.rhai", "loop {}", &[], &cancelled).is_err());
+    assert!(rt
+        .run_source(
+            "d.rhai",
+            "let i = 0; while i < 10000 { i += 1; } i",
+            &[],
+            &Job::silent()
+        )
+        .is_ok());
+}

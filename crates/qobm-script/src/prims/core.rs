@@ -21,6 +21,7 @@ use crate::Ctx;
 /// Registers the core primitives.
 pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     constructors(engine, reg);
+    random(engine, reg, ctx);
     files(engine, reg, ctx);
     arithmetic(engine, reg, ctx);
     inspection(engine, reg);
@@ -107,6 +108,58 @@ fn constructors(engine: &mut Engine, reg: &mut Registry) {
         });
         Vol::new(g, a).map_err(|e| rust_err(&e))
     });
+}
+
+fn random(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
+    let spec = reg.add(
+        PrimitiveSpec::new(
+            "noise",
+            "noise(grid: Grid, opts?: Map) -> Volume",
+            "Gaussian white noise (mean 0), seeded: one RNG stream per z-plane, identical for any thread count",
+        )
+        .option(OptionSpec::new("sigma", OptType::Float, "standard deviation").default(1.0))
+        .option(OptionSpec::new("seed", OptType::Int, "RNG seed (recorded in the provenance)").default(0_i64)),
+    );
+    fn noise(spec: &PrimitiveSpec, ctx: &Ctx, g: Grid, m: Option<Map>) -> RhaiResult<Vol> {
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        use rayon::prelude::*;
+        let o = spec.parse(m)?;
+        let sigma = o.f64("sigma")?;
+        if !(sigma.is_finite() && sigma >= 0.0) {
+            return Err(rust_err(&CoreError::invalid(
+                "sigma",
+                sigma,
+                "must be finite and >= 0",
+            )));
+        }
+        let seed = o.i64("seed")? as u64;
+        {
+            let mut p = ctx.provenance();
+            let k = p.seeds.keys().filter(|k| k.starts_with("noise")).count();
+            p.seed(format!("noise[{k}]"), seed);
+        }
+        let s = g.shape();
+        let mut a = Array3::<f32>::zeros((s[0], s[1], s[2]));
+        a.axis_iter_mut(Axis(0))
+            .into_par_iter()
+            .enumerate()
+            .for_each(|(z, mut plane)| {
+                // Stream per plane index (never per thread): seed + (z+1)·golden-ratio constant,
+                // expanded by SplitMix64 inside seed_from_u64.
+                let stream = seed.wrapping_add((z as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+                let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(stream);
+                for v in plane.iter_mut() {
+                    let x: f64 = rand_distr::StandardNormal.sample(&mut rng);
+                    *v = (sigma * x) as f32;
+                }
+            });
+        Vol::new(g, a).map_err(|e| rust_err(&e))
+    }
+    let (s, c) = (spec.clone(), ctx.clone());
+    engine.register_fn("noise", move |g: Grid, m: Map| noise(&s, &c, g, Some(m)));
+    let (s, c) = (spec, ctx.clone());
+    engine.register_fn("noise", move |g: Grid| noise(&s, &c, g, None));
 }
 
 fn record_input(ctx: &Ctx, path: &Path) {
