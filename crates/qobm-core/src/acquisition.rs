@@ -577,6 +577,14 @@ impl AcquisitionWriter {
         Ok(path)
     }
 
+    /// Registers a source file that the caller wrote into the folder itself (e.g. with
+    /// `qobm_optics::Source::write`); [`AcquisitionWriter::finish`] checks that it exists.
+    pub fn set_source_file(&mut self, name: &str) -> Result<()> {
+        check_rel(name, "source.file", &self.dir.join(MANIFEST))?;
+        self.source_file = Some(name.to_string());
+        Ok(())
+    }
+
     /// Records `[camera] offset_adu`.
     pub fn set_camera_offset(&mut self, offset_adu: f64) -> Result<()> {
         if !offset_adu.is_finite() {

@@ -7,6 +7,9 @@ pub enum SimError {
     /// An error from qobm-core (grid, I/O, cancellation, ...).
     #[error(transparent)]
     Core(#[from] CoreError),
+    /// An error from qobm-optics (source, OTF).
+    #[error(transparent)]
+    Optics(#[from] qobm_optics::OpticsError),
     /// A simulation option is outside its allowed range.
     #[error("invalid option {field} = {value}: {reason}")]
     InvalidOption {

@@ -5,7 +5,10 @@
 //! * [`phantom`] — Δn volumes: anti-aliased spheres, bead sets, a cell, tissue texture;
 //! * [`multislice`] — beam propagation (angular-spectrum split-step), independent of the OTF
 //!   code, handles multiple scattering; light travels from deep to shallow (epi-mode);
-//! * [`camera`] — photons, exact Poisson shot noise, read noise, gain, offset, 16-bit clamp.
+//! * [`born`] — first-Born stacks from each LED's single-source 3D OTF (qobm-optics);
+//! * [`camera`] — photons, exact Poisson shot noise, read noise, gain, offset, 16-bit clamp;
+//! * [`simulate`] — named scenes, model choice (`auto`), four LED stacks, and the
+//!   acquisition folder with `truth_dn.tif` beside it.
 //!
 //! ```
 //! use qobm_core::{progress::Job, Grid, Optics};
@@ -26,11 +29,13 @@
 
 #![warn(missing_docs)]
 
+pub mod born;
 pub mod camera;
 mod error;
 mod fft2;
 pub mod multislice;
 pub mod phantom;
+pub mod simulate;
 
 pub use error::SimError;
 pub use fft2::C64;

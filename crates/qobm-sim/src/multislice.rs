@@ -9,11 +9,14 @@
 //!
 //! * propagation by a distance D toward −z: `Ê(f) ← Ê(f)·exp(i2π η(f) D)`, η(f) =
 //!   sqrt((n0/λ0)² − |f|²); evanescent components (|f| ≥ n0/λ0) are dropped;
-//! * screen at the centre of each sub-slice: `E(x) ← E(x)·exp(i k0 Δn(x) h)` (seed Eq. 1/3
-//!   with φ = k0 Δn h).
+//! * screen at the centre of each sub-slice. Paraxial: `E(x) ← E(x)·exp(i k0 Δn(x) h)`
+//!   (seed Eq. 1/3 with φ = k0 Δn h). Wide-angle (default, [`MultisliceOptions::wide_angle`]):
+//!   `Ê ← Ê + K(f)·F{(exp(i k0 Δn h) − 1)·E}` with K = n0/(λ0 η(f)) = 1/cos θ_f, the
+//!   obliquity of the scattered wave in the Helmholtz equation, so that for a weak object the
+//!   model reduces to the non-paraxial first-Born model (the 1/η of DESIGN.md's OTF) instead
+//!   of its paraxial version. Same cost (two FFTs per screen).
 //!
-//! Runs of empty slabs cost nothing: the field is propagated once across them, and before the
-//! first non-empty screen the field is still a plane wave (a scalar phase).
+//! Runs of empty slabs cost nothing: the field is propagated once across them.
 //!
 //! **Focus.** With the objective focused at depth z_j, the camera records the field that
 //! left the object, *virtually back-propagated* in the homogeneous medium to the plane z_j
@@ -154,9 +157,20 @@ pub fn bin_source_points(
     })
 }
 
+/// Cap of the wide-angle obliquity 1/cos θ (θ ≈ 76°): grazing components near the Ewald
+/// radius never reach an NA ≤ 1.4 pupil directly and are kept from blowing up.
+pub const MAX_OBLIQUITY: f64 = 4.0;
+
 /// Options of the multi-slice model.
 #[derive(Debug, Clone)]
 pub struct MultisliceOptions {
+    /// Wide-angle phase screens (default): the field scattered by each sub-slice,
+    /// (e^{ik0Δn h} − 1)E, is weighted in Fourier space by the obliquity 1/cos θ_f =
+    /// n0/(λ0 η(f)) (capped at [`MAX_OBLIQUITY`]) of the Helmholtz Green's function, so the
+    /// weak-object limit is the non-paraxial first-Born model (DESIGN.md's 1/η). `false`:
+    /// the classic paraxial screen E·e^{ik0Δn h}, exactly unitary (power-conserving) but
+    /// ~1/cos θ too weak for oblique scattering (≈ 10 % at NA 0.7 in n0 = 1.53).
+    pub wide_angle: bool,
     /// Sub-slices per voxel slab (≥ 1); the phase screens sit at the sub-slice centres.
     pub substeps: usize,
     /// Apply the detection pupil |f| ≤ NA/λ0 (false only for tests: then every propagating
@@ -167,6 +181,7 @@ pub struct MultisliceOptions {
 impl Default for MultisliceOptions {
     fn default() -> Self {
         MultisliceOptions {
+            wide_angle: true,
             substeps: 2,
             pupil: true,
         }
@@ -197,12 +212,20 @@ struct Prop {
     order: Vec<(f64, usize)>,
     /// Kernel exp(i2πη h) for the sub-slice thickness.
     step_kernel: Vec<C64>,
+    /// Obliquity factors n0/(λ0 η(f)) (capped) of the wide-angle screen; None = paraxial.
+    obliquity: Option<Vec<f64>>,
     h: f64,
     z_bottom: f64,
 }
 
 impl Prop {
-    fn new(dn: ArrayView3<f32>, grid: &Grid, optics: &Optics, substeps: usize) -> Result<Prop> {
+    fn new(
+        dn: ArrayView3<f32>,
+        grid: &Grid,
+        optics: &Optics,
+        opts: &MultisliceOptions,
+    ) -> Result<Prop> {
+        let substeps = opts.substeps;
         if substeps == 0 {
             return Err(SimError::invalid("substeps", substeps, "must be ≥ 1"));
         }
@@ -256,7 +279,20 @@ impl Prop {
                 order.push((top - (s as f64 + 0.5) * h, k));
             }
         }
+        let r = optics.ewald_radius();
+        let obliquity = opts.wide_angle.then(|| {
+            eta.iter()
+                .map(|&e| {
+                    if e > 0.0 {
+                        (r / e).min(MAX_OBLIQUITY)
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        });
         let mut p = Prop {
+            obliquity,
             fft,
             ny,
             nx,
@@ -292,56 +328,52 @@ impl Prop {
 
     /// Transposed spectrum of the field at [`Prop::z_exit`] for a unit plane wave at (iy, ix).
     fn exit_spectrum(&self, iy: usize, ix: usize, w: &mut Work) -> Vec<C64> {
-        let (ny, nx) = (self.ny, self.nx);
-        let eta_u = self.eta[self.fft.spectral_index(iy, ix)];
-        let sy = signed(iy, ny);
-        let sx = signed(ix, nx);
+        let n = self.ny * self.nx;
+        let mut spec = vec![C64::new(0.0, 0.0); n];
+        // A unit plane wave exp(i2π u·x) at the deep face: a delta of height N.
+        spec[self.fft.spectral_index(iy, ix)] = C64::new(n as f64, 0.0);
         let mut zpos = self.z_bottom;
-        let mut field: Vec<C64> = Vec::new();
-        let mut plane_wave = true;
+        let mut field = vec![C64::new(0.0, 0.0); n];
         for &(zs, k) in &self.order {
             let d = zpos - zs;
-            if plane_wave {
-                // The field is still exp(i2π u·x) times a scalar: build it at the first screen.
-                let ph0 = 2.0 * std::f64::consts::PI * eta_u * d;
-                field = (0..ny * nx)
-                    .map(|p| {
-                        let (y, x) = ((p / nx) as i64, (p % nx) as i64);
-                        let t = (sy * y).rem_euclid(ny as i64) as f64 / ny as f64
-                            + (sx * x).rem_euclid(nx as i64) as f64 / nx as f64;
-                        C64::from_polar(1.0, 2.0 * std::f64::consts::PI * t + ph0)
-                    })
-                    .collect();
-                plane_wave = false;
+            if (d - self.h).abs() <= 1e-12 * self.h {
+                spec.iter_mut()
+                    .zip(&self.step_kernel)
+                    .for_each(|(f, k)| *f *= k);
             } else {
-                self.fft.forward(&mut field, w);
-                if (d - self.h).abs() <= 1e-12 * self.h {
-                    for (f, k) in field.iter_mut().zip(&self.step_kernel) {
-                        *f *= k;
-                    }
-                } else {
-                    for (f, k) in field.iter_mut().zip(self.kernel(d)) {
-                        *f *= k;
-                    }
-                }
-                self.fft.inverse(&mut field, w, None);
+                spec.iter_mut()
+                    .zip(self.kernel(d))
+                    .for_each(|(f, k)| *f *= k);
             }
+            field.copy_from_slice(&spec);
+            self.fft.inverse(&mut field, w, None);
             let screen = self.screens[k]
                 .as_ref()
                 .expect("order lists non-empty slabs only");
-            for (f, s) in field.iter_mut().zip(screen) {
-                *f *= s;
+            match &self.obliquity {
+                None => {
+                    field.iter_mut().zip(screen).for_each(|(f, s)| *f *= s);
+                    self.fft.forward(&mut field, w);
+                    spec.copy_from_slice(&field);
+                }
+                Some(kf) => {
+                    // Wide-angle screen: the field scattered by the sub-slice, (e^{ik0Δn h} − 1)E,
+                    // leaves in direction f with the obliquity n0/(λ0 η(f)) = 1/cos θ_f of the
+                    // Helmholtz Green's function (first Born for one sub-slice).
+                    field
+                        .iter_mut()
+                        .zip(screen)
+                        .for_each(|(f, s)| *f *= s - 1.0);
+                    self.fft.forward(&mut field, w);
+                    spec.iter_mut()
+                        .zip(&field)
+                        .zip(kf)
+                        .for_each(|((a, d), k)| *a += d * k);
+                }
             }
             zpos = zs;
         }
-        if plane_wave {
-            // Empty volume: the spectrum is a single delta of height N at u.
-            let mut spec = vec![C64::new(0.0, 0.0); ny * nx];
-            spec[self.fft.spectral_index(iy, ix)] = C64::new((ny * nx) as f64, 0.0);
-            return spec;
-        }
-        self.fft.forward(&mut field, w);
-        field
+        spec
     }
 }
 
@@ -355,9 +387,9 @@ pub fn exit_field(
     optics: &Optics,
     iy: usize,
     ix: usize,
-    substeps: usize,
+    opts: &MultisliceOptions,
 ) -> Result<ndarray::Array2<C64>> {
-    let p = Prop::new(dn, grid, optics, substeps)?;
+    let p = Prop::new(dn, grid, optics, opts)?;
     let [_, ny, nx] = grid.shape();
     if iy >= ny || ix >= nx {
         return Err(SimError::invalid(
@@ -389,7 +421,7 @@ pub fn multislice(
     opts: &MultisliceOptions,
     job: &Job,
 ) -> Result<MsOutput> {
-    let prop = Prop::new(dn, grid, optics, opts.substeps)?;
+    let prop = Prop::new(dn, grid, optics, opts)?;
     let [nz, ny, nx] = grid.shape();
     let dz = grid.voxel_um()[0];
     let nl = points.total_weight.len();

@@ -6,6 +6,22 @@ use std::f64::consts::PI;
 use ndarray::{Array2, Array3};
 use qobm_core::{progress::Job, Grid, Optics};
 use qobm_sim::multislice::{bin_source_points, exit_field, multislice, MultisliceOptions};
+
+fn paraxial(substeps: usize) -> MultisliceOptions {
+    MultisliceOptions {
+        wide_angle: false,
+        substeps,
+        pupil: true,
+    }
+}
+
+fn wide(substeps: usize) -> MultisliceOptions {
+    MultisliceOptions {
+        wide_angle: true,
+        substeps,
+        pupil: true,
+    }
+}
 use qobm_sim::C64;
 
 fn optics() -> Optics {
@@ -47,12 +63,14 @@ fn uniform_slab_adds_k0_dn_l() {
     for k in 3..7 {
         dn.index_axis_mut(ndarray::Axis(0), k).fill(ddn);
     }
-    let e0 = exit_field(dn0.view(), &g, &o, 0, 0, 3).unwrap();
-    let e = exit_field(dn.view(), &g, &o, 0, 0, 3).unwrap();
+    let e0 = exit_field(dn0.view(), &g, &o, 0, 0, &paraxial(3)).unwrap();
     let expect = C64::from_polar(1.0, o.k0() * ddn as f64 * l);
-    for (a, b) in e.iter().zip(e0.iter()) {
-        assert!((a / b - expect).norm() < 1e-6, "{} vs {}", a / b, expect);
-        assert!((a.norm() - 1.0).abs() < 1e-12);
+    for opts in [paraxial(3), wide(3)] {
+        let e = exit_field(dn.view(), &g, &o, 0, 0, &opts).unwrap();
+        for (a, b) in e.iter().zip(e0.iter()) {
+            assert!((a / b - expect).norm() < 1e-6, "{} vs {}", a / b, expect);
+            assert!((a.norm() - 1.0).abs() < 1e-6);
+        }
     }
     // An empty volume: the plane wave only picks up exp(i2π η(0) · nz·dz).
     let p0 = C64::from_polar(1.0, 2.0 * PI * o.ewald_radius() * 5.0);
@@ -71,7 +89,7 @@ fn thin_phase_grating_orders_are_bessel_amplitudes() {
     for ((_, _, x), v) in dn.indexed_iter_mut() {
         *v = (a * (2.0 * PI * (periods * x) as f64 / nx as f64).cos()) as f32;
     }
-    let e = exit_field(dn.view(), &g, &o, 0, 0, 1).unwrap();
+    let e = exit_field(dn.view(), &g, &o, 0, 0, &paraxial(1)).unwrap();
     for n in 0..4u32 {
         let c = coeff(&e, 0, n as i64 * periods as i64).norm();
         let cm = coeff(&e, 0, -(n as i64) * periods as i64).norm();
@@ -98,23 +116,34 @@ fn thick_weak_grating_first_order_follows_the_born_phase_mismatch() {
     for ((_, _, x), v) in dn.indexed_iter_mut() {
         *v = (a * (2.0 * PI * x as f64 * dx / lam).cos()) as f32;
     }
-    let e = exit_field(dn.view(), &g, &o, 0, 0, sub).unwrap();
-    let c0 = coeff(&e, 0, 0);
-    let c1 = (coeff(&e, 0, 4) / c0).norm();
     let l = nz as f64 * dz;
     let h = dz / sub as f64;
     let alpha = 2.0 * PI * (o.eta(1.0 / lam, 0.0) - o.eta(0.0, 0.0));
     let cont = o.k0() * a / 2.0 * (2.0 * (alpha * l / 2.0).sin() / alpha).abs();
     let disc = o.k0() * a / 2.0 * h * ((alpha * l / 2.0).sin() / (alpha * h / 2.0).sin()).abs();
     let thin = o.k0() * a / 2.0 * l;
-    assert!(
-        (c1 - disc).abs() / disc < 1e-4,
-        "split-step {c1} vs discrete Born {disc}"
-    );
-    assert!(
-        (c1 - cont).abs() / cont < 0.01,
-        "split-step {c1} vs continuous Born {cont}"
-    );
+    // Paraxial screens: exactly the discrete sum; wide-angle screens: times the obliquity
+    // 1/cos θ1 = n0/(λ0 η(1/Λ)) of the non-paraxial Born model.
+    let obl = o.ewald_radius() / o.eta(1.0 / lam, 0.0);
+    assert!(obl > 1.1);
+    let mut c1 = 0.0;
+    for (opts, k) in [(paraxial(sub), 1.0), (wide(sub), obl)] {
+        let e = exit_field(dn.view(), &g, &o, 0, 0, &opts).unwrap();
+        let c0 = coeff(&e, 0, 0);
+        c1 = (coeff(&e, 0, 4) / c0).norm();
+        assert!(
+            (c1 - k * disc).abs() / disc < 1e-4,
+            "wide {}: split-step {c1} vs discrete Born {}",
+            opts.wide_angle,
+            k * disc
+        );
+        assert!(
+            (c1 - k * cont).abs() / cont < 0.01,
+            "wide {}: split-step {c1} vs continuous Born {}",
+            opts.wide_angle,
+            k * cont
+        );
+    }
     // The thick grating really dephases: the thin-screen answer is far off.
     assert!(thin / c1 > 1.5, "thin {thin} vs {c1}");
 }
@@ -132,7 +161,7 @@ fn pure_phase_object_conserves_power_without_pupil() {
             .wrapping_add(1442695040888963407);
         *v = ((s >> 40) as f64 / (1u64 << 24) as f64 * 0.3) as f32;
     }
-    let e = exit_field(dn.view(), &g, &o, 2, 23, 2).unwrap();
+    let e = exit_field(dn.view(), &g, &o, 2, 23, &paraxial(2)).unwrap();
     let p: f64 = e.iter().map(|c| c.norm_sqr()).sum::<f64>() / e.len() as f64;
     assert!((p - 1.0).abs() < 1e-12, "exit power {p}");
     // The object scatters strongly (otherwise the check is empty).
@@ -148,6 +177,7 @@ fn pure_phase_object_conserves_power_without_pupil() {
         &o,
         &pts,
         &MultisliceOptions {
+            wide_angle: false,
             substeps: 2,
             pupil: false,
         },
@@ -189,6 +219,7 @@ fn defocus_sign_follows_light_travelling_toward_minus_z() {
         &o,
         &pts,
         &MultisliceOptions {
+            wide_angle: true,
             substeps: 1,
             pupil: true,
         },
@@ -199,7 +230,9 @@ fn defocus_sign_follows_light_travelling_toward_minus_z() {
     let mut checked = 0;
     for j in 0..nz {
         let beta = 2.0 * PI * d_eta * (k as f64 - j as f64) * dz;
-        let expect = -2.0 * phi0 * beta.sin();
+        // Wide-angle screens: the first orders carry the obliquity 1/cos θ1.
+        let obl = o.ewald_radius() / o.eta(1.0 / lam, 0.0);
+        let expect = -2.0 * phi0 * obl * beta.sin();
         // Amplitude of cos(g x) in plane j: 2/N Σ I cos(g x).
         let plane = out.stacks[0].index_axis(ndarray::Axis(0), j);
         let amp: f64 = (0..nx)
