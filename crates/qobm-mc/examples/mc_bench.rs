@@ -2,6 +2,7 @@
 //! n = 1, µa = 10, µs = 90 /cm, g = 0.75, d = 0.02 cm) and the other validation cases.
 //!
 //! `cargo run --release -p qobm-mc --example mc_bench -- [photons] [threads...]`
+//! (`MC_CASES=0,2` selects cases by index; default all)
 
 use qobm_core::progress::Job;
 use qobm_mc::{run_slab, SlabOptions, Stack};
@@ -28,7 +29,13 @@ fn main() {
             1.0,
         ),
     ];
+    let only: Option<Vec<usize>> = std::env::var("MC_CASES")
+        .ok()
+        .map(|v| v.split(',').filter_map(|x| x.trim().parse().ok()).collect());
     for (ci, (name, spec, na, nb)) in cases.iter().enumerate() {
+        if only.as_ref().is_some_and(|o| !o.contains(&ci)) {
+            continue;
+        }
         let s = Stack::parse(spec, *na, *nb).expect("valid case");
         for &t in &threads {
             if ci > 0 && t != threads[0] {

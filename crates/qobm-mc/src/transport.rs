@@ -149,12 +149,16 @@ pub fn hg_cos(g: f64, xi: f64) -> f64 {
 fn spin(p: &mut Photon, g: f64, rng: &mut Rng) {
     let cost = hg_cos(g, rng.uniform());
     let sint = (1.0 - cost * cost).sqrt();
-    let psi = 2.0 * std::f64::consts::PI * rng.uniform();
-    let cosp = psi.cos();
-    let sinp = if psi < std::f64::consts::PI {
-        (1.0 - cosp * cosp).sqrt()
-    } else {
-        -(1.0 - cosp * cosp).sqrt()
+    // Uniform azimuth ψ without trigonometry: a uniform point (a, b) in the unit disc has a
+    // uniform polar angle α; (cos 2α, sin 2α) = ((a² − b²)/r², 2ab/r²) is then uniform on the
+    // circle too (MCML draws ψ = 2πξ and takes cos ψ; same distribution, cheaper).
+    let (cosp, sinp) = loop {
+        let a = 2.0 * rng.uniform() - 1.0;
+        let b = 2.0 * rng.uniform() - 1.0;
+        let r2 = a * a + b * b;
+        if r2 <= 1.0 && r2 > 1e-300 {
+            break ((a * a - b * b) / r2, 2.0 * a * b / r2);
+        }
     };
     let (ux, uy, uz) = (p.ux, p.uy, p.uz);
     if uz.abs() > COSZERO {
