@@ -49,4 +49,6 @@ subcommands! {
     Primitives => primitives,
     /// Monte Carlo: MCML slab validation (`mc slab`) and the qOBM source S(u) (`mc source`)
     Mc => mc,
+    /// Simulate a qOBM acquisition folder (first-Born or multi-slice, camera noise) of a scene
+    Simulate => simulate,
 }

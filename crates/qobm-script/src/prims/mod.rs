@@ -50,6 +50,7 @@ use crate::{Ctx, Registry};
 
 pub mod core;
 pub mod mc;
+pub mod sim;
 
 /// A module's registration function.
 pub type RegisterFn = fn(&mut Engine, &mut Registry, &Ctx);
@@ -58,7 +59,7 @@ pub type RegisterFn = fn(&mut Engine, &mut Registry, &Ctx);
 pub const MODULES: &[(&str, RegisterFn)] = &[
     ("core", core::register),
     // ("optics", optics::register),
-    // ("sim", sim::register),
+    ("sim", sim::register),
     ("mc", mc::register),
     // ("recon", recon::register),
 ];
