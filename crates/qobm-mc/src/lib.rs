@@ -8,6 +8,13 @@
 //!   hop/drop/spin, Russian roulette (threshold 1e-4, chance 0.1), Fresnel reflection decided
 //!   by a random number with total internal reflection, specular reflectance at launch.
 //!   Results carry standard errors from batch-to-batch variance.
+//! * [`mc_source`] — the qOBM illumination source S(u) at the focal plane for an LED-coupled
+//!   fibre beside the objective ([`Fibre`]) over layered tissue ([`Tissue`] presets at
+//!   720 nm, optional coverslip layers), binned on a volume's lateral frequency grid into a
+//!   `qobm_optics::Source` with per-cell standard errors. The default estimator is the exact
+//!   adjoint (reciprocal) problem with rotation and mirror symmetry (derivation in
+//!   [`source`]); [`McMethod::Forward`] is the plain reference. Adaptive stop on a
+//!   relative-error target, content-addressed cache ([`cache_dir`]).
 //!
 //! Everything is `f64`, parallel over fixed-size photon batches with rayon; batch *b* draws
 //! from its own xoshiro256++ stream seeded from (seed, b) and results are reduced in batch
@@ -33,7 +40,7 @@ mod error;
 mod geometry;
 mod medium;
 mod slab;
-mod source;
+pub mod source;
 mod stats;
 mod transport;
 

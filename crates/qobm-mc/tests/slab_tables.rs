@@ -156,6 +156,10 @@ fn semi_infinite_isotropic_h_function() {
     );
     let omega: f64 = 0.9;
     let exact = 1.0 - h_function(omega, 1.0) * (1.0 - omega).sqrt();
+    println!(
+        "H(1; ω = 0.9) = {}, plane albedo = {exact}",
+        h_function(omega, 1.0)
+    );
     let r = run("1.0,10,90,0,inf", 1.0, 1.0, 60_000, 14);
     check("Rd vs H function", r.diffuse_reflectance, exact, 1e-5, 3.5);
 }
