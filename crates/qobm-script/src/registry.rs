@@ -426,6 +426,9 @@ impl Opts {
 #[derive(Debug, Default, Clone)]
 pub struct Registry {
     prims: Vec<Arc<PrimitiveSpec>>,
+    /// Module of each primitive (parallel to `prims`).
+    modules: Vec<&'static str>,
+    current: &'static str,
 }
 
 impl Registry {
@@ -438,16 +441,30 @@ impl Registry {
     /// unique across domains.
     pub fn add(&mut self, spec: PrimitiveSpec) -> Arc<PrimitiveSpec> {
         let spec = Arc::new(spec);
-        if let Some(slot) = self.prims.iter_mut().find(|p| p.name == spec.name) {
+        if let Some(i) = self.prims.iter().position(|p| p.name == spec.name) {
             tracing::warn!(
                 name = spec.name,
                 "primitive registered twice; the later spec wins"
             );
-            *slot = spec.clone();
+            self.prims[i] = spec.clone();
+            self.modules[i] = self.current;
         } else {
             self.prims.push(spec.clone());
+            self.modules.push(self.current);
         }
         spec
+    }
+    /// Sets the module name recorded for the primitives added next (the runtime calls
+    /// this before each entry of [`crate::prims::MODULES`]).
+    pub fn set_module(&mut self, module: &'static str) {
+        self.current = module;
+    }
+    /// The module a primitive was registered by (empty if none was set).
+    pub fn module_of(&self, name: &str) -> Option<&'static str> {
+        self.prims
+            .iter()
+            .position(|p| p.name == name)
+            .map(|i| self.modules[i])
     }
     /// Looks a primitive up by name.
     pub fn get(&self, name: &str) -> Option<&Arc<PrimitiveSpec>> {
@@ -469,7 +486,15 @@ impl Registry {
     /// Human-readable listing (what `qobm primitives` prints).
     pub fn render(&self) -> String {
         let mut s = String::new();
-        for p in &self.prims {
+        let mut last = "";
+        for (p, &m) in self.prims.iter().zip(&self.modules) {
+            if !m.is_empty() && m != last {
+                s.push_str(&format!(
+                    "{}== {m} ==\n",
+                    if last.is_empty() { "" } else { "\n" }
+                ));
+                last = m;
+            }
             for sig in p.signature.lines() {
                 s.push_str(&format!("{sig}\n"));
             }

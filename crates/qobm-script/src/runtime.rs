@@ -241,7 +241,10 @@ impl Runtime {
         let mut engine = Engine::new();
         let mut registry = Registry::new();
         values::register_types(&mut engine);
-        prims::register_all(&mut engine, &mut registry, &ctx);
+        for (module, register) in prims::MODULES {
+            registry.set_module(module);
+            register(&mut engine, &mut registry, &ctx);
+        }
         engine.set_max_expr_depths(256, 256);
         engine.on_debug(|s, src, pos| tracing::debug!(source = src.unwrap_or(""), %pos, "{s}"));
         let c = ctx.clone();

@@ -205,3 +205,11 @@ fn any_options_cast_to_custom_types() {
         None
     );
 }
+
+#[test]
+fn primitives_are_grouped_by_module() {
+    let rt = Runtime::new();
+    assert_eq!(rt.registry().module_of("fft"), Some("core"));
+    let text = rt.registry().render();
+    assert!(text.starts_with("== core ==\ngrid("), "{text}");
+}
