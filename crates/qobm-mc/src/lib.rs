@@ -58,5 +58,5 @@ pub use transport::{ROULETTE_CHANCE, ROULETTE_THRESHOLD};
 #[doc(hidden)]
 pub mod __private {
     //! Internals exposed for the crate's own tests and benchmarks; not a stable API.
-    pub use crate::transport::{fresnel, hg_cos};
+    pub use crate::transport::{fresnel, hg_cos, spin_stats};
 }

@@ -174,6 +174,21 @@ fn spin(p: &mut Photon, g: f64, rng: &mut Rng) {
     p.scattered = true;
 }
 
+/// Test hook: scatters a packet moving along `dir` (unit) `n` times from the same incoming
+/// direction and returns the mean cosine between the incoming and new directions and the
+/// largest deviation of |u| from 1.
+pub fn spin_stats(dir: [f64; 3], g: f64, n: usize, seed: u64) -> (f64, f64) {
+    let mut rng = Rng::for_batch(seed, 99, 0);
+    let (mut s, mut dev) = (0.0, 0.0f64);
+    for _ in 0..n {
+        let mut p = Photon::new([0.0; 3], dir, 1.0, 1);
+        spin(&mut p, g, &mut rng);
+        s += p.ux * dir[0] + p.uy * dir[1] + p.uz * dir[2];
+        dev = dev.max(((p.ux * p.ux + p.uy * p.uy + p.uz * p.uz).sqrt() - 1.0).abs());
+    }
+    (s / n as f64, dev)
+}
+
 #[inline(always)]
 fn hop<T: Tally>(p: &mut Photon, s: f64, t: &mut T) {
     let z0 = p.z;

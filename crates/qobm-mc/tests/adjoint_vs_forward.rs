@@ -4,12 +4,17 @@
 use qobm_core::{progress::Job, Grid, Optics};
 use qobm_mc::{mc_source, Fibre, McMethod, McSourceOptions, McSourceResult, Tissue};
 
-fn scene(method: McMethod, photons: u64, seed: u64) -> McSourceResult {
+fn scene(method: McMethod, photons: u64, seed: u64, coverslip_um: f64) -> McSourceResult {
     let grid = Grid::new([1, 8, 8], [1.0, 0.5, 0.5]).unwrap();
     let optics = Optics::new(0.72, 1.37, 0.7).unwrap();
     let opts = McSourceOptions {
         tissue: Tissue::custom(1.37, 1.0, 100.0, 0.8).unwrap(),
         tissue_thickness_cm: 0.05,
+        cover_layers: if coverslip_um > 0.0 {
+            vec![qobm_mc::Layer::new(1.52, 0.0, 0.0, 0.0, coverslip_um * 1e-4).unwrap()]
+        } else {
+            vec![]
+        },
         depth_um: 50.0,
         fov_radius_um: 200.0,
         fibre: Fibre {
@@ -29,8 +34,18 @@ fn scene(method: McMethod, photons: u64, seed: u64) -> McSourceResult {
 
 #[test]
 fn adjoint_agrees_with_forward() {
-    let f = scene(McMethod::Forward, 400_000, 1);
-    let a = scene(McMethod::Adjoint, 40_000, 2);
+    compare(0.0);
+}
+
+/// With a 170 µm glass coverslip between air and tissue (two more Fresnel interfaces).
+#[test]
+fn adjoint_agrees_with_forward_under_a_coverslip() {
+    compare(170.0);
+}
+
+fn compare(coverslip_um: f64) {
+    let f = scene(McMethod::Forward, 400_000, 1, coverslip_um);
+    let a = scene(McMethod::Adjoint, 40_000, 2, coverslip_um);
     println!("forward: {:?}\nadjoint: {:?}", f.stats, a.stats);
     // total flux into the pupil within the field of view
     let z = (f.stats.pupil_flux - a.stats.pupil_flux)

@@ -1,6 +1,6 @@
 //! Henyey–Greenstein sampling: mean cosine, histogram against the analytic density, g = 0.
 
-use qobm_mc::__private::hg_cos;
+use qobm_mc::__private::{hg_cos, spin_stats};
 use rand_core::{RngCore, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
@@ -101,5 +101,32 @@ fn g_zero_limit_is_continuous() {
         assert_eq!(iso, 2.0 * xi - 1.0);
         assert!((hg_cos(1e-6, xi) - iso).abs() < 1e-5);
         assert!((hg_cos(-1e-6, xi) - iso).abs() < 1e-5);
+    }
+}
+
+#[test]
+fn spin_keeps_unit_directions_and_mean_cosine() {
+    // oblique, near-vertical (simplified branch) and downward/upward incoming directions
+    let s = 0.5f64.sqrt();
+    for (i, dir) in [
+        [s, 0.0, s],
+        [0.0, 0.6, -0.8],
+        [0.0, 0.0, 1.0],
+        [0.0, 0.0, -1.0],
+        [1.0, 0.0, 0.0],
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        for g in [0.0, 0.9, -0.4] {
+            let n = 200_000;
+            let (mean, dev) = spin_stats(dir, g, n, 40 + i as u64);
+            assert!(dev < 1e-12, "{dir:?}: |u| off by {dev}");
+            // SE of the mean cosine <= 1/sqrt(n)
+            assert!(
+                (mean - g).abs() < 4.0 / (n as f64).sqrt(),
+                "{dir:?} g={g}: mean cos {mean}"
+            );
+        }
     }
 }
