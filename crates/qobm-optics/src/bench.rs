@@ -103,6 +103,21 @@ pub fn bench_otf(
             fft3_seconds,
             note: String::new(),
         });
+        // The reference's q_z binning needs 8× finer q_z sampling (pad_z = 7·nz) before its
+        // forward images agree with the fast ones to < 1% (tests/otf_reference_vs_fast.rs).
+        let fine = OtfOptions {
+            pad_z: Some(7 * shape[0]),
+            ..ropts
+        };
+        let (tfine, _) = best(reps, || otf3d(&g, &o, &il, &fine, &Job::silent()))?;
+        let fine_shape = [8 * shape[0], shape[1], shape[2]];
+        rows.push(BenchRow {
+            case: format!("otf3d reference, pad_z {}", 7 * shape[0]),
+            shape: fine_shape,
+            seconds: tfine,
+            fft3_seconds: fft3_time(fine_shape, reps)?,
+            note: "q_z fine enough for < 1% forward-image agreement with fast".into(),
+        });
         rows.push(BenchRow {
             case: "otf3d fast".into(),
             shape,
