@@ -53,6 +53,17 @@ pub enum ReconError {
     /// An error from qobm-core (I/O, cancellation, ...).
     #[error(transparent)]
     Core(#[from] CoreError),
+    /// An error from qobm-optics (OTF, source).
+    #[error(transparent)]
+    Optics(#[from] qobm_optics::OpticsError),
+    /// The acquisition cannot be reconstructed as it is (e.g. no opposed LED pair).
+    #[error("{dir}: {reason}")]
+    Acquisition {
+        /// The acquisition folder.
+        dir: String,
+        /// What is missing or inconsistent.
+        reason: String,
+    },
 }
 
 impl ReconError {
@@ -69,7 +80,11 @@ impl ReconError {
     }
     /// Whether this error is a user cancellation.
     pub fn is_cancelled(&self) -> bool {
-        matches!(self, ReconError::Core(CoreError::Cancelled))
+        matches!(
+            self,
+            ReconError::Core(CoreError::Cancelled)
+                | ReconError::Optics(qobm_optics::OpticsError::Core(CoreError::Cancelled))
+        )
     }
 }
 

@@ -32,6 +32,7 @@
 
 mod error;
 pub mod metrics;
+pub mod pipeline;
 mod ri;
 mod stack2d;
 mod subtract;

@@ -22,6 +22,8 @@ use qobm_core::C32;
 pub enum Alpha {
     /// A fixed α ≥ 0 (0 = least squares; frequencies where Σ|T|² = 0 are set to 0).
     Fixed(f64),
+    /// α = r · max Σ|T|² (dimensionless r, comparable across OTF normalisations).
+    Relative(f64),
     /// Generalised cross-validation, minimised over log α in Fourier space.
     Gcv,
     /// Morozov's discrepancy principle: the residual energy equals `tau` × the noise
@@ -301,6 +303,16 @@ impl TikhonovPlan {
                     return Err(ReconError::invalid("alpha", a, "must be finite and >= 0"));
                 }
                 Ok(mk(a, Vec::new()))
+            }
+            Alpha::Relative(r) => {
+                if !(r.is_finite() && r >= 0.0) {
+                    return Err(ReconError::invalid(
+                        "alpha_rel",
+                        r,
+                        "must be finite and >= 0",
+                    ));
+                }
+                Ok(mk(r * self.s_max, Vec::new()))
             }
             Alpha::Gcv => {
                 // GCV restricted to the OTF's support (Σ|T|² > SUPPORT_REL·max): outside it the

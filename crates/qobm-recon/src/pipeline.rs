@@ -1,0 +1,348 @@
+//! Acquisition folder → Δn and n volumes, with previews, entropy CSV and provenance:
+//! what `qobm reconstruct` and the `reconstruct` protocol run.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use ndarray::{Array2, ArrayView3};
+use sha2::{Digest, Sha256};
+
+use crate::metrics::{entropy_per_plane, write_csv};
+use crate::tikhonov::{Alpha, TikhonovPlan};
+use crate::tv::{tv, Constraint, TvOptions};
+use crate::{
+    born_warnings, stack2d, subtract, to_ri, Quantity, ReconError, Result, SubtractOptions,
+};
+use qobm_core::acquisition::Acquisition;
+use qobm_core::fft::PadMode;
+use qobm_core::progress::Job;
+use qobm_core::{Grid, Optics, Volume, C32};
+use qobm_optics::{otf2d, otf3d_cached, pair, OtfCache, OtfOptions, Source, Target};
+
+/// Reconstruction method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
+pub enum Method {
+    /// Direct 3D inversion (seed Eq. 17).
+    #[default]
+    Tikhonov,
+    /// TV-regularised ADMM, Δn ≥ 0, warm-started from Tikhonov.
+    Tv,
+    /// Per-plane 2D deconvolution (seed Eq. 9 + Eq. 3).
+    Stack2d,
+}
+
+impl std::str::FromStr for Method {
+    type Err = ReconError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "tikhonov" => Ok(Method::Tikhonov),
+            "tv" => Ok(Method::Tv),
+            "stack2d" => Ok(Method::Stack2d),
+            _ => Err(ReconError::invalid(
+                "method",
+                s,
+                "expected tikhonov, tv or stack2d",
+            )),
+        }
+    }
+}
+
+/// Options of [`reconstruct`].
+#[derive(Debug, Clone)]
+pub struct ReconOptions {
+    /// Method (default Tikhonov).
+    pub method: Method,
+    /// α rule (default GCV over the OTF support).
+    pub alpha: Alpha,
+    /// Padding of the data to the OTF grid (default zero).
+    pub pad: PadMode,
+    /// TV options (voxel size is taken from the acquisition).
+    pub tv: TvOptions,
+    /// Slice thickness for stack2d (µm); `None` = the focus step dz.
+    pub dz_slice_um: Option<f64>,
+    /// On-disk OTF cache (`None` = compute every time).
+    pub cache: Option<OtfCache>,
+}
+
+impl Default for ReconOptions {
+    fn default() -> Self {
+        ReconOptions {
+            method: Method::Tikhonov,
+            alpha: Alpha::Gcv,
+            pad: PadMode::Zero,
+            tv: TvOptions::default(),
+            dz_slice_um: None,
+            cache: OtfCache::from_env(),
+        }
+    }
+}
+
+/// A finished reconstruction.
+#[derive(Debug, Clone)]
+pub struct Reconstruction {
+    /// Δn = n − n0 on the acquisition grid.
+    pub dn: Volume<f32>,
+    /// Absolute index n.
+    pub ri: Volume<f32>,
+    /// The normalised-difference stacks, one per opposed pair, with their azimuths (°).
+    pub differences: Vec<(f64, Volume<f32>)>,
+    /// α used (|T|² units) and α / max Σ|T|².
+    pub alpha: (f64, f64),
+    /// TV iterations (0 for direct methods).
+    pub iterations: usize,
+    /// Warnings (beyond-first-Born, masked pixels, ...).
+    pub warnings: Vec<String>,
+    /// (step, seconds) timings.
+    pub timings: Vec<(String, f64)>,
+    /// Where the source came from.
+    pub source: String,
+    /// Optics of the acquisition.
+    pub optics: Optics,
+}
+
+/// Pairs LEDs whose azimuths differ by 180° (±1°), in manifest order.
+pub fn opposed_pairs(acq: &Acquisition) -> Result<Vec<(usize, usize)>> {
+    let mut used = vec![false; acq.leds.len()];
+    let mut pairs = Vec::new();
+    for i in 0..acq.leds.len() {
+        if used[i] {
+            continue;
+        }
+        for j in i + 1..acq.leds.len() {
+            let d = (acq.leds[j].azimuth_deg - acq.leds[i].azimuth_deg - 180.0).rem_euclid(360.0);
+            if !used[j] && !(1.0..=359.0).contains(&d) {
+                used[i] = true;
+                used[j] = true;
+                pairs.push((i, j));
+                break;
+            }
+        }
+    }
+    if pairs.is_empty() {
+        return Err(ReconError::Acquisition {
+            dir: acq.dir.display().to_string(),
+            reason: "no pair of LEDs with azimuths 180° apart".into(),
+        });
+    }
+    Ok(pairs)
+}
+
+/// The default source when the acquisition has no `source.tif`: a Gaussian lobe centred at
+/// 0.786·NA with width 0.357·NA (0.55 and 0.25 at NA 0.7), pointing along the LED azimuth.
+pub fn default_source(grid: &Grid, optics: &Optics) -> Result<Source> {
+    let na = optics.na();
+    Ok(Source::lobe(grid, optics, 0.786 * na, 0.0, 0.357 * na)?)
+}
+
+/// Reads the acquisition in `dir`, subtracts opposed pairs, builds the OTFs (from
+/// `source.tif` when present) and deconvolves by `opts.method`.
+pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconstruction> {
+    let t0 = Instant::now();
+    let mut timings = Vec::new();
+    let mut lap = |name: &str, t: &mut Instant| {
+        timings.push((name.to_string(), t.elapsed().as_secs_f64()));
+        *t = Instant::now();
+    };
+    let mut t = t0;
+    let acq = Acquisition::read(dir)?;
+    if !acq.complete {
+        tracing::warn!("{}: acquisition.toml says complete = false", dir.display());
+    }
+    let optics = acq.optics;
+    let pairs = opposed_pairs(&acq)?;
+    let mut warnings = Vec::new();
+    let mut diffs = Vec::new();
+    for &(i, j) in &pairs {
+        let mut a = acq.load_led(i)?;
+        let mut b = acq.load_led(j)?;
+        a.set_meta(
+            "file",
+            acq.led_path(i)
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
+        );
+        b.set_meta(
+            "file",
+            acq.led_path(j)
+                .map(|p| p.display().to_string())
+                .unwrap_or_default(),
+        );
+        let d = subtract(&a, &b, &SubtractOptions::default())?;
+        let masked = d.meta().get("masked_pixels").cloned().unwrap_or_default();
+        if masked != "0" {
+            warnings.push(format!(
+                "{masked} pixels with a + b <= 0 masked in pair {}-{}",
+                acq.leds[i].name, acq.leds[j].name
+            ));
+        }
+        diffs.push((acq.leds[i].azimuth_deg, d));
+    }
+    let grid = *diffs[0].1.grid();
+    lap("load+subtract", &mut t);
+    let (source, source_desc) = match acq.source_path() {
+        Some(p) if p.exists() => (Source::read(&p, &grid)?, p.display().to_string()),
+        _ => (
+            default_source(&grid, &optics)?,
+            "default lobe (0.786 NA, width 0.357 NA)".to_string(),
+        ),
+    };
+    let views: Vec<ArrayView3<f32>> = diffs.iter().map(|(_, d)| d.view()).collect();
+    let (dn, alpha, iterations) = match opts.method {
+        Method::Stack2d => {
+            let t2: Vec<Array2<C32>> = diffs
+                .iter()
+                .map(|(az, _)| otf2d(&grid, &optics, &pair(&source, *az)))
+                .collect::<std::result::Result<_, _>>()?;
+            lap("otf2d", &mut t);
+            let tv2: Vec<_> = t2.iter().map(|a| a.view()).collect();
+            let dz = opts.dz_slice_um.unwrap_or(grid.voxel_um()[0]);
+            let (x, c) = stack2d(&views, &tv2, opts.alpha, optics.k0(), dz, job)?;
+            (x, (c.alpha, c.alpha_rel), 0)
+        }
+        Method::Tikhonov | Method::Tv => {
+            let oopts = OtfOptions {
+                target: Target::Dn,
+                ..Default::default()
+            };
+            let otfs = diffs
+                .iter()
+                .map(|(az, _)| {
+                    otf3d_cached(
+                        &grid,
+                        &optics,
+                        &pair(&source, *az),
+                        &oopts,
+                        opts.cache.as_ref(),
+                        job,
+                    )
+                })
+                .collect::<std::result::Result<Vec<_>, _>>()?;
+            lap("otf3d", &mut t);
+            let ov: Vec<_> = otfs.iter().map(|o| o.data.view()).collect();
+            let plan = TikhonovPlan::new(&ov, grid.shape(), opts.pad)?;
+            drop(otfs);
+            if opts.method == Method::Tikhonov {
+                let (x, c) = plan.solve(&views, opts.alpha, job)?;
+                (x, (c.alpha, c.alpha_rel), 0)
+            } else {
+                let to = TvOptions {
+                    voxel_um: grid.voxel_um(),
+                    warm_alpha: opts.alpha,
+                    constraint: Constraint::NonNegative,
+                    ..opts.tv.clone()
+                };
+                let r = tv(&plan, &views, &to, job)?;
+                if !r.converged {
+                    warnings.push(format!(
+                        "TV stopped at max_iter = {} before reaching tol = {}",
+                        to.max_iter, to.tol
+                    ));
+                }
+                (
+                    r.x,
+                    (r.warm_alpha, r.warm_alpha / plan.s_max()),
+                    r.iterations,
+                )
+            }
+        }
+    };
+    lap("deconvolve", &mut t);
+    let mut dn = Volume::new(grid, dn)?;
+    dn.set_meta("quantity", "dn");
+    dn.set_meta("method", format!("{:?}", opts.method).to_lowercase());
+    dn.set_meta("alpha", alpha.0.to_string());
+    warnings.extend(born_warnings(dn.view(), &grid, &optics));
+    let ri = to_ri(&dn, Quantity::Dn, &optics)?;
+    Ok(Reconstruction {
+        dn,
+        ri,
+        differences: diffs,
+        alpha,
+        iterations,
+        warnings,
+        timings,
+        source: source_desc,
+        optics,
+    })
+}
+
+/// Writes `dn.tif`, `ri.tif`, previews (`*_ortho.png`, `dn_mip.png`, `dn_fourier.png`),
+/// `entropy.csv` and `provenance.json` (parameters, input hashes, timings, thread count)
+/// into `out`. Returns the files written.
+pub fn write_outputs(
+    rec: &Reconstruction,
+    acq_dir: &Path,
+    out: &Path,
+    params: serde_json::Value,
+) -> Result<Vec<PathBuf>> {
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |e| {
+            ReconError::Core(qobm_core::CoreError::Io {
+                path: p.clone(),
+                source: e,
+            })
+        }
+    };
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let mut files = Vec::new();
+    let mut w = |name: &str| {
+        let p = out.join(name);
+        files.push(p.clone());
+        p
+    };
+    qobm_core::tiff::write_f32(&w("dn.tif"), &rec.dn)?;
+    qobm_core::tiff::write_f32(&w("ri.tif"), &rec.ri)?;
+    qobm_core::preview::orthoslices(&rec.dn, &w("dn_ortho.png"))?;
+    qobm_core::preview::depth_mip(&rec.dn, &w("dn_mip.png"))?;
+    qobm_core::preview::fourier_views(&rec.dn, &w("dn_fourier.png"))?;
+    if let Some((_, d)) = rec.differences.first() {
+        qobm_core::preview::orthoslices(d, &w("dpc_ortho.png"))?;
+    }
+    let ent = entropy_per_plane(rec.dn.view(), 256);
+    let dz = rec.dn.grid().voxel_um()[0];
+    let z: Vec<f64> = (0..ent.len()).map(|i| i as f64 * dz).collect();
+    write_csv(&w("entropy.csv"), &["z_um", "entropy_bits"], &[&z, &ent])?;
+    qobm_core::preview::line_plot_png(&z, &[&ent], &w("entropy.png"))?;
+    // Input hashes.
+    let mut inputs = serde_json::Map::new();
+    if let Ok(rd) = std::fs::read_dir(acq_dir) {
+        let mut names: Vec<PathBuf> = rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file())
+            .collect();
+        names.sort();
+        for p in names {
+            let bytes = std::fs::read(&p).map_err(io(&p))?;
+            let h = Sha256::digest(&bytes);
+            let hex: String = h.iter().map(|b| format!("{b:02x}")).collect();
+            inputs.insert(
+                p.file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
+                hex.into(),
+            );
+        }
+    }
+    let prov = serde_json::json!({
+        "tool": "qobm reconstruct",
+        "qobm_version": env!("CARGO_PKG_VERSION"),
+        "acquisition": acq_dir.display().to_string(),
+        "parameters": params,
+        "alpha": rec.alpha.0,
+        "alpha_rel": rec.alpha.1,
+        "tv_iterations": rec.iterations,
+        "source": rec.source,
+        "optics": {"wavelength_um": rec.optics.wavelength_um(), "n0": rec.optics.n0(), "na": rec.optics.na()},
+        "grid": {"shape_zyx": rec.dn.shape(), "voxel_um_zyx": rec.dn.grid().voxel_um()},
+        "inputs_sha256": inputs,
+        "timings_s": rec.timings.iter().map(|(k, v)| serde_json::json!({"step": k, "seconds": v})).collect::<Vec<_>>(),
+        "threads": rayon::current_num_threads(),
+        "warnings": rec.warnings,
+    });
+    let pp = w("provenance.json");
+    std::fs::write(&pp, serde_json::to_string_pretty(&prov).unwrap_or_default())
+        .map_err(io(&pp))?;
+    Ok(files)
+}
