@@ -1,7 +1,7 @@
 //! The real qOBM scene (grey matter, fibre 1 mm / NA 0.39 / 45° / 7 mm, focal plane 50 µm,
 //! 100 µm field of view): adjoint vs forward efficiency, 1/(rel_err² × time).
 //!
-//! `cargo run --release -p qobm-mc --example mc_source_bench -- [n_grid] [adjoint_photons] [forward_photons] [tissue]`
+//! `cargo run --release -p qobm-mc --example mc_source_bench -- [n_grid] [adjoint_photons] [forward_photons] [tissue] [roulette] [rotation_samples]`
 
 use qobm_core::{progress::Job, Grid, Optics};
 use qobm_mc::{mc_source, McMethod, McSourceOptions, Tissue};
@@ -14,6 +14,7 @@ fn main() {
     let tissue =
         Tissue::preset(a.get(3).map(String::as_str).unwrap_or("grey_matter")).expect("preset");
     let roulette: f64 = a.get(4).and_then(|s| s.parse().ok()).unwrap_or(1e-4);
+    let rot: u32 = a.get(5).and_then(|s| s.parse().ok()).unwrap_or(16);
     let grid = Grid::new([1, n, n], [1.0, 0.108, 0.108]).expect("grid");
     let optics = Optics::new(0.72, tissue.n, 0.7).expect("optics");
     for (method, photons) in [(McMethod::Adjoint, adj), (McMethod::Forward, fwd)] {
@@ -28,6 +29,7 @@ fn main() {
             target_rel_err: 1e-9,
             cache: false,
             roulette_threshold: roulette,
+            rotation_samples: rot,
             ..McSourceOptions::default()
         };
         let r = mc_source(&opts, &grid, &optics, &Job::silent()).expect("mc_source");

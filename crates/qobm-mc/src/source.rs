@@ -86,6 +86,9 @@ pub struct McSourceOptions {
     /// The illumination fibre.
     pub fibre: Fibre,
     /// Stop when the relative standard error of S inside the pupil is below this (0.02 = 2 %).
+    /// Cost grows with the number of pupil cells: on the real qOBM scene the adjoint reaches
+    /// ~22 % per cell on a 64² grid with 2·10^5 packets (BENCHMARKS.md), so 2 % usually ends
+    /// at the photon budget; the achieved error is in [`McStats::rel_err`].
     pub target_rel_err: f64,
     /// Photon budget (launched packets).
     pub max_photons: u64,
