@@ -4,13 +4,15 @@
 //! **Model choice.** [`Model::Auto`] uses first-Born when the scene's largest phase delay
 //! φ_max = max over (x, y) of |k0 ∫ Δn dz| is below [`SimOptions::auto_threshold_rad`]
 //! (default 0.5 rad) and multi-slice otherwise. Why 0.5 rad: the first-Born error in the
-//! image contrast I/I0 − 1 is second order in the phase, i.e. about φ/2 relative to the
-//! linear term; the test suite measures 4–5 % relative L2 between the two models for
-//! the weak beads (φ_max ≈ 0.26 rad) and far more for the seed bead (φ_max ≈ 4.2 rad), so
-//! 0.5 rad keeps the Born error around 10 % or less. The choice and its reason are logged
-//! and recorded in the manifest's `[extra]`.
+//! image contrast I/I0 − 1 is second order in the phase, so relative to the linear term it
+//! grows like φ. Measured against multi-slice (tests/born_vs_multislice.rs, same source,
+//! relative L2 of I/I0 − 1): 0.6 % at φ_max = 0.025 rad, 5.7 % at 0.25 rad (weak-bead),
+//! 68 % at 4.2 rad (seed bead) — about 0.23·φ, so at 0.5 rad first-Born is within ≈ 11 %
+//! and the much faster model (BENCHMARKS.md, "Simulation") is used only where it is that
+//! close. The choice and its reason are logged and recorded in the manifest's `[extra]`.
 //!
-//! **Default source.** Until a Monte Carlo source is passed in, each LED's S(u) is a tilted
+//! **Default source.** Unless a source is passed in (e.g. `qobm_mc`'s Monte Carlo source
+//! through [`SimOptions::source`]), each LED's S(u) is a tilted
 //! Gaussian lobe from qobm-optics ([`Source::lobe`]): centre 0.4·NA off-axis toward the
 //! LED's azimuth, width 0.5·NA, truncated to the detection pupil (only S inside the pupil
 //! enters the first-Born model; the multi-slice model would add dark-field terms for
@@ -422,7 +424,7 @@ pub fn simulate(scene: &Scene, opts: &SimOptions, job: &Job) -> Result<SimResult
         None => (
             default_source(&grid, &optics, opts.lobe_centre_frac, opts.lobe_width_frac)?,
             format!(
-                "default: tilted Gaussian lobe from qobm_optics (no Monte Carlo source yet), centre {}*NA, width {}*NA, truncated to the pupil",
+                "default: tilted Gaussian lobe from qobm_optics (not a Monte Carlo tissue source; pass source= for that), centre {}*NA, width {}*NA, truncated to the pupil",
                 opts.lobe_centre_frac, opts.lobe_width_frac
             ),
         ),
