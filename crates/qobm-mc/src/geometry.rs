@@ -17,6 +17,8 @@ use crate::{McError, Result};
 /// ```
 /// let t = qobm_mc::Tissue::preset("grey_matter").unwrap();
 /// assert_eq!((t.mus_per_cm, t.mua_per_cm, t.g, t.n), (80.0, 0.22, 0.90, 1.37));
+/// let il = qobm_mc::Tissue::preset("intralipid_1pct").unwrap();
+/// assert_eq!((il.mus_per_cm, il.g), (35.2, 0.68)); // van Staveren at 0.72 µm, 1 % lipid
 /// assert!(qobm_mc::Tissue::preset("bone").is_err());
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
