@@ -82,6 +82,20 @@ pub struct Acquisition {
     pub raw: Table,
 }
 
+/// Identity of the manifest file: the writer replaces it by rename, so a rewrite changes
+/// its modification time (and, on Unix, its inode).
+fn manifest_stamp(path: &Path) -> Result<(Option<std::time::SystemTime>, u64, u64)> {
+    let m = std::fs::metadata(path).map_err(|source| CoreError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    #[cfg(unix)]
+    let ino = std::os::unix::fs::MetadataExt::ino(&m);
+    #[cfg(not(unix))]
+    let ino = 0;
+    Ok((m.modified().ok(), m.len(), ino))
+}
+
 fn bad(path: &Path, reason: impl Into<String>) -> CoreError {
     CoreError::BadFile {
         path: path.to_path_buf(),
@@ -340,8 +354,32 @@ impl Acquisition {
         })
     }
 
-    /// Every LED's stack (offset subtracted); an error if their shapes differ.
+    /// Every LED's stack (offset subtracted); an error if their shapes differ, or if the
+    /// folder was rewritten while the stacks were read (the manifest must be complete,
+    /// unchanged from this one, and the same file before and after), so the stacks
+    /// returned always belong to one complete acquisition.
     pub fn load_all(&self) -> Result<Vec<Volume<f32>>> {
+        let path = self.dir.join(MANIFEST);
+        let changed = || {
+            bad(
+                &path,
+                "the acquisition was rewritten while its stacks were read; read it again",
+            )
+        };
+        let before = manifest_stamp(&path)?;
+        // A manifest being rewritten is incomplete (and may lack the LED list).
+        match Acquisition::read_manifest(&self.dir) {
+            Ok(now) if now.complete && now.raw == self.raw => {}
+            _ => return Err(changed()),
+        }
+        let out = self.load_stacks()?;
+        if manifest_stamp(&path)? != before {
+            return Err(changed());
+        }
+        Ok(out)
+    }
+
+    fn load_stacks(&self) -> Result<Vec<Volume<f32>>> {
         let mut out: Vec<Volume<f32>> = Vec::with_capacity(self.leds.len());
         for i in 0..self.leds.len() {
             let v = self.load_led(i)?;

@@ -158,13 +158,19 @@ fn a_concurrent_reader_never_sees_complete_without_every_stack() {
         let (dir, done) = (dir.clone(), done.clone());
         std::thread::spawn(move || {
             let (mut seen_complete, mut polls) = (0, 0);
-            while !done.load(Ordering::Relaxed) || polls == 0 {
+            // Poll until the writer is done, then once more on the finished folder.
+            let mut last = false;
+            while !last {
+                last = done.load(Ordering::Relaxed);
                 polls += 1;
                 if let Ok(a) = Acquisition::read(&dir) {
                     let run = a.extra.get("run").and_then(|v| v.as_integer()).unwrap();
-                    let all = a
-                        .load_all()
-                        .expect("complete manifest but a stack is missing");
+                    let all = match a.load_all() {
+                        Ok(all) => all,
+                        // The writer started the next run while we read: detected, not mixed.
+                        Err(e) if e.to_string().contains("rewritten while") => continue,
+                        Err(e) => panic!("complete manifest but a stack is missing: {e}"),
+                    };
                     assert_eq!(all.len(), 4);
                     for v in &all {
                         // Every stack belongs to the run the manifest names.
@@ -191,7 +197,7 @@ fn a_concurrent_reader_never_sees_complete_without_every_stack() {
     assert!(polls > 10, "reader polled {polls} times");
     assert!(
         seen > 0,
-        "the reader saw a complete acquisition at least once ({polls} polls)"
+        "the reader saw a complete acquisition at least once, after the writer finished at the latest ({polls} polls)"
     );
     assert!(dir.join(MANIFEST).is_file());
     std::fs::remove_dir_all(&dir).unwrap();
