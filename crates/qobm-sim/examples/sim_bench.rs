@@ -16,6 +16,23 @@ use qobm_sim::born::born_stack;
 use qobm_sim::multislice::{bin_source_points, multislice, MultisliceOptions};
 use qobm_sim::simulate::{default_source, max_phase_delay_rad, named_scene};
 
+/// CPU seconds (user + system, all threads) of this process so far, from /proc (Linux);
+/// NaN elsewhere. Reported beside wall time because the benchmark machine is shared.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the parenthesised command name: utime and stime are the 12th and 13th.
+    let rest = stat.rsplit_once(')').map(|x| x.1).unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| {
+        f.get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    (ticks(11) + ticks(12)) / 100.0
+}
+
 fn rel_l2(a: &Array3<f64>, b: &Array3<f64>) -> f64 {
     let num: f64 = a.iter().zip(b.iter()).map(|(x, y)| (x - y).powi(2)).sum();
     let den: f64 = b.iter().map(|y| y * y).sum();
@@ -57,7 +74,7 @@ fn main() {
     let mut at_default = None;
     for &s in &strides {
         let pts = bin_source_points(&w, &grid, &o, s).expect("points");
-        let t = Instant::now();
+        let (t, c) = (Instant::now(), cpu_seconds());
         let out = multislice(
             scene.dn.view(),
             &grid,
@@ -67,7 +84,7 @@ fn main() {
             &job,
         )
         .expect("multislice");
-        let secs = t.elapsed().as_secs_f64();
+        let (secs, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
         let m: Array3<f64> = out.stacks[0].mapv(|x| x as f64 / out.i0[0] - 1.0);
         let err = match &reference {
             None => {
@@ -77,7 +94,7 @@ fn main() {
             Some(r) => format!("{:.4}", rel_l2(&m, r)),
         };
         println!(
-            "| multi-slice (4 LEDs) | {s} | {} | {secs:.1} | {err} |",
+            "| multi-slice (4 LEDs) | {s} | {} | {secs:.1} | {cpu:.1} | {err} |",
             pts.points.len()
         );
         if s == 3 {
@@ -89,7 +106,7 @@ fn main() {
             at_default = Some((m, Source::from_weights(&grid, wa).expect("source")));
         }
     }
-    let t = Instant::now();
+    let (t, c) = (Instant::now(), cpu_seconds());
     let mut born_a = None;
     for (i, s) in sources.iter().enumerate() {
         let b = born_stack(scene.dn.view(), &grid, &o, s, &job).expect("born");
@@ -97,8 +114,8 @@ fn main() {
             born_a = Some(b);
         }
     }
-    let secs = t.elapsed().as_secs_f64();
-    println!("| first-Born (4 LEDs, 4 OTFs) | – | every point | {secs:.1} | – |");
+    let (secs, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
+    println!("| first-Born (4 LEDs, 4 OTFs) | – | every point | {secs:.1} | {cpu:.1} | – |");
     if let (Some((m_ms, binned)), Some(_)) = (at_default, born_a) {
         // Same (stride-3 binned) source for both models.
         let b = born_stack(scene.dn.view(), &grid, &o, &binned, &job)
