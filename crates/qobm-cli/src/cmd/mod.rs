@@ -51,4 +51,10 @@ subcommands! {
     Mc => mc,
     /// Simulate a qOBM acquisition folder (first-Born or multi-slice, camera noise) of a scene
     Simulate => simulate,
+    /// Reconstruct an acquisition folder into dn.tif, ri.tif, previews and provenance
+    Reconstruct => reconstruct,
+    /// Simulate a bead acquisition and reconstruct it end to end (writes ./qobm-demo)
+    Demo => demo,
+    /// Benchmarks (`bench recon`: reconstruction speed against error)
+    Bench => bench,
 }

@@ -1,0 +1,346 @@
+//! `qobm bench <kind>`: benchmarks. `qobm bench recon` — speed against error of the
+//! reconstruction methods on multi-slice data with camera noise.
+//!
+//! Scenes: 3 µm Δn 0.01 bead, 6 µm Δn 0.005 bead, the seed bead (3 µm polystyrene in
+//! Meltmount, Δn = 1.581 − 1.533 = 0.048) on a 40×96×96 grid of 0.4×0.12×0.12 µm.
+//! Camera: 20,000 e⁻ background, read noise 2 e⁻, 1 frame per plane (no averaging).
+//! OTFs from otf3d with the same lobe source the simulation used. Times are wall-clock
+//! in this process; "FFT-eq" divides by one complex 3D FFT of the padded size.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use ndarray::{Array2, Array3, ArrayView3};
+use qobm_core::fft::{self, Direction, PadMode};
+use qobm_core::progress::Job;
+use qobm_core::{Grid, Optics, Volume, C32};
+use qobm_optics::{otf2d, otf3d, pair, OtfOptions, Target};
+use qobm_recon::metrics::{bead_metrics, Bead, BeadMetrics};
+use qobm_recon::pipeline::default_source;
+use qobm_recon::{stack2d, subtract, tv, Alpha, SubtractOptions, TikhonovPlan, TvOptions};
+use qobm_sim::camera::{expose, Camera};
+use qobm_sim::multislice::{bin_source_points, multislice, MultisliceOptions};
+
+/// Arguments of `qobm bench`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Which benchmark.
+    #[command(subcommand)]
+    pub kind: Kind,
+}
+
+/// Benchmark kinds (others may add theirs here).
+#[derive(clap::Subcommand, Debug)]
+pub enum Kind {
+    /// Reconstruction speed against error (multi-slice beads, camera noise)
+    Recon {
+        /// Output folder for table.md and error_vs_time.png.
+        #[arg(long, default_value = "bench-recon")]
+        out: PathBuf,
+    },
+}
+
+/// Runs the chosen benchmark.
+pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
+    match args.kind {
+        Kind::Recon { out } => bench_recon(&out, &g.job),
+    }
+}
+
+fn vm_hwm_kb() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    s.lines()
+        .find(|l| l.starts_with("VmHWM:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+fn vm_rss_kb() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    s.lines()
+        .find(|l| l.starts_with("VmRSS:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+struct Row {
+    scene: String,
+    method: String,
+    secs: f64,
+    m: Option<BeadMetrics>,
+}
+
+fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
+    let job = job.clone();
+    let optics = Optics::new(0.72, 1.533, 0.7)?;
+    let grid = Grid::new([40, 96, 96], [0.4, 0.12, 0.12])?;
+    let [nz, ny, nx] = grid.shape();
+    let v = grid.voxel_um();
+    let c = [
+        (nz / 2) as f64 * v[0],
+        (ny / 2) as f64 * v[1],
+        (nx / 2) as f64 * v[2],
+    ];
+    let src = default_source(&grid, &optics)?;
+    let az = [0.0, 90.0, 180.0, 270.0];
+    let weights: Vec<_> = az.iter().map(|&a| src.rotated(a)).collect();
+    let wv: Vec<_> = weights.iter().map(|s| s.weights()).collect();
+    let points = bin_source_points(&wv, &grid, &optics, 1)?;
+    let cam = Camera {
+        photons_bg: 20_000.0,
+        read_noise_e: 2.0,
+        frames: 1,
+        seed: 3,
+        ..Default::default()
+    };
+    // OTFs (two pairs) on the default padded grid, and 2D OTFs.
+    let t = Instant::now();
+    let otfs: Vec<_> = [0.0, 90.0]
+        .iter()
+        .map(|&a| {
+            otf3d(
+                &grid,
+                &optics,
+                &pair(&src, a),
+                &OtfOptions {
+                    target: Target::Dn,
+                    ..Default::default()
+                },
+                &job,
+            )
+        })
+        .collect::<Result<_, _>>()?;
+    let t_otf = t.elapsed().as_secs_f64();
+    let pad = otfs[0].pad;
+    let t2: Vec<Array2<C32>> = [0.0, 90.0]
+        .iter()
+        .map(|&a| otf2d(&grid, &optics, &pair(&src, a)))
+        .collect::<Result<_, _>>()?;
+    // One 3D FFT of the padded size (complex, in place), best of 3.
+    let mut buf = Array3::<C32>::from_elem((pad[0], pad[1], pad[2]), C32::new(1.0, 0.5));
+    let mut t_fft = f64::INFINITY;
+    for _ in 0..3 {
+        let t = Instant::now();
+        fft::fft3(&mut buf, Direction::Forward);
+        t_fft = t_fft.min(t.elapsed().as_secs_f64());
+    }
+    drop(buf);
+    let ov: Vec<_> = otfs.iter().map(|o| o.data.view()).collect();
+    let plan = TikhonovPlan::new(&ov, grid.shape(), PadMode::Zero)?;
+    drop(ov);
+    drop(otfs);
+    eprintln!(
+        "grid {:?} padded {:?}; otf3d x2 {t_otf:.1} s; one 3D FFT {t_fft:.3} s",
+        grid.shape(),
+        pad
+    );
+    let scenes = [
+        ("3um_dn0.01", 1.5, 0.01),
+        ("6um_dn0.005", 3.0, 0.005),
+        ("seed_3um_dn0.048", 1.5, 0.048),
+    ];
+    let mut rows: Vec<Row> = Vec::new();
+    let mut mem = None;
+    for (name, r, dn) in scenes {
+        let truth = qobm_sim::phantom::sphere(&grid, c, r, dn);
+        let bead = Bead {
+            center_um: c,
+            radius_um: r,
+            dn,
+        };
+        let t = Instant::now();
+        let ms = multislice(
+            truth.view(),
+            &grid,
+            &optics,
+            &points,
+            &MultisliceOptions::default(),
+            &job,
+        )?;
+        eprintln!(
+            "{name}: multislice {:.1} s ({} source points)",
+            t.elapsed().as_secs_f64(),
+            ms.points
+        );
+        let mut frames: Vec<Volume<f32>> = Vec::new();
+        for (l, st) in ms.stacks.iter().enumerate() {
+            let (a, _) = expose(st.view(), ms.i0[l], &cam, l as u32)?;
+            frames.push(Volume::new(grid, a)?);
+        }
+        let so = SubtractOptions {
+            offset_adu: cam.offset_adu as f32,
+            ..Default::default()
+        };
+        let t = Instant::now();
+        let d0 = subtract(&frames[0], &frames[2], &so)?;
+        let d1 = subtract(&frames[1], &frames[3], &so)?;
+        rows.push(Row {
+            scene: name.into(),
+            method: "raw DPC (subtract)".into(),
+            secs: t.elapsed().as_secs_f64(),
+            m: None,
+        });
+        let views: [ArrayView3<f32>; 2] = [d0.view(), d1.view()];
+        let met = |x: &Array3<f32>| bead_metrics(x.view(), &grid, &bead, Some(truth.view())).ok();
+        // stack2d
+        let t = Instant::now();
+        let (x, _) = stack2d(
+            &views,
+            &[t2[0].view(), t2[1].view()],
+            Alpha::Gcv,
+            optics.k0(),
+            v[0],
+            &job,
+        )?;
+        rows.push(Row {
+            scene: name.into(),
+            method: "stack2d (GCV)".into(),
+            secs: t.elapsed().as_secs_f64(),
+            m: met(&x),
+        });
+        // Tikhonov sweep + auto
+        let mut sweep = Vec::new();
+        for e in [-4.0, -3.0, -2.5, -2.0, -1.5, -1.0] {
+            let a = Alpha::Relative(10f64.powf(e));
+            let t = Instant::now();
+            let (x, _) = plan.solve(&views, a, &job)?;
+            let s = t.elapsed().as_secs_f64();
+            let m = met(&x);
+            sweep.push((10f64.powf(e), m.map_or(f64::NAN, |m| m.rel_rmse)));
+            rows.push(Row {
+                scene: name.into(),
+                method: format!("tikhonov a_rel=1e{e}"),
+                secs: s,
+                m,
+            });
+        }
+        for (lab, rule) in [
+            ("tikhonov auto (GCV)", Alpha::Gcv),
+            ("tikhonov discrepancy", Alpha::Discrepancy { tau: 1.0 }),
+        ] {
+            if name == scenes[0].0 && lab.contains("GCV") {
+                // Peak RSS of one Tikhonov solve with cached OTFs, from a reset high-water mark.
+                let _ = std::fs::write("/proc/self/clear_refs", "5");
+                let base = vm_rss_kb();
+                let (x, _) = plan.solve(&views, rule, &job)?;
+                let peak = vm_hwm_kb();
+                mem = Some((base, peak));
+                drop(x);
+            }
+            let t = Instant::now();
+            let (x, ch) = plan.solve(&views, rule, &job)?;
+            let s = t.elapsed().as_secs_f64();
+            let best = sweep
+                .iter()
+                .cloned()
+                .fold(
+                    (f64::NAN, f64::INFINITY),
+                    |b, p| if p.1 < b.1 { p } else { b },
+                );
+            eprintln!(
+                "{name}: {lab} alpha_rel {:.2e}; best swept alpha_rel {:.1e} (rmse {:.3})",
+                ch.alpha_rel, best.0, best.1
+            );
+            rows.push(Row {
+                scene: name.into(),
+                method: format!("{lab} a_rel={:.1e}", ch.alpha_rel),
+                secs: s,
+                m: met(&x),
+            });
+        }
+        for it in [10, 30, 80] {
+            let o = TvOptions {
+                voxel_um: v,
+                max_iter: it,
+                tol: 0.0,
+                warm_alpha: Alpha::Relative(1e-2),
+                ..Default::default()
+            };
+            let t = Instant::now();
+            let r = tv(&plan, &views, &o, &job)?;
+            rows.push(Row {
+                scene: name.into(),
+                method: format!("tv {it} it (warm a_rel=1e-2)"),
+                secs: t.elapsed().as_secs_f64(),
+                m: met(&r.x),
+            });
+        }
+    }
+    // Table.
+    let mut out = String::new();
+    out += &format!(
+        "grid [z,y,x] = {:?} × [{}, {}, {}] µm, padded {:?}; one 3D FFT (complex, padded) = {:.3} s; otf3d ×2 = {:.1} s\n\n",
+        grid.shape(), v[0], v[1], v[2], pad, t_fft, t_otf
+    );
+    out += "| scene | method | s | FFT-eq | rel. RMSE | core Δn err % | OPL err % | FWHM_x µm | FWHM_z/true | halo Δn |\n|---|---|---|---|---|---|---|---|---|---|\n";
+    for r in &rows {
+        let f = |v: f64, p: usize| {
+            if v.is_finite() {
+                format!("{v:.p$}")
+            } else {
+                "—".into()
+            }
+        };
+        match r.m {
+            Some(m) => {
+                out += &format!(
+                    "| {} | {} | {:.3} | {:.1} | {} | {} | {} | {} | {} | {} |\n",
+                    r.scene,
+                    r.method,
+                    r.secs,
+                    r.secs / t_fft,
+                    f(m.rel_rmse, 3),
+                    f(m.core_err_pct, 1),
+                    f(m.opl_err_pct, 1),
+                    f(m.fwhm_x_um, 2),
+                    f(m.fwhm_z_ratio, 2),
+                    f(m.halo_dn, 4)
+                )
+            }
+            None => {
+                out += &format!(
+                    "| {} | {} | {:.3} | {:.1} | — | — | — | — | — | — |\n",
+                    r.scene,
+                    r.method,
+                    r.secs,
+                    r.secs / t_fft
+                )
+            }
+        }
+    }
+    if let Some((base, peak)) = mem {
+        let n = (pad[0] * pad[1] * pad[2]) as f64;
+        let nd = grid.len() as f64;
+        if let (Some(b), Some(p)) = (base, peak) {
+            out += &format!(
+                "\nTikhonov (GCV) solve, OTFs cached in the plan: process VmHWM {p} kB after reset (VmRSS before {b} kB): \
+                 peak − baseline = {} kB = {:.1} bytes per padded voxel ({:.1} per data voxel); whole-process peak = {:.1} bytes per padded voxel\n",
+                p.saturating_sub(b), (p.saturating_sub(b) as f64 * 1024.0) / n, (p.saturating_sub(b) as f64 * 1024.0) / nd, p as f64 * 1024.0 / n
+            );
+        }
+    }
+    print!("{out}");
+    let dir = out_dir;
+    std::fs::create_dir_all(dir)?;
+    std::fs::File::create(dir.join("table.md"))?.write_all(out.as_bytes())?;
+    // Error against time (scene 1): PNG via the core line plot (x = seconds, y = rel. RMSE).
+    let s1: Vec<&Row> = rows
+        .iter()
+        .filter(|r| r.scene == scenes[0].0 && r.m.is_some())
+        .collect();
+    let mut pts: Vec<(f64, f64)> = s1
+        .iter()
+        .map(|r| (r.secs, r.m.map_or(f64::NAN, |m| m.rel_rmse)))
+        .collect();
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let xs: Vec<f64> = pts.iter().map(|p| p.0).collect();
+    let ys: Vec<f64> = pts.iter().map(|p| p.1).collect();
+    qobm_core::preview::line_plot_png(&xs, &[&ys], &dir.join("error_vs_time.png"))?;
+    eprintln!("wrote {}", dir.display());
+    Ok(())
+}

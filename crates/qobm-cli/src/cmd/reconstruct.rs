@@ -1,0 +1,89 @@
+//! `qobm reconstruct ACQ_DIR --out DIR [--method tikhonov|tv|stack2d] [--alpha A|auto]`
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use qobm_core::fft::PadMode;
+use qobm_recon::pipeline::{reconstruct, write_outputs, Method, ReconOptions};
+use qobm_recon::{Alpha, TvOptions};
+
+/// Arguments of `qobm reconstruct`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Acquisition folder (acquisition.toml + one stack per LED, optional source.tif).
+    pub acq_dir: PathBuf,
+    /// Output folder (created): dn.tif, ri.tif, previews, entropy.csv, provenance.json.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// tikhonov (seed Eq. 17), tv (TV-ADMM, Δn ≥ 0) or stack2d (per-plane 2D baseline).
+    #[arg(long, default_value = "tikhonov")]
+    pub method: String,
+    /// Regularisation α in |T|² units, "auto" (GCV over the OTF support) or "discrepancy".
+    #[arg(long, default_value = "auto")]
+    pub alpha: String,
+    /// Regularisation as a fraction of max Σ|T|² (overrides --alpha).
+    #[arg(long)]
+    pub alpha_rel: Option<f64>,
+    /// Padding of the stacks to the OTF grid: zero (default) or reflect (mirror along z).
+    #[arg(long, default_value = "zero")]
+    pub pad: String,
+    /// TV: iteration cap.
+    #[arg(long, default_value_t = 80)]
+    pub tv_iter: usize,
+    /// TV: weight λ (data term normalised by max Σ|T|²).
+    #[arg(long, default_value_t = 3e-5)]
+    pub tv_lambda: f64,
+}
+
+/// Reconstructs the acquisition and writes every output into `--out`.
+pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
+    let method: Method = args.method.parse()?;
+    let alpha = match args.alpha.as_str() {
+        "auto" | "gcv" => Alpha::Gcv,
+        "discrepancy" => Alpha::Discrepancy { tau: 1.0 },
+        s => Alpha::Fixed(
+            s.parse::<f64>()
+                .with_context(|| format!("--alpha {s}: expected a number, auto or discrepancy"))?,
+        ),
+    };
+    let pad = match args.pad.as_str() {
+        "zero" => PadMode::Zero,
+        "reflect" => PadMode::Reflect,
+        s => anyhow::bail!("--pad {s}: expected zero or reflect"),
+    };
+    let opts = ReconOptions {
+        method,
+        alpha: args.alpha_rel.map_or(alpha, Alpha::Relative),
+        pad,
+        tv: TvOptions {
+            max_iter: args.tv_iter,
+            lambda: args.tv_lambda,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let rec = reconstruct(&args.acq_dir, &opts, &g.job)
+        .with_context(|| format!("reconstructing {}", args.acq_dir.display()))?;
+    let params = serde_json::json!({
+        "method": args.method, "alpha": args.alpha, "alpha_rel": args.alpha_rel, "pad": args.pad,
+        "tv_iter": args.tv_iter, "tv_lambda": args.tv_lambda,
+    });
+    let files = write_outputs(&rec, &args.acq_dir, &args.out, params)
+        .with_context(|| format!("writing {}", args.out.display()))?;
+    for w in &rec.warnings {
+        tracing::warn!("{w}");
+    }
+    if !g.quiet {
+        println!(
+            "alpha = {:.3e} (alpha/max|T|^2 = {:.3e}), method {}",
+            rec.alpha.0, rec.alpha.1, args.method
+        );
+        for (k, v) in &rec.timings {
+            println!("  {k:<16} {v:8.2} s");
+        }
+        for f in files {
+            println!("wrote {}", f.display());
+        }
+    }
+    Ok(())
+}
