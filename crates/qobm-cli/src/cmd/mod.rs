@@ -47,6 +47,8 @@ subcommands! {
     Info => info,
     /// List every script primitive with its signature, options and doc
     Primitives => primitives,
+    /// Compute a 3D OTF (first Born, epi-mode) and write it as a (real, imaginary) TIFF
+    Otf => otf,
     /// Monte Carlo: MCML slab validation (`mc slab`) and the qOBM source S(u) (`mc source`)
     Mc => mc,
     /// Simulate a qOBM acquisition folder (first-Born or multi-slice, camera noise) of a scene

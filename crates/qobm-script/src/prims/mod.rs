@@ -50,6 +50,7 @@ use crate::{Ctx, Registry};
 
 pub mod core;
 pub mod mc;
+pub mod optics;
 pub mod sim;
 
 /// A module's registration function.
@@ -58,7 +59,7 @@ pub type RegisterFn = fn(&mut Engine, &mut Registry, &Ctx);
 /// Every primitive module, in the order `qobm primitives` lists them.
 pub const MODULES: &[(&str, RegisterFn)] = &[
     ("core", core::register),
-    // ("optics", optics::register),
+    ("optics", optics::register),
     ("sim", sim::register),
     ("mc", mc::register),
     // ("recon", recon::register),

@@ -1,0 +1,102 @@
+//! The acquisition pipeline: opposed pairs found from the manifest, subtraction, OTFs with
+//! the right orientation, outputs written — checked against a direct kernel solve.
+
+mod common;
+
+use qobm_core::acquisition::AcquisitionWriter;
+use qobm_core::fft::PadMode;
+use qobm_core::progress::Job;
+use qobm_core::tiff::PixelFormat;
+use qobm_core::{Grid, Optics, Volume};
+use qobm_optics::{otf3d, pair, OtfOptions, Target};
+use qobm_recon::pipeline::{default_source, reconstruct, write_outputs, ReconOptions};
+use qobm_recon::{Alpha, TikhonovPlan};
+
+#[test]
+fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
+    let dir = std::env::temp_dir().join(format!("qobm-recon-pipeline-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let optics = Optics::new(0.72, 1.533, 0.7).unwrap();
+    let grid = Grid::new([12, 32, 32], [0.4, 0.12, 0.12]).unwrap();
+    let truth = common::bead(&grid, [6.0 * 0.4, 16.0 * 0.12, 16.0 * 0.12], 1.0, 0.01);
+    let src = default_source(&grid, &optics).unwrap();
+    let oo = OtfOptions {
+        target: Target::Dn,
+        ..Default::default()
+    };
+    let otfs: Vec<_> = [0.0, 90.0]
+        .iter()
+        .map(|&a| otf3d(&grid, &optics, &pair(&src, a), &oo, &Job::silent()).unwrap())
+        .collect();
+    let d: Vec<_> = otfs
+        .iter()
+        .map(|o| o.apply(truth.view()).unwrap())
+        .collect();
+    // Stacks whose normalised difference is exactly d: I± = 1000 (1 ± d) + offset 100.
+    let mut w = AcquisitionWriter::create(&dir, optics, grid.voxel_um()).unwrap();
+    // Manifest order deliberately not pair-adjacent: 0, 90, 180, 270.
+    for (name, az, k, sign) in [
+        ("a", 0.0, 0, 1.0f32),
+        ("b", 90.0, 1, 1.0),
+        ("c", 180.0, 0, -1.0),
+        ("e", 270.0, 1, -1.0),
+    ] {
+        let s = d[k].mapv(|v| 100.0 + 1000.0 * (1.0 + sign * v));
+        w.write_led(name, az, &Volume::new(grid, s).unwrap(), PixelFormat::F32)
+            .unwrap();
+    }
+    w.set_camera_offset(100.0).unwrap();
+    w.finish().unwrap();
+    let opts = ReconOptions {
+        cache: None,
+        ..Default::default()
+    };
+    let rec = reconstruct(&dir, &opts, &Job::silent()).unwrap();
+    let plan = TikhonovPlan::new(
+        &[otfs[0].data.view(), otfs[1].data.view()],
+        grid.shape(),
+        PadMode::Zero,
+    )
+    .unwrap();
+    let (x, c) = plan
+        .solve(&[d[0].view(), d[1].view()], Alpha::Gcv, &Job::silent())
+        .unwrap();
+    assert!(
+        (c.alpha_rel - rec.alpha.1).abs() <= 1e-3 * c.alpha_rel,
+        "{} vs {}",
+        c.alpha_rel,
+        rec.alpha.1
+    );
+    let scale = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+    let err = x
+        .iter()
+        .zip(rec.dn.view().iter())
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()))
+        / scale;
+    assert!(err < 1e-3, "pipeline vs direct solve: {err}");
+    assert!((rec.ri.view()[[6, 16, 16]] - (1.533 + rec.dn.view()[[6, 16, 16]])).abs() < 1e-6);
+    let out = dir.join("out");
+    let files = write_outputs(&rec, &dir, &out, serde_json::json!({"test": true})).unwrap();
+    for f in [
+        "dn.tif",
+        "ri.tif",
+        "dn_ortho.png",
+        "dn_mip.png",
+        "dn_fourier.png",
+        "entropy.csv",
+        "provenance.json",
+    ] {
+        assert!(
+            files.contains(&out.join(f)) && out.join(f).exists(),
+            "{f} missing"
+        );
+    }
+    let prov = std::fs::read_to_string(out.join("provenance.json")).unwrap();
+    assert!(
+        prov.contains("inputs_sha256") && prov.contains("led_a.tif") && prov.contains("alpha_rel"),
+        "{prov}"
+    );
+    let back = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
+    assert_eq!(back.shape(), grid.shape());
+    let _ = std::fs::remove_dir_all(&dir);
+}
