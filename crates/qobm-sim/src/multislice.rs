@@ -75,9 +75,21 @@ pub struct SourcePoints {
     pub stride: usize,
 }
 
-/// Rounds half away from zero (odd-symmetric, so binning commutes with 90° rotations).
-fn round_away(x: f64) -> f64 {
-    x.signum() * (x.abs() + 0.5).floor()
+/// The kept signed indices (multiples of `stride`) nearest to `k`, with their shares: one
+/// at share 1, or — when `k` lies exactly half-way (even strides) — both neighbours at ½, so
+/// the binning is unbiased and commutes with mirror and 90° rotations.
+fn nearest_kept(k: i64, stride: usize) -> impl Iterator<Item = (i64, f64)> {
+    let s = stride as i64;
+    let lo = k.div_euclid(s) * s;
+    let r = k - lo;
+    let (a, b) = if 2 * r == s {
+        ((lo, 0.5), Some((lo + s, 0.5)))
+    } else if 2 * r < s {
+        ((lo, 1.0), None)
+    } else {
+        ((lo + s, 1.0), None)
+    };
+    std::iter::once(a).chain(b)
 }
 
 fn signed(i: usize, n: usize) -> i64 {
@@ -90,7 +102,8 @@ fn signed(i: usize, n: usize) -> i64 {
 
 /// Subsamples source weights (one 2D array per LED, FFT order on `grid`'s lateral frequency
 /// grid) onto every `stride`-th frequency (signed indices multiple of `stride`, so DC is kept);
-/// each point's weight moves to the nearest kept point, so each LED's total is preserved.
+/// each point's weight moves to the nearest kept point (split equally between the two on a
+/// tie), so each LED's total is preserved.
 /// Points with |u| ≥ n0/λ0 cannot propagate and are dropped (their weight is reported).
 pub fn bin_source_points(
     weights: &[ArrayView2<f64>],
@@ -126,14 +139,15 @@ pub fn bin_source_points(
                 continue;
             }
             total[l] += v;
-            let s = stride as f64;
-            let ky = round_away(signed(iy, ny) as f64 / s) as i64 * stride as i64;
-            let kx = round_away(signed(ix, nx) as f64 / s) as i64 * stride as i64;
-            let key = (
-                ky.rem_euclid(ny as i64) as usize,
-                kx.rem_euclid(nx as i64) as usize,
-            );
-            map.entry(key).or_insert_with(|| vec![0.0; nl])[l] += v;
+            for (ky, fy) in nearest_kept(signed(iy, ny), stride) {
+                for (kx, fx) in nearest_kept(signed(ix, nx), stride) {
+                    let key = (
+                        ky.rem_euclid(ny as i64) as usize,
+                        kx.rem_euclid(nx as i64) as usize,
+                    );
+                    map.entry(key).or_insert_with(|| vec![0.0; nl])[l] += v * fy * fx;
+                }
+            }
         }
     }
     let r2 = optics.ewald_radius().powi(2);

@@ -321,31 +321,34 @@ fn stride_binning_preserves_each_led_total_and_commutes_with_rotation() {
         w_clean[[16, i]] = 0.0;
         w_clean[[i, 16]] = 0.0;
     }
-    let pts = bin_source_points(&[w_clean.view(), r.view()], &g, &o, 3).unwrap();
-    for l in 0..2 {
-        let kept: f64 = pts.points.iter().map(|p| p.w[l]).sum::<f64>() + pts.dropped_weight[l];
-        assert!((kept - pts.total_weight[l]).abs() < 1e-9 * pts.total_weight[l]);
+    // Odd strides have no ties; even strides split tied weights between both neighbours.
+    for stride in [2usize, 3, 4] {
+        let pts = bin_source_points(&[w_clean.view(), r.view()], &g, &o, stride).unwrap();
+        for l in 0..2 {
+            let kept: f64 = pts.points.iter().map(|p| p.w[l]).sum::<f64>() + pts.dropped_weight[l];
+            assert!((kept - pts.total_weight[l]).abs() < 1e-9 * pts.total_weight[l]);
+        }
+        // Every kept point's LED-0 weight equals LED-1's weight at the rotated point.
+        let find = |iy: usize, ix: usize| {
+            pts.points
+                .iter()
+                .find(|p| p.iy == iy && p.ix == ix)
+                .map(|p| p.w[1])
+                .unwrap_or(0.0)
+        };
+        let mut n_checked = 0;
+        for p in &pts.points {
+            let (ky, kx) = (sg(p.iy), sg(p.ix));
+            assert!(ky % stride as i64 == 0 && kx % stride as i64 == 0);
+            let (ry, rx) = (kx, -ky);
+            let rw = find(ry.rem_euclid(n) as usize, rx.rem_euclid(n) as usize);
+            assert!(
+                (p.w[0] - rw).abs() < 1e-9,
+                "({ky},{kx}): {} vs {rw}",
+                p.w[0]
+            );
+            n_checked += 1;
+        }
+        assert!(n_checked > 20);
     }
-    // Every kept point's LED-0 weight equals LED-1's weight at the rotated point.
-    let find = |iy: usize, ix: usize| {
-        pts.points
-            .iter()
-            .find(|p| p.iy == iy && p.ix == ix)
-            .map(|p| p.w[1])
-            .unwrap_or(0.0)
-    };
-    let mut n_checked = 0;
-    for p in &pts.points {
-        let (ky, kx) = (sg(p.iy), sg(p.ix));
-        assert!(ky % 3 == 0 && kx % 3 == 0);
-        let (ry, rx) = (kx, -ky);
-        let rw = find(ry.rem_euclid(n) as usize, rx.rem_euclid(n) as usize);
-        assert!(
-            (p.w[0] - rw).abs() < 1e-9,
-            "({ky},{kx}): {} vs {rw}",
-            p.w[0]
-        );
-        n_checked += 1;
-    }
-    assert!(n_checked > 20);
 }
