@@ -67,10 +67,10 @@ fn main() {
     let job = Job::silent();
     let mut reference: Option<Array3<f64>> = None;
     println!(
-        "| model | stride | source points | time (s) | rel. L2 of LED a's I/I0−1 vs stride {} |",
+        "| model | stride | source points | wall (s) | CPU (s) | rel. L2 of LED a's I/I0−1 vs stride {} |",
         strides[0]
     );
-    println!("|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|");
     let mut at_default = None;
     for &s in &strides {
         let pts = bin_source_points(&w, &grid, &o, s).expect("points");
