@@ -51,6 +51,7 @@ use crate::{Ctx, Registry};
 pub mod core;
 pub mod mc;
 pub mod optics;
+pub mod recon;
 pub mod sim;
 
 /// A module's registration function.
@@ -62,7 +63,7 @@ pub const MODULES: &[(&str, RegisterFn)] = &[
     ("optics", optics::register),
     ("sim", sim::register),
     ("mc", mc::register),
-    // ("recon", recon::register),
+    ("recon", recon::register),
 ];
 
 /// Registers every module's primitives into `engine` and `reg`.
