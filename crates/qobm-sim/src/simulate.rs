@@ -7,9 +7,9 @@
 //! image contrast I/I0 − 1 is second order in the phase, so relative to the linear term it
 //! grows like φ. Measured against multi-slice (tests/born_vs_multislice.rs, same source,
 //! relative L2 of I/I0 − 1): 0.6 % at φ_max = 0.025 rad, 5.7 % at 0.25 rad (weak-bead),
-//! 68 % at 4.2 rad (seed bead) — about 0.23·φ, so at 0.5 rad first-Born is within ≈ 11 %
-//! and the much faster model (BENCHMARKS.md, "Simulation") is used only where it is that
-//! close. The choice and its reason are logged and recorded in the manifest's `[extra]`.
+//! 50–62 % at 4.2 rad (seed bead; BENCHMARKS.md) — about 0.23·φ while weak, so at
+//! 0.5 rad first-Born is within ≈ 11 %, and the much faster model (BENCHMARKS.md,
+//! "Simulation": 0.5 s vs 26 s for the seed bead) is used only where it is that close. The choice and its reason are logged and recorded in the manifest's `[extra]`.
 //!
 //! **Default source.** Unless a source is passed in (e.g. `qobm_mc`'s Monte Carlo source
 //! through [`SimOptions::source`]), each LED's S(u) is a tilted
