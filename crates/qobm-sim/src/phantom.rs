@@ -469,6 +469,32 @@ mod tests {
     }
 
     #[test]
+    fn cell_has_cytoplasm_nucleus_and_granules() {
+        let g = Grid::new([24, 112, 128], [0.5, 0.15, 0.15]).unwrap();
+        let p = CellParams::default();
+        let v = cell(&g, &p);
+        let c = center_of(&g);
+        let idx = |z: f64, y: f64, x: f64| {
+            [
+                (z / 0.5).round() as usize,
+                (y / 0.15).round() as usize,
+                (x / 0.15).round() as usize,
+            ]
+        };
+        // Inside the nucleus (centre shifted +0.15·ax in x): cytoplasm + nucleus.
+        let n = v.view()[idx(c[0], c[1], c[2] + 0.15 * p.body_semi_um[2])];
+        assert!((n as f64 - (p.body_dn + p.nucleus_dn)).abs() < 1e-6, "{n}");
+        // Outside the cell: 0.
+        assert_eq!(v.view()[[0, 0, 0]], 0.0);
+        // Granules (cytoplasm + granule = 0.037) are the only voxels above the nucleus
+        // level + half a granule's contrast.
+        let thr = (p.body_dn + p.nucleus_dn + 0.5 * p.granule_dn) as f32;
+        let hot = v.view().iter().filter(|&&x| x > thr).count();
+        assert!(hot > 20, "granule voxels: {hot}");
+        assert!(v.meta()["phantom"].contains("granules="));
+    }
+
+    #[test]
     fn tissue_is_seeded_and_has_the_requested_rms_background() {
         let g = Grid::new([16, 32, 32], [0.5, 0.25, 0.25]).unwrap();
         let p = TissueParams {
