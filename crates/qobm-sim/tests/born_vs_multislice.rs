@@ -97,6 +97,18 @@ fn weak_bead_multislice_is_within_the_born_error_of_first_born() {
 }
 
 #[test]
+fn half_contrast_weak_bead_meets_the_five_percent_bound() {
+    // The bound (relative L2 <= 5 %) for a weak bead: 3 µm at Δn 0.005
+    // (φ_max = 0.13 rad), where Born's second-order error is about half the Δn 0.01 case's.
+    let s = named_scene_scaled("weak-bead", 1.0).unwrap();
+    let dn = sphere(s.dn.grid(), center_of(s.dn.grid()), 1.5, 0.005);
+    let c = compare("weak-bead dn 0.005", &dn, &s.optics, 3);
+    eprintln!("weak-bead dn 0.005: relative L2 {:.4}", c.rel);
+    assert!(c.peak > 5e-3, "the bead must make contrast ({})", c.peak);
+    assert!(c.rel <= 0.05, "relative L2 {} > 5 %", c.rel);
+}
+
+#[test]
 fn seed_bead_multislice_disagrees_with_first_born() {
     // The 10 µm bead (Δn 0.048, φ_max = 4.2 rad) on a half-size grid (32×128×128): it fits.
     let s = named_scene_scaled("seed-bead", 0.5).unwrap();
