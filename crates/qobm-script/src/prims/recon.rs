@@ -1,17 +1,19 @@
-//! Reconstruction primitives (qobm-recon): `subtract`, `to_ri`, `reconstruct`.
+//! Reconstruction primitives (qobm-recon): `subtract`, `deconvolve`, `to_ri`, `reconstruct`.
 
 use std::path::Path;
 
 use qobm_core::Optics;
 use qobm_recon::pipeline::{reconstruct, write_outputs, Method, ReconOptions};
+use qobm_recon::TikhonovPlan;
 use qobm_recon::{Alpha, Quantity, SubtractMode, SubtractOptions, TvOptions};
-use rhai::{Engine, ImmutableString, Map};
+use rhai::{Array, Engine, ImmutableString, Map};
 
+use super::optics::OtfRef;
 use crate::registry::{OptType, OptionSpec, PrimitiveSpec, Registry, RhaiResult};
 use crate::values::{rust_err, script_err, Vol};
 use crate::Ctx;
 
-/// Registers `subtract`, `to_ri` and `reconstruct`.
+/// Registers `subtract`, `deconvolve`, `to_ri` and `reconstruct`.
 pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     let spec = reg.add(
         PrimitiveSpec::new(
@@ -29,6 +31,27 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     });
     let s = spec;
     engine.register_fn("subtract", move |a: Vol, b: Vol| subtract(&s, &a, &b, None));
+
+    let spec = reg.add(
+        PrimitiveSpec::new(
+            "deconvolve",
+            "deconvolve(stacks: [Volume], otfs: [Otf], opts?: Map) -> Volume",
+            "normalised-difference stacks + their pair OTFs → Δn or V (Tikhonov, seed Eq. 17, or TV-ADMM)",
+        )
+        .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv"]), "deconvolution method").default("tikhonov"))
+        .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
+        .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero"))
+        .option(OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(80_i64))
+        .option(OptionSpec::new("tv_lambda", OptType::Float, "TV weight λ (data term normalised by max Σ|T|²)").default(TvOptions::default().lambda)),
+    );
+    let (s, c) = (spec.clone(), ctx.clone());
+    engine.register_fn("deconvolve", move |d: Array, t: Array, m: Map| {
+        deconvolve(&s, &c, d, t, Some(m))
+    });
+    let (s, c) = (spec, ctx.clone());
+    engine.register_fn("deconvolve", move |d: Array, t: Array| {
+        deconvolve(&s, &c, d, t, None)
+    });
 
     let spec = reg.add(
         PrimitiveSpec::new(
@@ -98,15 +121,17 @@ fn to_ri(spec: &PrimitiveSpec, x: &Vol, m: Map) -> RhaiResult<Vol> {
     qobm_recon::to_ri(x, q, &optics).map_err(|e| rust_err(&e))
 }
 
-fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) -> RhaiResult<Vol> {
-    let o = spec.parse(m)?;
-    let method: Method = o.str("method")?.parse().map_err(|e| rust_err(&e))?;
+/// The `alpha`, `pad` and `tv_iter` options shared by `deconvolve` and `reconstruct`.
+fn solver_options(
+    who: &str,
+    o: &crate::registry::Opts,
+) -> RhaiResult<(Alpha, qobm_core::fft::PadMode, usize)> {
     let alpha = match o.str("alpha")?.as_str() {
         "auto" | "gcv" => Alpha::Gcv,
         "discrepancy" => Alpha::Discrepancy { tau: 1.0 },
         s => Alpha::Fixed(s.parse::<f64>().map_err(|_| {
             script_err(format!(
-                "reconstruct: alpha = {s:?}: expected auto, discrepancy or a number"
+                "{who}: alpha = {s:?}: expected auto, discrepancy or a number"
             ))
         })?),
     };
@@ -118,15 +143,78 @@ fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) 
     let iters = o.i64("tv_iter")?;
     if iters < 1 {
         return Err(script_err(format!(
-            "reconstruct: tv_iter = {iters}: must be >= 1"
+            "{who}: tv_iter = {iters}: must be >= 1"
         )));
     }
+    Ok((alpha, pad, iters as usize))
+}
+
+fn deconvolve(
+    spec: &PrimitiveSpec,
+    ctx: &Ctx,
+    stacks: Array,
+    otfs: Array,
+    m: Option<Map>,
+) -> RhaiResult<Vol> {
+    let o = spec.parse(m)?;
+    let (alpha, pad, iters) = solver_options("deconvolve", &o)?;
+    let stacks: Vec<Vol> = stacks
+        .into_iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let t = v.type_name();
+            v.try_cast::<Vol>()
+                .ok_or_else(|| script_err(format!("deconvolve: stacks[{i}] is {t}, not a Volume")))
+        })
+        .collect::<RhaiResult<_>>()?;
+    let otfs: Vec<OtfRef> = otfs
+        .into_iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let t = v.type_name();
+            v.try_cast::<OtfRef>()
+                .ok_or_else(|| script_err(format!("deconvolve: otfs[{i}] is {t}, not an Otf")))
+        })
+        .collect::<RhaiResult<_>>()?;
+    if stacks.is_empty() || stacks.len() != otfs.len() {
+        return Err(script_err(format!(
+            "deconvolve: {} stacks and {} OTFs: give one OTF per stack (at least one)",
+            stacks.len(),
+            otfs.len()
+        )));
+    }
+    let grid = *stacks[0].grid();
+    let views: Vec<_> = otfs.iter().map(|t| t.data.view()).collect();
+    let plan = TikhonovPlan::new(&views, grid.shape(), pad).map_err(|e| rust_err(&e))?;
+    let data: Vec<_> = stacks.iter().map(|v| v.view()).collect();
+    let job = ctx.job();
+    let x = if o.str("method")? == "tv" {
+        let opts = TvOptions {
+            max_iter: iters,
+            lambda: o.f64("tv_lambda")?,
+            voxel_um: grid.voxel_um(),
+            warm_alpha: alpha,
+            ..Default::default()
+        };
+        qobm_recon::tv(&plan, &data, &opts, &job)
+            .map_err(|e| rust_err(&e))?
+            .x
+    } else {
+        plan.solve(&data, alpha, &job).map_err(|e| rust_err(&e))?.0
+    };
+    Vol::new(grid, x).map_err(|e| rust_err(&e))
+}
+
+fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) -> RhaiResult<Vol> {
+    let o = spec.parse(m)?;
+    let method: Method = o.str("method")?.parse().map_err(|e| rust_err(&e))?;
+    let (alpha, pad, iters) = solver_options("reconstruct", &o)?;
     let opts = ReconOptions {
         method,
         alpha,
         pad,
         tv: TvOptions {
-            max_iter: iters as usize,
+            max_iter: iters,
             ..Default::default()
         },
         ..Default::default()
