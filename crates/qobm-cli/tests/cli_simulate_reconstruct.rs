@@ -1,0 +1,83 @@
+//! `qobm simulate` writes an acquisition folder another reader accepts (the manifest read
+//! back through `qobm_core::acquisition`, four LEDs at 0/90/180/270°, truth beside the
+//! folder, the auto model choice recorded), and `qobm reconstruct` turns it into dn.tif /
+//! ri.tif with the acquisition's voxel size. Bad input is exit code 1 with the reason.
+
+mod common;
+use common::{code, qobm, stderr};
+
+use qobm_core::acquisition::Acquisition;
+
+#[test]
+fn simulate_then_reconstruct_through_the_cli() {
+    let tmp = tempfile::tempdir().unwrap();
+    let acq = tmp.path().join("acq");
+    let o = qobm(&[
+        "-q",
+        "simulate",
+        "--scene",
+        "weak-bead",
+        "--out",
+        &acq.display().to_string(),
+        "--model",
+        "auto",
+    ]);
+    assert_eq!(code(&o), 0, "simulate failed:\n{}", stderr(&o));
+    let a = Acquisition::read(&acq).expect("a complete acquisition folder");
+    let az: Vec<f64> = a.leds.iter().map(|l| l.azimuth_deg).collect();
+    assert_eq!(az, vec![0.0, 90.0, 180.0, 270.0]);
+    assert!(
+        tmp.path().join("truth_dn.tif").is_file(),
+        "truth beside the folder"
+    );
+    assert!(
+        !acq.join("truth_dn.tif").exists(),
+        "truth not inside the folder"
+    );
+    let extra = format!("{:?}", a.extra);
+    assert!(
+        extra.contains("born"),
+        "auto picks first-Born for a weak bead: {extra}"
+    );
+
+    let out = tmp.path().join("recon");
+    let o = qobm(&[
+        "-q",
+        "reconstruct",
+        &acq.display().to_string(),
+        "--out",
+        &out.display().to_string(),
+    ]);
+    assert_eq!(code(&o), 0, "reconstruct failed:\n{}", stderr(&o));
+    let dn = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
+    let ri = qobm_core::tiff::read_volume(&out.join("ri.tif")).unwrap();
+    assert_eq!(dn.shape(), ri.shape());
+    let v = dn.grid().voxel_um();
+    assert!((v[0] - a.voxel_um[0]).abs() < 1e-6 && (v[2] - a.voxel_um[2]).abs() < 1e-6);
+    // ri = n0 + Δn voxel for voxel.
+    let n0 = a.optics.n0() as f32;
+    let worst = dn
+        .view()
+        .iter()
+        .zip(ri.view().iter())
+        .map(|(d, r)| (r - n0 - d).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "ri − (n0 + Δn) up to {worst}");
+    assert!(dn.view().iter().cloned().fold(f32::MIN, f32::max) > 0.001);
+    assert!(out.join("provenance.json").is_file());
+}
+
+#[test]
+fn reconstruct_of_a_missing_folder_fails_with_the_reason() {
+    let tmp = tempfile::tempdir().unwrap();
+    let missing = tmp.path().join("nope");
+    let o = qobm(&[
+        "-q",
+        "reconstruct",
+        &missing.display().to_string(),
+        "--out",
+        &tmp.path().join("r").display().to_string(),
+    ]);
+    assert_eq!(code(&o), 1);
+    assert!(stderr(&o).contains("acquisition.toml"), "{}", stderr(&o));
+}
