@@ -63,6 +63,12 @@ pub struct ReconOptions {
     pub dz_slice_um: Option<f64>,
     /// On-disk OTF cache (`None` = compute every time).
     pub cache: Option<OtfCache>,
+    /// Planes the OTF adds along z ([`OtfOptions::pad_z`]). Default `Some(0)`: the OTF lives
+    /// on the stack's own z grid (periodic model). Zero-padded planes would enter the
+    /// least-squares fit as measured zeros the model cannot explain: on the demo bead
+    /// (multi-slice + camera noise) the default OTF padding gave a projected-path error of
+    /// −16 % and core Δn −64 %; `Some(0)` gives −4.5 % and +2.8 %.
+    pub otf_pad_z: Option<usize>,
 }
 
 impl Default for ReconOptions {
@@ -74,6 +80,7 @@ impl Default for ReconOptions {
             tv: TvOptions::default(),
             dz_slice_um: None,
             cache: OtfCache::from_env(),
+            otf_pad_z: Some(0),
         }
     }
 }
@@ -203,6 +210,7 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
         Method::Tikhonov | Method::Tv => {
             let oopts = OtfOptions {
                 target: Target::Dn,
+                pad_z: opts.otf_pad_z,
                 ..Default::default()
             };
             let otfs = diffs

@@ -20,8 +20,10 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
     let grid = Grid::new([12, 32, 32], [0.4, 0.12, 0.12]).unwrap();
     let truth = common::bead(&grid, [6.0 * 0.4, 16.0 * 0.12, 16.0 * 0.12], 1.0, 0.01);
     let src = default_source(&grid, &optics).unwrap();
+    // The OTFs the pipeline builds (same padding).
     let oo = OtfOptions {
         target: Target::Dn,
+        pad_z: ReconOptions::default().otf_pad_z,
         ..Default::default()
     };
     let otfs: Vec<_> = [0.0, 90.0]

@@ -17,7 +17,7 @@ use qobm_core::progress::Job;
 use qobm_core::{Grid, Optics, Volume, C32};
 use qobm_optics::{otf2d, otf3d, pair, OtfOptions, Target};
 use qobm_recon::metrics::{bead_metrics, Bead, BeadMetrics};
-use qobm_recon::pipeline::default_source;
+use qobm_recon::pipeline::{default_source, ReconOptions};
 use qobm_recon::{stack2d, subtract, tv, Alpha, SubtractOptions, TikhonovPlan, TvOptions};
 use qobm_sim::camera::{expose, Camera};
 use qobm_sim::multislice::{bin_source_points, multislice, MultisliceOptions};
@@ -109,6 +109,8 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
                 &pair(&src, a),
                 &OtfOptions {
                     target: Target::Dn,
+                    // As the reconstruction pipeline: the OTF on the stack's own z grid.
+                    pad_z: ReconOptions::default().otf_pad_z,
                     ..Default::default()
                 },
                 &job,
