@@ -501,6 +501,38 @@ impl BoxFft {
         py.process_with_scratch(dst, scratch);
     }
 
+    /// Circular cross-correlation on the box with unnormalised transforms: leaves
+    /// G2(F2(b)·G2(a)) = M·c in `w.a` (M = box size), c(q) = Σ_u a(u) b(u+q), from `w.a`
+    /// and `w.b` (only rows |k| ≤ `r` nonzero); `w.b`, `w.ta`, `w.tb` are overwritten.
+    fn correlate(&self, w: &mut Work, r: i64) {
+        self.rows_then_cols(
+            &mut w.a,
+            r,
+            &mut w.ta,
+            &self.inv_x,
+            &self.inv_y,
+            &mut w.scratch,
+        );
+        self.rows_then_cols(
+            &mut w.b,
+            r,
+            &mut w.tb,
+            &self.fwd_x,
+            &self.fwd_y,
+            &mut w.scratch,
+        );
+        for (x, y) in w.tb.iter_mut().zip(w.ta.iter()) {
+            *x *= *y;
+        }
+        self.cols_then_rows(
+            &mut w.tb,
+            &mut w.a,
+            &self.inv_x,
+            &self.inv_y,
+            &mut w.scratch,
+        );
+    }
+
     /// Inverse of the layout change: transforms `src` ([mx][my]) along y, transposes into
     /// `dst` ([my][mx]) and transforms along x. Unnormalised.
     fn cols_then_rows(
@@ -569,26 +601,7 @@ fn fast(
                     w.b[p.b] = cis(p.eta_rel * z) * ((1.0 / p.eta) as f32);
                 }
                 // c = (1/M) G2(F2(b) · G2(a)), G = unnormalised inverse: c(q) = Σ a(u) b(u+q)
-                bf.rows_then_cols(
-                    &mut w.a,
-                    lat.ry,
-                    &mut w.ta,
-                    &bf.inv_x,
-                    &bf.inv_y,
-                    &mut w.scratch,
-                );
-                bf.rows_then_cols(
-                    &mut w.b,
-                    lat.ry,
-                    &mut w.tb,
-                    &bf.fwd_x,
-                    &bf.fwd_y,
-                    &mut w.scratch,
-                );
-                for (x, y) in w.tb.iter_mut().zip(w.ta.iter()) {
-                    *x *= *y;
-                }
-                bf.cols_then_rows(&mut w.tb, &mut w.a, &bf.inv_x, &bf.inv_y, &mut w.scratch);
+                bf.correlate(w, lat.ry);
                 let c = &w.a;
                 let mut out = Vec::with_capacity(2 * nsup);
                 // H(q, +z) = −(i/4π)[C(q,z) − conj C(−q,z)], H(q, −z) = −(i/4π)[conj C(q,z) − C(−q,z)]
@@ -746,26 +759,7 @@ fn otf2d_impl(
         };
         w.b[p.b] = C32::new(v as f32, 0.0);
     }
-    bf.rows_then_cols(
-        &mut w.a,
-        lat.ry,
-        &mut w.ta,
-        &bf.inv_x,
-        &bf.inv_y,
-        &mut w.scratch,
-    );
-    bf.rows_then_cols(
-        &mut w.b,
-        lat.ry,
-        &mut w.tb,
-        &bf.fwd_x,
-        &bf.fwd_y,
-        &mut w.scratch,
-    );
-    for (x, y) in w.tb.iter_mut().zip(w.ta.iter()) {
-        *x *= *y;
-    }
-    bf.cols_then_rows(&mut w.tb, &mut w.a, &bf.inv_x, &bf.inv_y, &mut w.scratch);
+    bf.correlate(&mut w, lat.ry);
     // seed Eq. 9 after u = u' ∓ q/2: T_φ(q) = i Σ_u S P(u) [P(u+q) − P(u−q)] / I0
     let scale = (1.0 / (i0 * (lat.my * lat.mx) as f64)) as f32;
     for sp in &lat.support {
