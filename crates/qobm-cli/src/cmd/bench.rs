@@ -79,13 +79,8 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
     let job = job.clone();
     let optics = Optics::new(0.72, 1.533, 0.7)?;
     let grid = Grid::new([40, 96, 96], [0.4, 0.12, 0.12])?;
-    let [nz, ny, nx] = grid.shape();
     let v = grid.voxel_um();
-    let c = [
-        (nz / 2) as f64 * v[0],
-        (ny / 2) as f64 * v[1],
-        (nx / 2) as f64 * v[2],
-    ];
+    let c = qobm_sim::phantom::center_of(&grid);
     let src = default_source(&grid, &optics)?;
     let az = [0.0, 90.0, 180.0, 270.0];
     let weights: Vec<_> = az.iter().map(|&a| src.rotated(a)).collect();

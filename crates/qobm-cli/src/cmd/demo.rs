@@ -52,13 +52,9 @@ pub fn simulate_bead(
 ) -> anyhow::Result<SimScene> {
     let optics = Optics::new(0.72, 1.533, 0.7)?;
     let grid = Grid::new([32, 80, 80], [0.4, 0.12, 0.12])?;
-    let [nz, ny, nx] = grid.shape();
+    let [_, ny, nx] = grid.shape();
     let v = grid.voxel_um();
-    let c = [
-        (nz / 2) as f64 * v[0],
-        (ny / 2) as f64 * v[1],
-        (nx / 2) as f64 * v[2],
-    ];
+    let c = qobm_sim::phantom::center_of(&grid);
     let truth = qobm_sim::phantom::sphere(&grid, c, radius_um, dn);
     let src = default_source(&grid, &optics)?;
     let azimuths = [0.0, 90.0, 180.0, 270.0];
