@@ -42,7 +42,7 @@ mod util;
 
 pub use error::{source_name, ReconError};
 pub use ri::{born_warnings, dn_from_v, to_ri, v_from_n, Quantity, BORN_PHASE_LIMIT_RAD};
-pub use stack2d::stack2d;
+pub use stack2d::{effective_slice_um, stack2d};
 pub use subtract::{subtract, SubtractMode, SubtractOptions};
 pub use tikhonov::{Alpha, AlphaChoice, Spectra, TikhonovPlan, FLOOR_REL, SUPPORT_REL};
 pub use tv::{tv, Constraint, TvOptions, TvResult};

@@ -59,7 +59,8 @@ pub struct ReconOptions {
     pub pad: PadMode,
     /// TV options (voxel size is taken from the acquisition).
     pub tv: TvOptions,
-    /// Slice thickness for stack2d (µm); `None` = the focus step dz.
+    /// Slice thickness for stack2d (µm); `None` = calibrated from the 3D OTF
+    /// ([`crate::effective_slice_um`]; the focus step would overestimate Δn ≈ 5×).
     pub dz_slice_um: Option<f64>,
     /// On-disk OTF cache (`None` = compute every time).
     pub cache: Option<OtfCache>,
@@ -195,6 +196,27 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
         ),
     };
     let views: Vec<ArrayView3<f32>> = diffs.iter().map(|(_, d)| d.view()).collect();
+    // One Δn OTF per opposed pair, `pad_z` planes added along z, through the cache.
+    let pair_otfs = |pad_z: Option<usize>| {
+        let oopts = OtfOptions {
+            target: Target::Dn,
+            pad_z,
+            ..Default::default()
+        };
+        diffs
+            .iter()
+            .map(|(az, _)| {
+                otf3d_cached(
+                    &grid,
+                    &optics,
+                    &pair(&source, *az),
+                    &oopts,
+                    opts.cache.as_ref(),
+                    job,
+                )
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()
+    };
     let (dn, alpha, iterations) = match opts.method {
         Method::Stack2d => {
             let t2: Vec<Array2<C32>> = diffs
@@ -203,29 +225,22 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
                 .collect::<std::result::Result<_, _>>()?;
             lap("otf2d", &mut t);
             let tv2: Vec<_> = t2.iter().map(|a| a.view()).collect();
-            let dz = opts.dz_slice_um.unwrap_or(grid.voxel_um()[0]);
+            let dz = match opts.dz_slice_um {
+                Some(d) => d,
+                None => {
+                    // seed Eq. 3's Δz calibrated from the 3D OTF (see effective_slice_um)
+                    let t3 = pair_otfs(Some(0))?;
+                    let v: Vec<_> = t3.iter().map(|o| o.data.view()).collect();
+                    let l = crate::stack2d::effective_slice_um(&v, grid.voxel_um()[0])?;
+                    tracing::info!(slice_um = l, "stack2d: slice thickness from the 3D OTF");
+                    l
+                }
+            };
             let (x, c) = stack2d(&views, &tv2, opts.alpha, optics.k0(), dz, job)?;
             (x, (c.alpha, c.alpha_rel), 0)
         }
         Method::Tikhonov | Method::Tv => {
-            let oopts = OtfOptions {
-                target: Target::Dn,
-                pad_z: opts.otf_pad_z,
-                ..Default::default()
-            };
-            let otfs = diffs
-                .iter()
-                .map(|(az, _)| {
-                    otf3d_cached(
-                        &grid,
-                        &optics,
-                        &pair(&source, *az),
-                        &oopts,
-                        opts.cache.as_ref(),
-                        job,
-                    )
-                })
-                .collect::<std::result::Result<Vec<_>, _>>()?;
+            let otfs = pair_otfs(opts.otf_pad_z)?;
             lap("otf3d", &mut t);
             let ov: Vec<_> = otfs.iter().map(|o| o.data.view()).collect();
             let plan = TikhonovPlan::new(&ov, grid.shape(), opts.pad)?;

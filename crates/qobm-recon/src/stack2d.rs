@@ -10,6 +10,52 @@ use qobm_core::fft::PadMode;
 use qobm_core::progress::Job;
 use qobm_core::C32;
 
+/// The slice thickness Δz (µm) of seed Eq. 3 that calibrates [`stack2d`] for objects much
+/// thicker than the plane step: every focus plane of such an object carries the phase of a
+/// slab of thickness L(q⊥) = dz · T(q⊥, q_z = 0) / mean_{q_z} T(q⊥, q_z) (the in-focus 2D OTF
+/// is the q_z-mean of the 3D OTF, DESIGN's thin limit; a z-invariant object only excites
+/// q_z = 0). Returns the least-squares L over the lateral frequencies of every OTF,
+/// dz · Re Σ conj(T̄) T₀ / Σ |T̄|², from 3D OTFs (`[qz, qy, qx]`, FFT order, unpadded in z)
+/// on a z grid of step `dz_um`. With the plane step itself as Δz, stack2d overestimates
+/// Δn by about L/dz (≈ 5× on the bench scenes).
+pub fn effective_slice_um(otf3d: &[ArrayView3<C32>], dz_um: f64) -> Result<f64> {
+    if !(dz_um.is_finite() && dz_um > 0.0) {
+        return Err(ReconError::invalid(
+            "dz_um",
+            dz_um,
+            "must be finite and > 0 µm",
+        ));
+    }
+    let (mut num, mut den) = (0f64, 0f64);
+    for t in otf3d {
+        let nz = t.shape()[0];
+        if nz == 0 {
+            return Err(ReconError::invalid(
+                "otf3d",
+                "0 planes",
+                "needs at least one q_z plane",
+            ));
+        }
+        let mean = t
+            .mean_axis(ndarray::Axis(0))
+            .ok_or_else(|| ReconError::invalid("otf3d", "empty", "needs at least one q_z plane"))?;
+        let t0 = t.index_axis(ndarray::Axis(0), 0);
+        for (m, z) in mean.iter().zip(t0.iter()) {
+            let (mr, mi, zr, zi) = (m.re as f64, m.im as f64, z.re as f64, z.im as f64);
+            num += mr * zr + mi * zi;
+            den += mr * mr + mi * mi;
+        }
+    }
+    if !(den > 0.0 && num > 0.0) {
+        return Err(ReconError::invalid(
+            "otf3d",
+            "zero in-focus response",
+            "cannot calibrate the slice thickness",
+        ));
+    }
+    Ok(dz_um * num / den)
+}
+
 /// Per-plane Tikhonov deconvolution of K difference stacks with their 2D phase OTFs
 /// (`[py, px]`, FFT order, each ≥ the stacks' lateral shape; zero-padded laterally, no
 /// padding or coupling along z), φ = F₂⁻¹{Σ_k T_k* D_k / (Σ|T_k|² + α)}, then

@@ -27,7 +27,9 @@ pub enum Alpha {
     /// Generalised cross-validation, minimised over log α in Fourier space.
     Gcv,
     /// Morozov's discrepancy principle: the residual energy equals `tau` × the noise
-    /// energy, with the noise power measured from the data outside the OTF support.
+    /// energy, with the noise power measured from the data outside the OTF support. When
+    /// the data cannot be fitted to the noise level at any α (model error above the noise),
+    /// falls back to GCV with a warning.
     Discrepancy {
         /// Safety factor τ (1.0 is the classical choice).
         tau: f64,
@@ -358,10 +360,19 @@ impl TikhonovPlan {
                     let a = (l + (u - l) * i as f64 / 55.0).exp();
                     curve.push((a, g(a)));
                 }
-                let a = if g(lo) >= 1.0 {
-                    tracing::warn!("discrepancy principle: residual exceeds the noise level even at the smallest alpha");
-                    lo
-                } else if g(hi) <= 1.0 {
+                if g(lo) >= 1.0 {
+                    // The model cannot fit the data to the noise level (e.g. an object beyond
+                    // first Born): the principle has no solution; α → 0 would only amplify
+                    // the model error, so GCV decides instead.
+                    tracing::warn!(
+                        misfit_over_noise = g(lo),
+                        "discrepancy principle: the residual exceeds the noise level even at the smallest alpha (model error above the noise); using GCV"
+                    );
+                    let mut c = self.choose_alpha(sp, Alpha::Gcv)?;
+                    c.rule = rule;
+                    return Ok(c);
+                }
+                let a = if g(hi) <= 1.0 {
                     tracing::warn!("discrepancy principle: residual below the noise level even at the largest alpha");
                     hi
                 } else {

@@ -1,6 +1,6 @@
 //! Total-variation regularised, sign-constrained deconvolution by ADMM.
 //!
-//! Minimises J(x) = ½ Σ_k ‖T_k x − d_k‖² / S_max + λ · TV(x) subject to the sign
+//! Minimises J(x) = ½ Σ_k ‖T_k x − d_k‖² / S_max + ½ r ‖x‖² + λ · TV(x) subject to the sign
 //! constraint, on the padded grid with periodic boundaries (so the data step is diagonal
 //! in Fourier space), where S_max = max Σ|T_k|² makes λ independent of the OTF's scale.
 //! TV(x) = Σ_voxels |∇_w x| with forward differences weighted by h_min/h_axis (voxel-size
@@ -36,10 +36,13 @@ pub enum Constraint {
 /// Options of [`tv`].
 #[derive(Debug, Clone)]
 pub struct TvOptions {
-    /// TV weight λ (the data term is normalised by max Σ|T|²); default 3e-5, tuned on a
-    /// 3 µm Δn 0.01 bead (first-Born data, Δn target) — not an automatic choice.
+    /// TV weight λ (the data term is normalised by max Σ|T|²; units of x). Default 6e-6 for
+    /// a Δn target, set by hand once for the three bead scenes of `qobm bench recon`
+    /// (multi-slice data, 20,000 e⁻ background): not an automatic choice. Larger λ: flatter,
+    /// lower-contrast objects; smaller: noisier and more axially compressed.
     pub lambda: f64,
-    /// ADMM penalty ρ (same normalisation), default 0.1; 0 = 10·λ / rms|∇x| of the warm start.
+    /// ADMM penalty ρ (same normalisation), default 0.01 (converges ≈ 3× faster than 0.1
+    /// on the bench scenes); 0 = 10·λ / rms|∇x| of the warm start.
     pub rho: f64,
     /// Iteration cap.
     pub max_iter: usize,
@@ -53,19 +56,26 @@ pub struct TvOptions {
     pub voxel_um: [f64; 3],
     /// α of the Tikhonov warm start.
     pub warm_alpha: Alpha,
+    /// Ridge weight r of ½ r ‖x‖² in the objective (same normalisation as the data term, so
+    /// comparable to a relative Tikhonov α). The data term of a difference stack does not
+    /// see the mean of x (T(0) = 0), and neither does TV: without a ridge the sign
+    /// constraint lifts the background by the clipped noise (+6 % of a 6 µm bead's Δn in
+    /// the bench, and +10 % on its projected path). Default 5e-5.
+    pub ridge: f64,
 }
 
 impl Default for TvOptions {
     fn default() -> Self {
         TvOptions {
-            lambda: 3e-5,
-            rho: 0.1,
-            max_iter: 80,
-            tol: 2e-3,
+            lambda: 6e-6,
+            rho: 0.01,
+            max_iter: 60,
+            tol: 1e-3,
             isotropic: true,
             constraint: Constraint::NonNegative,
             voxel_um: [1.0, 1.0, 1.0],
             warm_alpha: Alpha::Gcv,
+            ridge: 5e-5,
         }
     }
 }
@@ -119,6 +129,13 @@ pub fn tv(
         return Err(ReconError::invalid(
             "tol",
             opts.tol,
+            "must be finite and >= 0",
+        ));
+    }
+    if !(opts.ridge.is_finite() && opts.ridge >= 0.0) {
+        return Err(ReconError::invalid(
+            "ridge",
+            opts.ridge,
             "must be finite and >= 0",
         ));
     }
@@ -182,6 +199,7 @@ fn admm(
         }
     };
     let (rho1, rho2) = (rho, rho);
+    let ridge = opts.ridge;
     // Fourier symbol of ∇_wᵀ∇_w: Σ_a w_a² · 4 sin²(π k_a / N_a).
     let sym = |nn: usize, wa: f64| -> Vec<f64> {
         (0..nn)
@@ -212,7 +230,6 @@ fn admm(
     let mut xprev = xs.to_vec();
     let mut r = Array3::<f32>::zeros((pz, py, px));
     let ss = plan.s().as_slice().unwrap_or(&[]);
-    let bs = sp.b.as_slice().unwrap_or(&[]);
     let mut objective = Vec::new();
     let mut rel = Vec::new();
     let mut converged = false;
@@ -235,6 +252,7 @@ fn admm(
                 });
         }
         // 2. data step, diagonal in Fourier space
+        let bs = sp.b.as_slice().unwrap_or(&[]);
         let mut spec = fft::rfft3(r.view());
         let parts: Vec<f64> = std_slice(&mut spec)
             .par_chunks_mut(CHUNK)
@@ -247,7 +265,7 @@ fn admm(
                     let iy = (i / ph) % py;
                     let iz = i / (ph * py);
                     let s = ss[i] as f64 / smax;
-                    let den = s + rho1 * (lz[iz] + ly[iy] + lx[ix]) + rho2;
+                    let den = s + ridge + rho1 * (lz[iz] + ly[iy] + lx[ix]) + rho2;
                     let b = bs[i];
                     let (br, bi) = (b.re as f64 / smax, b.im as f64 / smax);
                     let xr = (br + v.re as f64) / den;
@@ -265,11 +283,11 @@ fn admm(
         let xs: &[f32] = x.as_slice().unwrap_or(&[]);
         // 3. z₁ = shrink(∇x + u₁), z₂ = Π(x + u₂), dual updates, TV(x), change
         let tau = (lam / rho1) as f32;
-        let parts: Vec<[f64; 3]> = state
+        let parts: Vec<[f64; 4]> = state
             .par_chunks_mut(8 * plane)
             .enumerate()
             .map(|(z, st)| {
-                let mut acc = [0f64; 3];
+                let mut acc = [0f64; 4];
                 for j in 0..plane {
                     let i = z * plane + j;
                     let g = grad_at(xs, i, [pz, py, px], w);
@@ -291,17 +309,18 @@ fn admm(
                     let d = (xs[i] - xprev[i]) as f64;
                     acc[1] += d * d;
                     acc[2] += (xprev[i] as f64) * (xprev[i] as f64);
+                    acc[3] += (xs[i] as f64) * (xs[i] as f64);
                 }
                 acc
             })
             .collect();
-        let mut tot = [0f64; 3];
+        let mut tot = [0f64; 4];
         for p in &parts {
-            for a in 0..3 {
+            for a in 0..4 {
                 tot[a] += p[a];
             }
         }
-        let obj = data_term + lam * tot[0];
+        let obj = data_term + 0.5 * ridge * tot[3] + lam * tot[0];
         let change = if tot[2] > 0.0 {
             (tot[1] / tot[2]).sqrt()
         } else {

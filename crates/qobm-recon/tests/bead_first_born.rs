@@ -19,19 +19,25 @@ struct Scene {
     bead: Bead,
 }
 
-fn scene(r_um: f64, dn: f64, sigma: f64) -> Scene {
-    let optics = Optics::new(0.72, 1.533, 0.7).unwrap();
-    let grid = Grid::new([24, 48, 48], [0.4, 0.12, 0.12]).unwrap();
-    let src = Source::lobe(&grid, &optics, 0.55, 0.0, 0.25).unwrap();
+/// The two pair OTFs (lobe source, 0° and 90°) on the stack's own grid: no z padding (the
+/// pipeline's convention) and no lateral padding.
+fn pair_otfs(grid: &Grid, optics: &Optics) -> Vec<Otf> {
+    let src = Source::lobe(grid, optics, 0.55, 0.0, 0.25).unwrap();
     let opts = OtfOptions {
-        pad_z: Some(24),
+        pad_z: Some(0),
         pad_xy: Some(0),
         ..Default::default()
     };
-    let otfs: Vec<Otf> = [0.0, 90.0]
+    [0.0, 90.0]
         .iter()
-        .map(|&az| otf3d(&grid, &optics, &pair(&src, az), &opts, &Job::silent()).unwrap())
-        .collect();
+        .map(|&az| otf3d(grid, optics, &pair(&src, az), &opts, &Job::silent()).unwrap())
+        .collect()
+}
+
+fn scene(r_um: f64, dn: f64, sigma: f64) -> Scene {
+    let optics = Optics::new(0.72, 1.533, 0.7).unwrap();
+    let grid = Grid::new([24, 48, 48], [0.4, 0.12, 0.12]).unwrap();
+    let otfs = pair_otfs(&grid, &optics);
     let c = [12.0 * 0.4, 24.0 * 0.12, 24.0 * 0.12];
     let bead = Bead {
         center_um: c,
@@ -67,10 +73,9 @@ fn plan(s: &Scene) -> TikhonovPlan {
     .unwrap()
 }
 
-/// Known failure (kept as the acceptance check, run with --ignored): on this zero-padded
-/// scene in-support GCV picks α_rel ≈ 2e-5 while the RMSE-best is ≈ 2e-2.
+/// With the OTF on the stack's own z grid (no zero-padded planes fitted as data) GCV lands
+/// within a factor 3 of the RMSE-best α of an eighth-decade sweep (measured: 3.3e-4 vs 3.2e-4).
 #[test]
-#[ignore = "known failure: GCV alpha ~1000x below the RMSE-best alpha on zero-padded stacks"]
 fn automatic_alpha_is_within_a_factor_3_of_the_rmse_best_alpha() {
     let s = scene(1.5, 0.01, 0.005);
     let p = plan(&s);
@@ -110,7 +115,6 @@ fn tv_improves_core_dn_and_axial_width_over_tikhonov() {
     let views = [s.data[0].view(), s.data[1].view()];
     let opts = TvOptions {
         voxel_um: s.grid.voxel_um(),
-        warm_alpha: Alpha::Fixed(1e-2 * p.s_max()),
         ..Default::default()
     };
     let r = tv(&p, &views, &opts, &Job::silent()).unwrap();
@@ -140,9 +144,9 @@ fn tv_improves_core_dn_and_axial_width_over_tikhonov() {
     );
 }
 
-/// Known failure: with Δz_slice = the stack step every plane carries the whole bead's
-/// projected phase (depth of field ≫ step), so stack2d overestimates Δn ~5× and the
-/// centre/edge ratio is > 1 instead of the seed's hollow bead.
+/// Known failure: on first-Born data of this scene stack2d's bead is peaked (centre/edge
+/// 1.46), not the hollow bead the seed reports from its experiment; kept as the acceptance
+/// check (run with --ignored).
 #[test]
 #[ignore = "known failure: stack2d centre/edge 1.46 (no hollow bead) on this scene"]
 fn stack2d_shows_a_hollow_bead_and_recovers_a_thin_layer() {
@@ -172,6 +176,73 @@ fn stack2d_shows_a_hollow_bead_and_recovers_a_thin_layer() {
     let m = bead_metrics(dn.view(), &s.grid, &s.bead, Some(s.truth.view())).unwrap();
     eprintln!("stack2d {m:?}");
     assert!(m.centre_edge < 0.9, "centre/edge = {}", m.centre_edge);
+}
+
+/// An object that does not vary along z (a 2 µm cylinder along the optical axis, periodic z
+/// model so it is exactly z-invariant): with the OTF-calibrated slice thickness stack2d gets
+/// its Δn to within a factor 2 (measured +59 %: L(q⊥) grows towards low q⊥, where most of
+/// a 2 µm cylinder's spectrum lies, and one Δz calibrates the band's peak); with the plane
+/// step as Δz it is off by ≈ 15×.
+#[test]
+fn stack2d_with_the_calibrated_slice_recovers_a_z_invariant_object() {
+    let optics = Optics::new(0.72, 1.533, 0.7).unwrap();
+    let grid = Grid::new([16, 64, 64], [0.4, 0.12, 0.12]).unwrap();
+    let otfs = pair_otfs(&grid, &optics);
+    let (r, dn) = (1.0, 0.01);
+    let mut truth = Array3::<f32>::zeros((16, 64, 64));
+    for ((_, y, x), v) in truth.indexed_iter_mut() {
+        let (dy, dx) = ((y as f64 - 32.0) * 0.12, (x as f64 - 32.0) * 0.12);
+        if (dy * dy + dx * dx).sqrt() <= r {
+            *v = dn as f32;
+        }
+    }
+    let data: Vec<Array3<f32>> = otfs
+        .iter()
+        .map(|t| t.apply(truth.view()).unwrap())
+        .collect();
+    let ov: Vec<_> = otfs.iter().map(|o| o.data.view()).collect();
+    let dz = grid.voxel_um()[0];
+    let l = qobm_recon::effective_slice_um(&ov, dz).unwrap();
+    let k0 = optics.k0();
+    let nz = 16.0f32;
+    let t2: Vec<Array2<C32>> = otfs
+        .iter()
+        .map(|t| {
+            t.data
+                .sum_axis(Axis(0))
+                .mapv(|v| v / (nz * dz as f32 * k0 as f32))
+        })
+        .collect();
+    let views = [data[0].view(), data[1].view()];
+    let t2v = [t2[0].view(), t2[1].view()];
+    let core = |slice: f64| {
+        let (x, _) = stack2d(
+            &views,
+            &t2v,
+            Alpha::Relative(1e-6),
+            k0,
+            slice,
+            &Job::silent(),
+        )
+        .unwrap();
+        let (mut s, mut n) = (0f64, 0usize);
+        for ((_, y, xi), v) in x.indexed_iter() {
+            let (dy, dx) = ((y as f64 - 32.0) * 0.12, (xi as f64 - 32.0) * 0.12);
+            if (dy * dy + dx * dx).sqrt() <= r / 2.0 {
+                s += *v as f64;
+                n += 1;
+            }
+        }
+        s / n as f64
+    };
+    let (cal, step) = (core(l), core(dz));
+    eprintln!("L = {l:.3} µm; core Δn {cal:.5} (calibrated) vs {step:.5} (Δz = dz)");
+    assert!(l > 5.0 * dz, "L = {l}");
+    assert!(
+        cal > 0.5 * dn && cal < 2.0 * dn,
+        "calibrated core {cal} vs {dn}"
+    );
+    assert!(step > 10.0 * dn, "plane-step core {step}");
 }
 
 #[test]

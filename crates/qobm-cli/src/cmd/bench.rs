@@ -18,7 +18,9 @@ use qobm_core::{Grid, Optics, Volume, C32};
 use qobm_optics::{otf2d, otf3d, pair, OtfOptions, Target};
 use qobm_recon::metrics::{bead_metrics, Bead, BeadMetrics};
 use qobm_recon::pipeline::{default_source, ReconOptions};
-use qobm_recon::{stack2d, subtract, tv, Alpha, SubtractOptions, TikhonovPlan, TvOptions};
+use qobm_recon::{
+    effective_slice_um, stack2d, subtract, tv, Alpha, SubtractOptions, TikhonovPlan, TvOptions,
+};
 use qobm_sim::camera::{expose, Camera};
 use qobm_sim::multislice::{bin_source_points, multislice, MultisliceOptions};
 
@@ -48,24 +50,16 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     }
 }
 
-fn vm_hwm_kb() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    s.lines()
-        .find(|l| l.starts_with("VmHWM:"))?
-        .split_whitespace()
-        .nth(1)?
-        .parse()
-        .ok()
-}
-
-fn vm_rss_kb() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    s.lines()
-        .find(|l| l.starts_with("VmRSS:"))?
-        .split_whitespace()
-        .nth(1)?
-        .parse()
-        .ok()
+/// Median wall time of `n` runs of `f` (s).
+fn median_secs(n: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
+    let mut t = Vec::with_capacity(n);
+    for _ in 0..n.max(1) {
+        let s = Instant::now();
+        f()?;
+        t.push(s.elapsed().as_secs_f64());
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
 }
 
 struct Row {
@@ -129,10 +123,12 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
     drop(buf);
     let ov: Vec<_> = otfs.iter().map(|o| o.data.view()).collect();
     let plan = TikhonovPlan::new(&ov, grid.shape(), PadMode::Zero)?;
+    // stack2d's slice thickness, calibrated from the 3D OTF (seed Eq. 3's Δz).
+    let dz_slice = effective_slice_um(&ov, v[0])?;
     drop(ov);
     drop(otfs);
     eprintln!(
-        "grid {:?} padded {:?}; otf3d x2 {t_otf:.1} s; one 3D FFT {t_fft:.3} s",
+        "grid {:?} padded {:?}; otf3d x2 {t_otf:.1} s; one 3D FFT {t_fft:.3} s; stack2d slice {dz_slice:.2} µm",
         grid.shape(),
         pad
     );
@@ -142,7 +138,7 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
         ("seed_3um_dn0.048", 1.5, 0.048),
     ];
     let mut rows: Vec<Row> = Vec::new();
-    let mut mem = None;
+    let mut notes: Vec<String> = Vec::new();
     for (name, r, dn) in scenes {
         let truth = qobm_sim::phantom::sphere(&grid, c, r, dn);
         let bead = Bead {
@@ -191,58 +187,55 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
             &[t2[0].view(), t2[1].view()],
             Alpha::Gcv,
             optics.k0(),
-            v[0],
+            dz_slice,
             &job,
         )?;
         rows.push(Row {
             scene: name.into(),
-            method: "stack2d (GCV)".into(),
+            method: format!("stack2d (GCV, Δz {dz_slice:.2} µm)"),
             secs: t.elapsed().as_secs_f64(),
             m: met(&x),
         });
-        // Tikhonov sweep + auto
+        // Tikhonov: quarter-decade α sweep (the RMSE-best α), auto rules, TV.
         let mut sweep = Vec::new();
-        for e in [-4.0, -3.0, -2.5, -2.0, -1.5, -1.0] {
-            let a = Alpha::Relative(10f64.powf(e));
-            let t = Instant::now();
-            let (x, _) = plan.solve(&views, a, &job)?;
-            let s = t.elapsed().as_secs_f64();
+        for i in 0..=16 {
+            let e = -5.0 + 0.25 * i as f64;
+            let a = 10f64.powf(e);
+            let (x, _) = plan.solve(&views, Alpha::Relative(a), &job)?;
             let m = met(&x);
-            sweep.push((10f64.powf(e), m.map_or(f64::NAN, |m| m.rel_rmse)));
-            rows.push(Row {
-                scene: name.into(),
-                method: format!("tikhonov a_rel=1e{e}"),
-                secs: s,
-                m,
-            });
+            sweep.push((a, m.map_or(f64::NAN, |m| m.rel_rmse)));
+            if i % 2 == 0 {
+                let s = median_secs(3, || Ok(plan.solve(&views, Alpha::Relative(a), &job).map(|_| ())?))?;
+                rows.push(Row {
+                    scene: name.into(),
+                    method: format!("tikhonov a_rel=1e{e}"),
+                    secs: s,
+                    m,
+                });
+            }
         }
+        let best = sweep
+            .iter()
+            .cloned()
+            .fold((f64::NAN, f64::INFINITY), |b, p| if p.1 < b.1 { p } else { b });
+        let mut t_gcv = f64::NAN;
         for (lab, rule) in [
             ("tikhonov auto (GCV)", Alpha::Gcv),
             ("tikhonov discrepancy", Alpha::Discrepancy { tau: 1.0 }),
         ] {
-            if name == scenes[0].0 && lab.contains("GCV") {
-                // Peak RSS of one Tikhonov solve with cached OTFs, from a reset high-water mark.
-                let _ = std::fs::write("/proc/self/clear_refs", "5");
-                let base = vm_rss_kb();
-                let (x, _) = plan.solve(&views, rule, &job)?;
-                let peak = vm_hwm_kb();
-                mem = Some((base, peak));
-                drop(x);
-            }
-            let t = Instant::now();
             let (x, ch) = plan.solve(&views, rule, &job)?;
-            let s = t.elapsed().as_secs_f64();
-            let best = sweep
-                .iter()
-                .cloned()
-                .fold(
-                    (f64::NAN, f64::INFINITY),
-                    |b, p| if p.1 < b.1 { p } else { b },
-                );
-            eprintln!(
-                "{name}: {lab} alpha_rel {:.2e}; best swept alpha_rel {:.1e} (rmse {:.3})",
-                ch.alpha_rel, best.0, best.1
-            );
+            let s = median_secs(3, || Ok(plan.solve(&views, rule, &job).map(|_| ())?))?;
+            if rule == Alpha::Gcv {
+                t_gcv = s;
+            }
+            let ratio = ch.alpha_rel / best.0;
+            notes.push(format!(
+                "{name}: {lab} α_rel {:.2e}, RMSE-best α_rel {:.2e} (quarter-decade sweep): ratio {:.2} ({} a factor 3)",
+                ch.alpha_rel,
+                best.0,
+                ratio,
+                if (1.0 / 3.0..=3.0).contains(&ratio) { "within" } else { "NOT within" }
+            ));
             rows.push(Row {
                 scene: name.into(),
                 method: format!("{lab} a_rel={:.1e}", ch.alpha_rel),
@@ -250,20 +243,32 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
                 m: met(&x),
             });
         }
-        for it in [10, 30, 80] {
+        let d = TvOptions::default();
+        for it in [20, 40, d.max_iter, 150] {
             let o = TvOptions {
                 voxel_um: v,
                 max_iter: it,
                 tol: 0.0,
-                warm_alpha: Alpha::Relative(1e-2),
                 ..Default::default()
             };
             let t = Instant::now();
             let r = tv(&plan, &views, &o, &job)?;
+            let s = t.elapsed().as_secs_f64();
+            if it == d.max_iter {
+                notes.push(format!(
+                    "{name}: TV default ({it} it) {s:.3} s = {:.0}× the GCV Tikhonov solve ({t_gcv:.3} s)",
+                    s / t_gcv
+                ));
+            }
             rows.push(Row {
                 scene: name.into(),
-                method: format!("tv {it} it (warm a_rel=1e-2)"),
-                secs: t.elapsed().as_secs_f64(),
+                method: format!(
+                    "tv {it} it (λ {:.0e}, ridge {:.0e}, warm GCV){}",
+                    o.lambda,
+                    o.ridge,
+                    if it == d.max_iter { " default" } else { "" }
+                ),
+                secs: s,
                 m: met(&r.x),
             });
         }
@@ -274,7 +279,7 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
         "grid [z,y,x] = {:?} × [{}, {}, {}] µm, padded {:?}; one 3D FFT (complex, padded) = {:.3} s; otf3d ×2 = {:.1} s\n\n",
         grid.shape(), v[0], v[1], v[2], pad, t_fft, t_otf
     );
-    out += "| scene | method | s | FFT-eq | rel. RMSE | core Δn err % | OPL err % | FWHM_x µm | FWHM_z/true | halo Δn |\n|---|---|---|---|---|---|---|---|---|---|\n";
+    out += "| scene | method | s | FFT-eq | rel. RMSE | core Δn err % | OPL err % | FWHM_x µm | FWHM_z/true | halo Δn | centre/edge |\n|---|---|---|---|---|---|---|---|---|---|---|\n";
     for r in &rows {
         let f = |v: f64, p: usize| {
             if v.is_finite() {
@@ -286,7 +291,7 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
         match r.m {
             Some(m) => {
                 out += &format!(
-                    "| {} | {} | {:.3} | {:.1} | {} | {} | {} | {} | {} | {} |\n",
+                    "| {} | {} | {:.3} | {:.1} | {} | {} | {} | {} | {} | {} | {} |\n",
                     r.scene,
                     r.method,
                     r.secs,
@@ -296,12 +301,13 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
                     f(m.opl_err_pct, 1),
                     f(m.fwhm_x_um, 2),
                     f(m.fwhm_z_ratio, 2),
-                    f(m.halo_dn, 4)
+                    f(m.halo_dn, 4),
+                    f(m.centre_edge, 2)
                 )
             }
             None => {
                 out += &format!(
-                    "| {} | {} | {:.3} | {:.1} | — | — | — | — | — | — |\n",
+                    "| {} | {} | {:.3} | {:.1} | — | — | — | — | — | — | — |\n",
                     r.scene,
                     r.method,
                     r.secs,
@@ -310,16 +316,9 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
             }
         }
     }
-    if let Some((base, peak)) = mem {
-        let n = (pad[0] * pad[1] * pad[2]) as f64;
-        let nd = grid.len() as f64;
-        if let (Some(b), Some(p)) = (base, peak) {
-            out += &format!(
-                "\nTikhonov (GCV) solve, OTFs cached in the plan: process VmHWM {p} kB after reset (VmRSS before {b} kB): \
-                 peak − baseline = {} kB = {:.1} bytes per padded voxel ({:.1} per data voxel); whole-process peak = {:.1} bytes per padded voxel\n",
-                p.saturating_sub(b), (p.saturating_sub(b) as f64 * 1024.0) / n, (p.saturating_sub(b) as f64 * 1024.0) / nd, p as f64 * 1024.0 / n
-            );
-        }
+    out += "\n";
+    for n in &notes {
+        out += &format!("- {n}\n");
     }
     print!("{out}");
     let dir = out_dir;

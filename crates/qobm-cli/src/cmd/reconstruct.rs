@@ -28,11 +28,14 @@ pub struct Args {
     #[arg(long, default_value = "zero")]
     pub pad: String,
     /// TV: iteration cap.
-    #[arg(long, default_value_t = 80)]
+    #[arg(long, default_value_t = TvOptions::default().max_iter)]
     pub tv_iter: usize,
     /// TV: weight λ (data term normalised by max Σ|T|²).
-    #[arg(long, default_value_t = 3e-5)]
+    #[arg(long, default_value_t = TvOptions::default().lambda)]
     pub tv_lambda: f64,
+    /// TV: ridge weight of ½ r‖x‖² (pins the mean the difference data cannot see).
+    #[arg(long, default_value_t = TvOptions::default().ridge)]
+    pub tv_ridge: f64,
 }
 
 /// Reconstructs the acquisition and writes every output into `--out`.
@@ -58,6 +61,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         tv: TvOptions {
             max_iter: args.tv_iter,
             lambda: args.tv_lambda,
+            ridge: args.tv_ridge,
             ..Default::default()
         },
         ..Default::default()
@@ -66,7 +70,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         .with_context(|| format!("reconstructing {}", args.acq_dir.display()))?;
     let params = serde_json::json!({
         "method": args.method, "alpha": args.alpha, "alpha_rel": args.alpha_rel, "pad": args.pad,
-        "tv_iter": args.tv_iter, "tv_lambda": args.tv_lambda,
+        "tv_iter": args.tv_iter, "tv_lambda": args.tv_lambda, "tv_ridge": args.tv_ridge,
     });
     let files = write_outputs(&rec, &args.acq_dir, &args.out, params)
         .with_context(|| format!("writing {}", args.out.display()))?;

@@ -41,8 +41,9 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv"]), "deconvolution method").default("tikhonov"))
         .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
         .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero"))
-        .option(OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(80_i64))
-        .option(OptionSpec::new("tv_lambda", OptType::Float, "TV weight λ (data term normalised by max Σ|T|²)").default(TvOptions::default().lambda)),
+        .option(OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(TvOptions::default().max_iter as i64))
+        .option(OptionSpec::new("tv_lambda", OptType::Float, "TV weight λ (data term normalised by max Σ|T|²)").default(TvOptions::default().lambda))
+        .option(OptionSpec::new("tv_ridge", OptType::Float, "TV ridge weight of ½ r‖x‖² (pins the mean the data cannot see)").default(TvOptions::default().ridge)),
     );
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn("deconvolve", move |d: Array, t: Array, m: Map| {
@@ -81,7 +82,7 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv", "stack2d"]), "deconvolution method").default("tikhonov"))
         .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
         .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero"))
-        .option(OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(80_i64)),
+        .option(OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(TvOptions::default().max_iter as i64)),
     );
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn(
@@ -192,6 +193,7 @@ fn deconvolve(
         let opts = TvOptions {
             max_iter: iters,
             lambda: o.f64("tv_lambda")?,
+            ridge: o.f64("tv_ridge")?,
             voxel_um: grid.voxel_um(),
             warm_alpha: alpha,
             ..Default::default()
