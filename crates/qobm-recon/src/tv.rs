@@ -8,13 +8,14 @@
 //! the three components) or anisotropic (sum of absolute values).
 //!
 //! Splitting: z₁ = ∇_w x, z₂ = x. Each iteration costs one real-to-complex forward and one
-//! inverse 3D FFT (≈ 1 complex FFT) plus three real-space passes.
+//! inverse 3D FFT (≈ 1 complex FFT), the diagonal Fourier step and two real-space passes over
+//! the interleaved 8-float state (row-wise neighbour indexing, no per-voxel division).
 
 use ndarray::{Array3, ArrayView3};
 use rayon::prelude::*;
 
 use crate::tikhonov::{Alpha, Spectra, TikhonovPlan};
-use crate::util::{half_weight, std_slice, CHUNK};
+use crate::util::{half_weight, std_slice};
 use crate::{ReconError, Result};
 use qobm_core::fft;
 use qobm_core::progress::Job;
@@ -44,7 +45,8 @@ pub struct TvOptions {
     /// ADMM penalty ρ (same normalisation), default 0.01 (converges ≈ 3× faster than 0.1
     /// on the bench scenes); 0 = 10·λ / rms|∇x| of the warm start.
     pub rho: f64,
-    /// Iteration cap.
+    /// Iteration cap (default 30: on the bench beads core Δn moves by ≤ 3 points of % and
+    /// FWHM_z by ≤ 0.05 between 30 and 150 iterations, while the cost grows 5×).
     pub max_iter: usize,
     /// Stop when ‖x_{k+1} − x_k‖ / ‖x_k‖ < `tol`.
     pub tol: f64,
@@ -69,7 +71,7 @@ impl Default for TvOptions {
         TvOptions {
             lambda: 6e-6,
             rho: 0.01,
-            max_iter: 60,
+            max_iter: 30,
             tol: 1e-3,
             isotropic: true,
             constraint: Constraint::NonNegative,
@@ -208,6 +210,8 @@ fn admm(
     };
     let (lz, ly, lx) = (sym(pz, w[0]), sym(py, w[1]), sym(px, w[2]));
     // State per voxel: z₁ (3), u₁ (3), z₂, u₂.
+    let sh = [pz, py, px];
+    let wf = w.map(|v| v as f32);
     let xs = std_slice(&mut x);
     let mut state = vec![0f32; 8 * n];
     {
@@ -216,19 +220,16 @@ fn admm(
             .par_chunks_mut(8 * plane)
             .enumerate()
             .for_each(|(z, st)| {
-                for j in 0..plane {
-                    let i = z * plane + j;
-                    let g = grad_at(xr, i, [pz, py, px], w);
+                for_grad_plane(xr, z, sh, wf, |j, g| {
                     let s = &mut st[8 * j..8 * j + 8];
-                    s[0] = g[0];
-                    s[1] = g[1];
-                    s[2] = g[2];
-                    s[6] = project(xr[i], opts.constraint);
-                }
+                    s[..3].copy_from_slice(&g);
+                    s[6] = project(xr[z * plane + j], opts.constraint);
+                });
             });
     }
-    let mut xprev = xs.to_vec();
+    let mut xprev = x.clone();
     let mut r = Array3::<f32>::zeros((pz, py, px));
+    let mut spec = Array3::<C32>::zeros((pz, py, ph));
     let ss = plan.s().as_slice().unwrap_or(&[]);
     let mut objective = Vec::new();
     let mut rel = Vec::new();
@@ -239,48 +240,49 @@ fn admm(
         // 1. r = ρ₁ ∇ᵀ(z₁ − u₁) + ρ₂ (z₂ − u₂)
         {
             let st: &[f32] = &state;
+            let (r1, r2) = (rho1 as f32, rho2 as f32);
             std_slice(&mut r)
                 .par_chunks_mut(plane)
                 .enumerate()
                 .for_each(|(z, rp)| {
-                    for (j, o) in rp.iter_mut().enumerate() {
-                        let i = z * plane + j;
-                        *o = (rho1 * div_at(st, i, [pz, py, px], w)
-                            + rho2 * (st[8 * i + 6] - st[8 * i + 7]) as f64)
-                            as f32;
-                    }
+                    for_div_plane(st, z, sh, wf, |j, div, pos| rp[j] = r1 * div + r2 * pos);
                 });
         }
-        // 2. data step, diagonal in Fourier space
+        // 2. data step, diagonal in Fourier space (one z plane of the half-spectrum per task)
         let bs = sp.b.as_slice().unwrap_or(&[]);
-        let mut spec = fft::rfft3(r.view());
+        fft::rfft3_into(r.view(), &mut spec);
+        let hplane = py * ph;
         let parts: Vec<f64> = std_slice(&mut spec)
-            .par_chunks_mut(CHUNK)
+            .par_chunks_mut(hplane)
             .enumerate()
-            .map(|(c, ch)| {
+            .map(|(iz, sp_plane)| {
                 let mut acc = 0f64;
-                for (j, v) in ch.iter_mut().enumerate() {
-                    let i = c * CHUNK + j;
-                    let ix = i % ph;
-                    let iy = (i / ph) % py;
-                    let iz = i / (ph * py);
-                    let s = ss[i] as f64 / smax;
-                    let den = s + ridge + rho1 * (lz[iz] + ly[iy] + lx[ix]) + rho2;
-                    let b = bs[i];
-                    let (br, bi) = (b.re as f64 / smax, b.im as f64 / smax);
-                    let xr = (br + v.re as f64) / den;
-                    let xi = (bi + v.im as f64) / den;
-                    *v = C32::new(xr as f32, xi as f32);
-                    // ½‖Tx − d‖²/S_max in Fourier space: S|X|² − 2 Re(X b*) (+ ‖d‖², added below)
-                    acc +=
-                        half_weight(ix, px) * (s * (xr * xr + xi * xi) - 2.0 * (xr * br + xi * bi));
+                for iy in 0..py {
+                    let lzy = rho1 * (lz[iz] + ly[iy]) + rho2 + ridge;
+                    let row = iz * hplane + iy * ph;
+                    for ix in 0..ph {
+                        let i = row + ix;
+                        let v = &mut sp_plane[iy * ph + ix];
+                        let s = ss[i] as f64 / smax;
+                        let den = s + lzy + rho1 * lx[ix];
+                        let b = bs[i];
+                        let (br, bi) = (b.re as f64 / smax, b.im as f64 / smax);
+                        let xr = (br + v.re as f64) / den;
+                        let xi = (bi + v.im as f64) / den;
+                        *v = C32::new(xr as f32, xi as f32);
+                        // ½‖Tx − d‖²/S_max in Fourier space: S|X|² − 2 Re(X b*) (+ ‖d‖², added below)
+                        acc += half_weight(ix, px)
+                            * (s * (xr * xr + xi * xi) - 2.0 * (xr * br + xi * bi));
+                    }
                 }
                 acc
             })
             .collect();
         let data_term = 0.5 * (parts.iter().sum::<f64>() + sp.energy / smax) / n as f64;
-        x = fft::irfft3(spec, px);
+        std::mem::swap(&mut x, &mut xprev);
+        fft::irfft3_into(&mut spec, &mut x);
         let xs: &[f32] = x.as_slice().unwrap_or(&[]);
+        let xp: &[f32] = xprev.as_slice().unwrap_or(&[]);
         // 3. z₁ = shrink(∇x + u₁), z₂ = Π(x + u₂), dual updates, TV(x), change
         let tau = (lam / rho1) as f32;
         let parts: Vec<[f64; 4]> = state
@@ -288,9 +290,8 @@ fn admm(
             .enumerate()
             .map(|(z, st)| {
                 let mut acc = [0f64; 4];
-                for j in 0..plane {
+                for_grad_plane(xs, z, sh, wf, |j, g| {
                     let i = z * plane + j;
-                    let g = grad_at(xs, i, [pz, py, px], w);
                     let s = &mut st[8 * j..8 * j + 8];
                     acc[0] += if opts.isotropic {
                         ((g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) as f64).sqrt()
@@ -306,11 +307,11 @@ fn admm(
                     let q = xs[i] + s[7];
                     s[6] = project(q, opts.constraint);
                     s[7] = q - s[6];
-                    let d = (xs[i] - xprev[i]) as f64;
+                    let d = (xs[i] - xp[i]) as f64;
                     acc[1] += d * d;
-                    acc[2] += (xprev[i] as f64) * (xprev[i] as f64);
+                    acc[2] += (xp[i] as f64) * (xp[i] as f64);
                     acc[3] += (xs[i] as f64) * (xs[i] as f64);
-                }
+                });
                 acc
             })
             .collect();
@@ -326,7 +327,6 @@ fn admm(
         } else {
             tot[1].sqrt()
         };
-        xprev.copy_from_slice(xs);
         tracing::debug!(
             iteration = it + 1,
             objective = obj,
@@ -381,50 +381,74 @@ fn shrink(v: [f32; 3], tau: f32, iso: bool) -> [f32; 3] {
     }
 }
 
-/// Weighted forward differences at flat index `i` (periodic): w_a (x[i + e_a] − x[i]).
+/// Calls `f(j, [g_z, g_y, g_x])` for every voxel `j` (flat index within the plane) of
+/// plane `z`: the weighted forward differences w_a (x[i + e_a] − x[i]), periodic.
 #[inline]
-fn grad_at(x: &[f32], i: usize, [nz, ny, nx]: [usize; 3], w: [f64; 3]) -> [f32; 3] {
-    let ix = i % nx;
-    let iy = (i / nx) % ny;
-    let iz = i / (nx * ny);
-    let xp = i - ix + (ix + 1) % nx;
-    let yp = i - iy * nx + ((iy + 1) % ny) * nx;
-    let zp = i - iz * nx * ny + ((iz + 1) % nz) * nx * ny;
-    let v = x[i];
-    [
-        (w[0] as f32) * (x[zp] - v),
-        (w[1] as f32) * (x[yp] - v),
-        (w[2] as f32) * (x[xp] - v),
-    ]
+fn for_grad_plane(
+    x: &[f32],
+    z: usize,
+    [nz, ny, nx]: [usize; 3],
+    w: [f32; 3],
+    mut f: impl FnMut(usize, [f32; 3]),
+) {
+    let plane = ny * nx;
+    let (o, oz) = (z * plane, ((z + 1) % nz) * plane);
+    for y in 0..ny {
+        let (r, ry, rz) = (o + y * nx, o + ((y + 1) % ny) * nx, oz + y * nx);
+        for xi in 0..nx {
+            let v = x[r + xi];
+            let xn = if xi + 1 == nx { 0 } else { xi + 1 };
+            f(
+                y * nx + xi,
+                [
+                    w[0] * (x[rz + xi] - v),
+                    w[1] * (x[ry + xi] - v),
+                    w[2] * (x[r + xn] - v),
+                ],
+            );
+        }
+    }
 }
 
-/// ∇_wᵀ(z₁ − u₁) at flat index `i` from the interleaved state: Σ_a w_a (g_a[i − e_a] − g_a[i]).
+/// Calls `f(j, div, pos)` for every voxel `j` of plane `z` with div = ∇_wᵀ(z₁ − u₁) =
+/// Σ_a w_a (g_a[i − e_a] − g_a[i]) and pos = z₂ − u₂, from the interleaved state.
 #[inline]
-fn div_at(st: &[f32], i: usize, [nz, ny, nx]: [usize; 3], w: [f64; 3]) -> f64 {
-    let ix = i % nx;
-    let iy = (i / nx) % ny;
-    let iz = i / (nx * ny);
-    let xm = i - ix + (ix + nx - 1) % nx;
-    let ym = i - iy * nx + ((iy + ny - 1) % ny) * nx;
-    let zm = i - iz * nx * ny + ((iz + nz - 1) % nz) * nx * ny;
-    let g = |j: usize, a: usize| (st[8 * j + a] - st[8 * j + 3 + a]) as f64;
-    w[0] * (g(zm, 0) - g(i, 0)) + w[1] * (g(ym, 1) - g(i, 1)) + w[2] * (g(xm, 2) - g(i, 2))
+fn for_div_plane(
+    st: &[f32],
+    z: usize,
+    [nz, ny, nx]: [usize; 3],
+    w: [f32; 3],
+    mut f: impl FnMut(usize, f32, f32),
+) {
+    let plane = ny * nx;
+    let (o, om) = (z * plane, ((z + nz - 1) % nz) * plane);
+    let g = |j: usize, a: usize| st[8 * j + a] - st[8 * j + 3 + a];
+    for y in 0..ny {
+        let (r, rym, rzm) = (o + y * nx, o + ((y + ny - 1) % ny) * nx, om + y * nx);
+        for xi in 0..nx {
+            let i = r + xi;
+            let xm = if xi == 0 { nx - 1 } else { xi - 1 };
+            let div = w[0] * (g(rzm + xi, 0) - g(i, 0))
+                + w[1] * (g(rym + xi, 1) - g(i, 1))
+                + w[2] * (g(r + xm, 2) - g(i, 2));
+            f(y * nx + xi, div, st[8 * i + 6] - st[8 * i + 7]);
+        }
+    }
 }
 
 fn grad_rms(x: &Array3<f32>, w: [f64; 3]) -> f64 {
     let s = x.shape();
     let sh = [s[0], s[1], s[2]];
     let Some(xs) = x.as_slice() else { return 0.0 };
-    let parts: Vec<f64> = xs
-        .par_chunks(CHUNK)
-        .enumerate()
-        .map(|(c, ch)| {
-            (0..ch.len())
-                .map(|j| {
-                    let g = grad_at(xs, c * CHUNK + j, sh, w);
-                    (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) as f64
-                })
-                .sum::<f64>()
+    let wf = w.map(|v| v as f32);
+    let parts: Vec<f64> = (0..sh[0])
+        .into_par_iter()
+        .map(|z| {
+            let mut acc = 0f64;
+            for_grad_plane(xs, z, sh, wf, |_, g| {
+                acc += (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) as f64;
+            });
+            acc
         })
         .collect();
     (parts.iter().sum::<f64>() / xs.len() as f64).sqrt()

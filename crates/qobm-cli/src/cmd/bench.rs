@@ -244,7 +244,7 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
             });
         }
         let d = TvOptions::default();
-        for it in [20, 40, d.max_iter, 150] {
+        for it in [10, d.max_iter, 60, 150] {
             let o = TvOptions {
                 voxel_um: v,
                 max_iter: it,
