@@ -231,6 +231,23 @@ fn admm(
     let mut r = Array3::<f32>::zeros((pz, py, px));
     let mut spec = Array3::<C32>::zeros((pz, py, ph));
     let ss = plan.s().as_slice().unwrap_or(&[]);
+    // The x-step's denominator S/S_max + r + ρ₁|∇̂|² + ρ₂ does not change between iterations.
+    let hplane = py * ph;
+    let inv_smax = (1.0 / smax) as f32;
+    let mut inv_den = vec![0f32; pz * hplane];
+    inv_den
+        .par_chunks_mut(hplane)
+        .enumerate()
+        .for_each(|(iz, p)| {
+            for iy in 0..py {
+                for ix in 0..ph {
+                    let i = iz * hplane + iy * ph + ix;
+                    let den =
+                        ss[i] as f64 / smax + ridge + rho1 * (lz[iz] + ly[iy] + lx[ix]) + rho2;
+                    p[iy * ph + ix] = (1.0 / den) as f32;
+                }
+            }
+        });
     let mut objective = Vec::new();
     let mut rel = Vec::new();
     let mut converged = false;
@@ -251,29 +268,21 @@ fn admm(
         // 2. data step, diagonal in Fourier space (one z plane of the half-spectrum per task)
         let bs = sp.b.as_slice().unwrap_or(&[]);
         fft::rfft3_into(r.view(), &mut spec);
-        let hplane = py * ph;
         let parts: Vec<f64> = std_slice(&mut spec)
             .par_chunks_mut(hplane)
             .enumerate()
             .map(|(iz, sp_plane)| {
                 let mut acc = 0f64;
-                for iy in 0..py {
-                    let lzy = rho1 * (lz[iz] + ly[iy]) + rho2 + ridge;
-                    let row = iz * hplane + iy * ph;
-                    for ix in 0..ph {
-                        let i = row + ix;
-                        let v = &mut sp_plane[iy * ph + ix];
-                        let s = ss[i] as f64 / smax;
-                        let den = s + lzy + rho1 * lx[ix];
-                        let b = bs[i];
-                        let (br, bi) = (b.re as f64 / smax, b.im as f64 / smax);
-                        let xr = (br + v.re as f64) / den;
-                        let xi = (bi + v.im as f64) / den;
-                        *v = C32::new(xr as f32, xi as f32);
-                        // ½‖Tx − d‖²/S_max in Fourier space: S|X|² − 2 Re(X b*) (+ ‖d‖², added below)
-                        acc += half_weight(ix, px)
-                            * (s * (xr * xr + xi * xi) - 2.0 * (xr * br + xi * bi));
-                    }
+                let o = iz * hplane;
+                for (j, v) in sp_plane.iter_mut().enumerate() {
+                    let i = o + j;
+                    let b = bs[i] * inv_smax;
+                    let xv = (b + *v) * inv_den[i];
+                    *v = xv;
+                    // ½‖Tx − d‖²/S_max in Fourier space: S|X|² − 2 Re(X b*) (+ ‖d‖², added below)
+                    let (xr, xi, br, bi) = (xv.re as f64, xv.im as f64, b.re as f64, b.im as f64);
+                    acc += half_weight(j % ph, px)
+                        * (ss[i] as f64 / smax * (xr * xr + xi * xi) - 2.0 * (xr * br + xi * bi));
                 }
                 acc
             })
