@@ -256,11 +256,22 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
                     ..opts.tv.clone()
                 };
                 let r = tv(&plan, &views, &to, job)?;
-                if !r.converged {
+                // Stopping at the iteration cap is the normal case with the default cap
+                // (metrics settle well before the relative change reaches tol); only a
+                // change still above 10·tol at the cap is worth a warning.
+                let last = r.rel_change.last().copied().unwrap_or(0.0);
+                if !r.converged && last > 10.0 * to.tol {
                     warnings.push(format!(
-                        "TV stopped at max_iter = {} before reaching tol = {}",
+                        "TV stopped at max_iter = {} with relative change {last:.1e} (> 10 × tol = {}): raise tv_iter",
                         to.max_iter, to.tol
                     ));
+                } else if !r.converged {
+                    tracing::info!(
+                        max_iter = to.max_iter,
+                        rel_change = last,
+                        tol = to.tol,
+                        "TV stopped at the iteration cap"
+                    );
                 }
                 (
                     r.x,

@@ -101,53 +101,55 @@ pub fn simulate_bead(
     })
 }
 
-/// Simulates, reconstructs (Tikhonov, auto α) and prints a summary.
+/// Simulates, reconstructs with Tikhonov (auto α) into `recon/` and with TV (warm-started
+/// from it) into `recon-tv/`, and prints a summary of both against the truth.
 pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     let acq = args.out.join("acq");
-    let out = args.out.join("recon");
     let t = Instant::now();
     let scene = simulate_bead(&acq, args.radius_um, args.dn, args.seed, &g.job)
         .context("simulating the bead acquisition")?;
     let t_sim = t.elapsed().as_secs_f64();
-    let t = Instant::now();
-    let opts = ReconOptions {
-        method: Method::Tikhonov,
-        ..Default::default()
-    };
-    let rec = reconstruct(&acq, &opts, &g.job).context("reconstructing")?;
-    let t_rec = t.elapsed().as_secs_f64();
-    write_outputs(
-        &rec,
-        &acq,
-        &out,
-        serde_json::json!({"demo": true, "method": "tikhonov", "alpha": "auto"}),
-    )?;
-    let m = bead_metrics(
-        rec.dn.view(),
-        &scene.grid,
-        &scene.bead,
-        Some(scene.truth.view()),
-    )?;
     println!(
         "qobm demo: {:.1} µm bead, Δn {} (multi-slice, 20,000 e⁻, read noise 2 e⁻, 1 frame)",
         2.0 * args.radius_um,
         args.dn
     );
-    println!(
-        "  simulate    {t_sim:6.1} s   reconstruct {t_rec:6.1} s  (alpha/max|T|² = {:.2e})",
-        rec.alpha.1
-    );
-    println!(
-        "  core Δn     {:.5} (truth {}, {:+.1} %)",
-        m.core_dn, args.dn, m.core_err_pct
-    );
-    println!(
-        "  ∫Δn dz      {:.4} µm ({:+.1} % vs truth), FWHM_x {:.2} µm, FWHM_z/true {:.2}",
-        m.opl_um, m.opl_err_pct, m.fwhm_x_um, m.fwhm_z_ratio
-    );
-    println!("  wrote {} and {}", acq.display(), out.display());
-    for w in &rec.warnings {
-        println!("  warning: {w}");
+    println!("  simulate    {t_sim:6.1} s");
+    let mut dirs = Vec::new();
+    for (method, name, sub) in [
+        (Method::Tikhonov, "tikhonov", "recon"),
+        (Method::Tv, "tv", "recon-tv"),
+    ] {
+        let out = args.out.join(sub);
+        let t = Instant::now();
+        let opts = ReconOptions {
+            method,
+            ..Default::default()
+        };
+        let rec = reconstruct(&acq, &opts, &g.job)
+            .with_context(|| format!("reconstructing ({name})"))?;
+        let t_rec = t.elapsed().as_secs_f64();
+        write_outputs(
+            &rec,
+            &acq,
+            &out,
+            serde_json::json!({"demo": true, "method": name, "alpha": "auto"}),
+        )?;
+        let m = bead_metrics(
+            rec.dn.view(),
+            &scene.grid,
+            &scene.bead,
+            Some(scene.truth.view()),
+        )?;
+        println!(
+            "  {name:<9} {t_rec:6.1} s  core Δn {:.5} ({:+.1} %), ∫Δn dz {:+.1} %, FWHM_x {:.2} µm, FWHM_z/true {:.2}, rel. RMSE {:.2} (alpha/max|T|² = {:.2e})",
+            m.core_dn, m.core_err_pct, m.opl_err_pct, m.fwhm_x_um, m.fwhm_z_ratio, m.rel_rmse, rec.alpha.1
+        );
+        for w in &rec.warnings {
+            println!("  warning ({name}): {w}");
+        }
+        dirs.push(out.display().to_string());
     }
+    println!("  wrote {}, {}", acq.display(), dirs.join(" and "));
     Ok(())
 }
