@@ -54,7 +54,8 @@ pub struct BeadMetrics {
     pub opl_um: f64,
     /// Error of `opl_um` against the truth's (or the analytic sphere's) in %.
     pub opl_err_pct: f64,
-    /// Mean within R/4 over mean in R/2 < r ≤ R.
+    /// In the xy plane through the centre (the seed's Fig. 2 cross-section): mean within
+    /// r⊥ ≤ R/4 over mean in R/2 < r⊥ ≤ R; < 1 is a hollow bead, 1 a level profile.
     pub centre_edge: f64,
 }
 
@@ -201,6 +202,30 @@ pub fn projected_opl_sphere(bead: &Bead) -> f64 {
     2.0 * bead.dn / (a * a) * (2.0 / 3.0) * (r.powi(3) - (r * r - a * a).powf(1.5))
 }
 
+/// Centre/edge ratio in the xy plane through the bead centre: mean within r⊥ ≤ R/4 over
+/// mean in R/2 < r⊥ ≤ R (NaN when either region has no voxel or the edge mean is 0).
+pub fn centre_edge_xy(x: ArrayView3<f32>, grid: &Grid, bead: &Bead) -> f64 {
+    let [cz, _, _] = centre_voxel(grid, bead);
+    let h = grid.voxel_um();
+    let c = bead.center_um;
+    let r = bead.radius_um;
+    let (mut a, mut na, mut b, mut nb) = (0f64, 0usize, 0f64, 0usize);
+    for ((y, xi), &v) in x.index_axis(ndarray::Axis(0), cz).indexed_iter() {
+        let rr = ((y as f64 * h[1] - c[1]).powi(2) + (xi as f64 * h[2] - c[2]).powi(2)).sqrt();
+        if rr <= r / 4.0 {
+            a += v as f64;
+            na += 1;
+        } else if rr > r / 2.0 && rr <= r {
+            b += v as f64;
+            nb += 1;
+        }
+    }
+    if na == 0 || nb == 0 || b == 0.0 {
+        return f64::NAN;
+    }
+    (a / na as f64) / (b / nb as f64)
+}
+
 /// Every figure of [`BeadMetrics`]; the truth volume (same grid) gives RMSE and the
 /// reference projection, else the analytic sphere is the reference and RMSE is NaN.
 pub fn bead_metrics(
@@ -227,8 +252,7 @@ pub fn bead_metrics(
         }
         None => (f64::NAN, projected_opl_sphere(bead)),
     };
-    let centre_edge =
-        shell_mean(x, grid, bead, -1.0, r / 4.0) / shell_mean(x, grid, bead, r / 2.0, r);
+    let centre_edge = centre_edge_xy(x, grid, bead);
     Ok(BeadMetrics {
         rel_rmse: rmse,
         core_dn: core,

@@ -144,11 +144,11 @@ fn tv_improves_core_dn_and_axial_width_over_tikhonov() {
     );
 }
 
-/// Known failure: on first-Born data of this scene stack2d's bead is peaked (centre/edge
-/// 1.46), not the hollow bead the seed reports from its experiment; kept as the acceptance
+/// Known failure: on first-Born data of this scene stack2d's bead is peaked (xy centre/edge
+/// 1.92), not the hollow bead the seed reports from its experiment; kept as the acceptance
 /// check (run with --ignored).
 #[test]
-#[ignore = "known failure: stack2d centre/edge 1.46 (no hollow bead) on this scene"]
+#[ignore = "known failure: stack2d xy centre/edge 1.92 (no hollow bead) on this scene"]
 fn stack2d_shows_a_hollow_bead_and_recovers_a_thin_layer() {
     let s = scene(1.5, 0.01, 0.0);
     // 2D phase OTF = the in-focus plane of the 3D OTF: Σ_qz T Δq_z / k0 (DESIGN: thin limit).

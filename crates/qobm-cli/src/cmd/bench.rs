@@ -180,22 +180,29 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
         });
         let views: [ArrayView3<f32>; 2] = [d0.view(), d1.view()];
         let met = |x: &Array3<f32>| bead_metrics(x.view(), &grid, &bead, Some(truth.view())).ok();
-        // stack2d
-        let t = Instant::now();
-        let (x, _) = stack2d(
-            &views,
-            &[t2[0].view(), t2[1].view()],
-            Alpha::Gcv,
-            optics.k0(),
-            dz_slice,
-            &job,
-        )?;
-        rows.push(Row {
-            scene: name.into(),
-            method: format!("stack2d (GCV, Δz {dz_slice:.2} µm)"),
-            secs: t.elapsed().as_secs_f64(),
-            m: met(&x),
-        });
+        // stack2d: GCV and larger α (the seed's hollow bead is a loss of low frequencies)
+        for (lab, rule) in [
+            ("GCV".to_string(), Alpha::Gcv),
+            ("a_rel=1e-2".to_string(), Alpha::Relative(1e-2)),
+            ("a_rel=1e-1".to_string(), Alpha::Relative(1e-1)),
+        ] {
+            let t = Instant::now();
+            let (x, _) = stack2d(
+                &views,
+                &[t2[0].view(), t2[1].view()],
+                rule,
+                optics.k0(),
+                dz_slice,
+                &job,
+            )?;
+            let secs = t.elapsed().as_secs_f64();
+            rows.push(Row {
+                scene: name.into(),
+                method: format!("stack2d ({lab}, Δz {dz_slice:.2} µm)"),
+                secs,
+                m: met(&x),
+            });
+        }
         // Tikhonov: quarter-decade α sweep (the RMSE-best α), auto rules, TV.
         let mut sweep = Vec::new();
         for i in 0..=16 {
