@@ -6,13 +6,22 @@
 //! automatic choice of α works on a histogram of (Σ|T|², |Σ T*D|²) built in one pass.
 //! OTFs of real inputs are Hermitian, so only the half-spectrum `[pz, py, px/2 + 1]` of
 //! each OTF is kept: memory is 4 bytes per padded voxel per OTF plus 2 for Σ|T|².
+//!
+//! A solve streams the stacks: stack 0 is transformed straight into the back-projection
+//! buffer b, each further stack into one reused half-spectrum buffer and accumulated into
+//! b, so its transient is two half-spectra (8 bytes per padded voxel) whatever K. The
+//! transforms read the unpadded stack row by row (no padded real copy; rows and planes
+//! that are all padding are not transformed), and the inverse writes only the cropped
+//! output (no padded real volume). Each 1D line goes through the same plan with the same
+//! arithmetic as `fft::rfft3(pad(..))` / `fft::crop(fft::irfft3(..))`, so the values are
+//! those of the padded transforms (tested).
 
-use ndarray::{s, Array3, ArrayView3};
+use ndarray::{s, Array3, ArrayView3, Axis};
 use rayon::prelude::*;
 
-use crate::util::{check_finite, half_weight, shape3, std_slice, CHUNK};
+use crate::util::{half_weight, shape3, std_slice, CHUNK};
 use crate::{ReconError, Result};
-use qobm_core::fft::{self, PadMode};
+use qobm_core::fft::{self, Direction, PadMode};
 use qobm_core::progress::Job;
 use qobm_core::C32;
 
@@ -206,44 +215,89 @@ impl TikhonovPlan {
                 format!("{} OTFs were given: one stack per OTF", self.half.len()),
             ));
         }
-        for (k, d) in data.iter().enumerate() {
-            if shape3(d) != self.data_shape {
+        let [pz, py, px] = self.pad_shape;
+        let half = (pz, py, px / 2 + 1);
+        // Stack 0 straight into b; every further stack into one reused buffer `d`. Each
+        // stack's shape is checked, then it is transformed with its NaN/Inf scan fused into
+        // the row copy (same order, hence the same first error, as checking all first).
+        let mut b = zeroed::<C32>(half);
+        let mut d = None;
+        let mut tot = [0f64; 3];
+        for (k, x) in data.iter().enumerate() {
+            job.check()?;
+            if shape3(x) != self.data_shape {
                 return Err(ReconError::ShapeMismatch {
                     context: format!("Tikhonov: stack {k}"),
                     expected: self.data_shape.to_vec(),
-                    got: d.shape().to_vec(),
+                    got: x.shape().to_vec(),
                 });
             }
-            check_finite(d.view(), &format!("stack {k}"))?;
-        }
-        let mut specs = Vec::with_capacity(data.len());
-        for d in data {
-            job.check()?;
-            let padded = pad_data(d.view(), self.pad_shape, self.pad_mode);
-            specs.push(fft::rfft3(padded.view()));
-            drop(padded);
+            let buf = if k == 0 {
+                &mut b
+            } else {
+                d.get_or_insert_with(|| zeroed::<C32>(half))
+            };
+            if let Some((plane, y, xi, value)) =
+                rfft3_padded_into(x.view(), self.pad_shape, self.pad_mode, buf)
+            {
+                return Err(ReconError::NonFinite {
+                    source_name: format!("stack {k}"),
+                    plane,
+                    y,
+                    x: xi,
+                    value,
+                });
+            }
+            let p = match (k, &d) {
+                (0, _) if data.len() > 1 => None,
+                (0, _) => Some(self.back_project(&mut b, None)),
+                (_, Some(dk)) => Some(self.back_project(&mut b, Some((dk, k)))),
+                (_, None) => None,
+            };
+            if let Some(p) = p {
+                tot.iter_mut().zip(p).for_each(|(t, v)| *t += v);
+            }
             job.inc(1);
         }
+        Ok(Spectra {
+            b,
+            energy: tot[0],
+            noise_sum: tot[1],
+            noise_count: tot[2],
+        })
+    }
+
+    /// One back-projection pass (seed Eq. 17 numerator, f64 accumulation per frequency),
+    /// returning its (Σ w·|D|², Σ_out-of-support w·|D|², Σ_out-of-support w) partial sums.
+    ///
+    /// * `next = None` (K = 1): b holds D_0 and becomes conj(T_0)·D_0.
+    /// * `next = Some((D_1, 1))`: b holds D_0 and becomes conj(T_0)·D_0 + conj(T_1)·D_1, both
+    ///   terms summed in f64 before one rounding (so K = 2 rounds exactly once).
+    /// * `next = Some((D_k, k))`, k ≥ 2: b holds the partial sum and gains conj(T_k)·D_k.
+    ///
+    /// The out-of-support sample count is only taken in the first pass.
+    fn back_project(&self, b: &mut Array3<C32>, next: Option<(&Array3<C32>, usize)>) -> [f64; 3] {
         let px = self.pad_shape[2];
         let ph = px / 2 + 1;
         let thr = (self.support_rel * self.s_max) as f32;
-        let mut it = specs.into_iter();
-        let Some(mut b) = it.next() else {
-            return Err(ReconError::invalid(
-                "stacks",
-                0,
-                "at least one stack is needed",
-            ));
+        let first = next.is_none_or(|(_, k)| k == 1);
+        let t0 = self.half[0].as_slice().unwrap_or(&[]);
+        let (dn, tn) = match next {
+            Some((d, k)) => (
+                d.as_slice().unwrap_or(&[]),
+                self.half[k].as_slice().unwrap_or(&[]),
+            ),
+            None => (&[][..], &[][..]),
         };
-        let rest: Vec<Array3<C32>> = it.collect();
-        let rest_s: Vec<&[C32]> = rest.iter().map(|r| r.as_slice().unwrap_or(&[])).collect();
-        let hs: Vec<&[C32]> = self
-            .half
-            .iter()
-            .map(|h| h.as_slice().unwrap_or(&[]))
-            .collect();
         let ss = self.s.as_slice().unwrap_or(&[]);
-        let parts: Vec<[f64; 3]> = std_slice(&mut b)
+        // (re, im, |D|²) += conj(t)·d in f64
+        let term = |acc: &mut (f64, f64, f64), d: C32, t: C32| {
+            let (dr, di, tr, ti) = (d.re as f64, d.im as f64, t.re as f64, t.im as f64);
+            acc.0 += tr * dr + ti * di;
+            acc.1 += tr * di - ti * dr;
+            acc.2 += dr * dr + di * di;
+        };
+        let parts: Vec<[f64; 3]> = std_slice(b)
             .par_chunks_mut(CHUNK)
             .enumerate()
             .map(|(c, ch)| {
@@ -251,21 +305,22 @@ impl TikhonovPlan {
                 for (j, v) in ch.iter_mut().enumerate() {
                     let i = c * CHUNK + j;
                     let w = half_weight(i % ph, px);
-                    // f64 accumulation of Σ_k conj(T_k) D_k (seed Eq. 17 numerator)
-                    let (mut br, mut bi, mut e) = (0f64, 0f64, 0f64);
-                    for k in 0..hs.len() {
-                        let d = if k == 0 { *v } else { rest_s[k - 1][i] };
-                        let t = hs[k][i];
-                        let (dr, di, tr, ti) = (d.re as f64, d.im as f64, t.re as f64, t.im as f64);
-                        br += tr * dr + ti * di;
-                        bi += tr * di - ti * dr;
-                        e += dr * dr + di * di;
+                    let mut a = (0f64, 0f64, 0f64);
+                    if first {
+                        term(&mut a, *v, t0[i]);
+                    } else {
+                        (a.0, a.1) = (v.re as f64, v.im as f64);
                     }
-                    *v = C32::new(br as f32, bi as f32);
-                    acc[0] += w * e;
+                    if !tn.is_empty() {
+                        term(&mut a, dn[i], tn[i]);
+                    }
+                    *v = C32::new(a.0 as f32, a.1 as f32);
+                    acc[0] += w * a.2;
                     if ss[i] <= thr {
-                        acc[1] += w * e;
-                        acc[2] += w;
+                        acc[1] += w * a.2;
+                        if first {
+                            acc[2] += w;
+                        }
                     }
                 }
                 acc
@@ -277,12 +332,7 @@ impl TikhonovPlan {
                 tot[i] += p[i];
             }
         }
-        Ok(Spectra {
-            b,
-            energy: tot[0],
-            noise_sum: tot[1],
-            noise_count: tot[2],
-        })
+        tot
     }
 
     /// Chooses α for the back-projected data `sp` by `rule`.
@@ -398,35 +448,26 @@ impl TikhonovPlan {
     }
 
     /// Seed Eq. 17 for back-projected data: x = F⁻¹{ b / (Σ|T|² + α) }, cropped to the data
-    /// shape. Frequencies with Σ|T|² + α ≤ [`FLOOR_REL`]·max Σ|T|² are set to 0.
+    /// shape. Frequencies with Σ|T|² + α ≤ [`FLOOR_REL`]·max Σ|T|² are set to 0. Works in
+    /// place in `sp`'s buffer and allocates only the (data-shaped) result.
     pub fn solve_spectra(&self, mut sp: Spectra, alpha: f64) -> Array3<f32> {
-        let floor = (FLOOR_REL * self.s_max) as f32;
-        let a = alpha as f32;
-        let ss = self.s.as_slice().unwrap_or(&[]);
-        std_slice(&mut sp.b)
-            .par_chunks_mut(CHUNK)
-            .enumerate()
-            .for_each(|(c, ch)| {
-                for (j, v) in ch.iter_mut().enumerate() {
-                    let den = ss[c * CHUNK + j] + a;
-                    *v = if den > floor {
-                        *v / den
-                    } else {
-                        C32::new(0.0, 0.0)
-                    };
-                }
-            });
-        let full = fft::irfft3(sp.b, self.pad_shape[2]);
-        fft::crop(full.view(), self.data_shape)
+        self.divide(&mut sp.b, alpha);
+        irfft3_cropped(&mut sp.b, self.pad_shape[2], self.data_shape)
     }
 
     /// Like [`Self::solve_spectra`] but keeps `sp` and returns the full padded solution.
     pub(crate) fn solve_padded(&self, sp: &Spectra, alpha: f64) -> Array3<f32> {
+        let mut b = sp.b.clone();
+        self.divide(&mut b, alpha);
+        fft::irfft3(b, self.pad_shape[2])
+    }
+
+    /// b ← b / (Σ|T|² + α) (seed Eq. 17), 0 where the denominator is at or below the floor.
+    fn divide(&self, b: &mut Array3<C32>, alpha: f64) {
         let floor = (FLOOR_REL * self.s_max) as f32;
         let a = alpha as f32;
         let ss = self.s.as_slice().unwrap_or(&[]);
-        let mut b = sp.b.clone();
-        std_slice(&mut b)
+        std_slice(b)
             .par_chunks_mut(CHUNK)
             .enumerate()
             .for_each(|(c, ch)| {
@@ -439,7 +480,6 @@ impl TikhonovPlan {
                     };
                 }
             });
-        fft::irfft3(b, self.pad_shape[2])
     }
 
     /// A complete solve: back-projection, α by `rule`, inversion (seed Eq. 17).
@@ -460,29 +500,124 @@ impl TikhonovPlan {
     }
 }
 
-/// Pads a data stack to the OTF grid, data at the origin. `PadMode::Reflect` mirrors along
-/// z only (an opposed pair's PSF is even in z, so a mirrored object gives mirrored data) and
-/// zero-pads laterally (the difference signal is odd along the shear, so a lateral mirror
-/// would flip its sign); `PadMode::Zero` zero-pads every axis.
-pub(crate) fn pad_data(d: ArrayView3<f32>, shape: [usize; 3], mode: PadMode) -> Array3<f32> {
+/// The data plane that padded plane `z` holds: `PadMode::Zero` zero-pads every axis (None
+/// past the data); any other mode mirrors along z only (numpy 'symmetric', period 2·nz) and
+/// zero-pads laterally (an opposed pair's PSF is even in z, so a mirrored object gives
+/// mirrored data, while the difference signal is odd along the shear, so a lateral mirror
+/// would flip its sign).
+fn source_plane(z: usize, nz: usize, mode: PadMode) -> Option<usize> {
     match mode {
-        PadMode::Zero => fft::pad(d, shape, PadMode::Zero),
+        PadMode::Zero => (z < nz).then_some(z),
         _ => {
-            let (nz, ny, nx) = d.dim();
-            let mut out = Array3::<f32>::zeros((shape[0], shape[1], shape[2]));
-            out.axis_iter_mut(ndarray::Axis(0))
-                .into_par_iter()
-                .enumerate()
-                .for_each(|(z, mut plane)| {
-                    let m = z % (2 * nz);
-                    let sz = if m < nz { m } else { 2 * nz - 1 - m };
-                    plane
-                        .slice_mut(s![..ny, ..nx])
-                        .assign(&d.slice(s![sz, .., ..]));
-                });
-            out
+            let m = z % (2 * nz);
+            Some(if m < nz { m } else { 2 * nz - 1 - m })
         }
     }
+}
+
+/// A zeroed volume in fresh memory: `fft::pad` of an empty array (an axis of length 0 is
+/// zero-padded whatever the mode), which like the transforms' outputs is advised to use
+/// transparent huge pages, so first touching a large buffer costs about a quarter of the
+/// page faults of `Array3::zeros`.
+fn zeroed<T: Copy + Default + Send + Sync>(shape: (usize, usize, usize)) -> Array3<T> {
+    fft::pad(
+        Array3::<T>::default((0, 0, 0)).view(),
+        [shape.0, shape.1, shape.2],
+        PadMode::Zero,
+    )
+}
+
+/// The half spectrum of `d` padded to `pad` by `mode` (data at the origin, see
+/// [`source_plane`]), written into `out` (`[pz, py, px/2 + 1]`, every element overwritten).
+/// Same lines, plans and order as `fft::rfft3` of the padded volume (r2c rows, then y, then
+/// z), but reads `d` row by row: no padded copy, and all-padding rows and planes are set to
+/// 0 instead of transformed. Returns the first NaN/Inf of `d` in C order as
+/// (plane, y, x, value), in which case `out` holds garbage.
+fn rfft3_padded_into(
+    d: ArrayView3<f32>,
+    pad: [usize; 3],
+    mode: PadMode,
+    out: &mut Array3<C32>,
+) -> Option<(usize, usize, usize, f32)> {
+    let [pz, py, px] = pad;
+    let ph = px / 2 + 1;
+    let (nz, ny, nx) = d.dim();
+    let (r2c, _) = fft::planner().plan_real(px);
+    let zero = C32::new(0.0, 0.0);
+    let buf = std_slice(out);
+    let bad = buf
+        .par_chunks_mut(py * ph)
+        .enumerate()
+        .filter_map(|(z, plane)| {
+            let Some(sz) = source_plane(z, nz, mode) else {
+                plane.fill(zero);
+                return None;
+            };
+            let src = d.index_axis(Axis(0), sz);
+            let mut row = vec![0f32; px];
+            let mut scratch = r2c.make_scratch_vec();
+            let mut bad = None;
+            for (y, o) in plane.chunks_exact_mut(ph).enumerate() {
+                if y >= ny {
+                    o.fill(zero);
+                    continue;
+                }
+                let s = src.row(y);
+                match s.as_slice() {
+                    Some(s) => row[..nx].copy_from_slice(s),
+                    None => row[..nx].iter_mut().zip(s).for_each(|(r, &v)| *r = v),
+                }
+                if bad.is_none() {
+                    bad =
+                        (row[..nx].iter().position(|v| !v.is_finite())).map(|x| (sz, y, x, row[x]));
+                }
+                row[nx..].fill(0.0); // r2c overwrites its input
+                                     // Lengths match the plan by construction, so this cannot fail.
+                let _ = r2c.process_with_scratch(&mut row, o, &mut scratch);
+            }
+            if bad.is_none() {
+                fft::fft_axis_raw(plane, [1, py, ph], 1, Direction::Forward);
+            }
+            bad
+        })
+        .min_by_key(|&(z, y, x, _)| (z, y, x));
+    if bad.is_none() {
+        fft::fft_axis_raw(buf, [pz, py, ph], 0, Direction::Forward);
+    }
+    bad
+}
+
+/// `fft::crop(fft::irfft3(spec, px), shape)` without the padded real volume: inverse z over
+/// the whole half spectrum (in place; `spec` is scratch afterwards), then y and c2r only
+/// for the planes and rows inside `shape`, scaled by 1/(pz·py·px) as irfft3 does and
+/// written straight into the cropped result.
+fn irfft3_cropped(spec: &mut Array3<C32>, px: usize, shape: [usize; 3]) -> Array3<f32> {
+    let (pz, py, ph) = spec.dim();
+    let [_, ny, nx] = shape;
+    let mut out = zeroed::<f32>((shape[0], ny, nx));
+    let buf = std_slice(spec);
+    fft::fft_axis_raw(buf, [pz, py, ph], 0, Direction::Inverse);
+    let (_, c2r) = fft::planner().plan_real(px);
+    let scale = 1.0 / (pz * py * px) as f32;
+    std_slice(&mut out)
+        .par_chunks_mut(ny * nx)
+        .zip(buf.par_chunks_mut(py * ph))
+        .for_each(|(op, plane)| {
+            fft::fft_axis_raw(plane, [1, py, ph], 1, Direction::Inverse);
+            let mut row = vec![0f32; px];
+            let mut scratch = c2r.make_scratch_vec();
+            for (o, r) in op.chunks_exact_mut(nx).zip(plane.chunks_exact_mut(ph)) {
+                // c2r needs a real DC (and Nyquist for even px), as in fft::irfft3.
+                r[0].im = 0.0;
+                if px.is_multiple_of(2) {
+                    r[ph - 1].im = 0.0;
+                }
+                // Lengths match the plan by construction, so this cannot fail.
+                let _ = c2r.process_with_scratch(r, &mut row, &mut scratch);
+                o.iter_mut().zip(&row).for_each(|(o, &v)| *o = v * scale);
+            }
+        });
+    out
 }
 
 /// max |T(q) − conj T(−q)| / max |T| (0 for a Hermitian array).
@@ -627,4 +762,217 @@ fn minimise_log(f: impl Fn(f64) -> f64, lo: f64, hi: f64) -> (f64, Vec<(f64, f64
         }
     }
     (((a + b) / 2.0).exp(), curve)
+}
+
+#[cfg(test)]
+mod tests {
+    //! The streamed solve against the unstreamed one it replaced: padded copies transformed
+    //! by `fft::rfft3`, all K spectra kept and back-projected in one f64 pass, inverted by
+    //! `fft::irfft3` and cropped.
+
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    /// Pads a data stack to the OTF grid, data at the origin (the test reference for
+    /// [`rfft3_padded_into`]). `PadMode::Reflect` mirrors along
+    /// z only (an opposed pair's PSF is even in z, so a mirrored object gives mirrored data) and
+    /// zero-pads laterally (the difference signal is odd along the shear, so a lateral mirror
+    /// would flip its sign); `PadMode::Zero` zero-pads every axis.
+    fn pad_data(d: ArrayView3<f32>, shape: [usize; 3], mode: PadMode) -> Array3<f32> {
+        match mode {
+            PadMode::Zero => fft::pad(d, shape, PadMode::Zero),
+            _ => {
+                let (nz, ny, nx) = d.dim();
+                let mut out = Array3::<f32>::zeros((shape[0], shape[1], shape[2]));
+                out.axis_iter_mut(ndarray::Axis(0))
+                    .into_par_iter()
+                    .enumerate()
+                    .for_each(|(z, mut plane)| {
+                        let m = z % (2 * nz);
+                        let sz = if m < nz { m } else { 2 * nz - 1 - m };
+                        plane
+                            .slice_mut(s![..ny, ..nx])
+                            .assign(&d.slice(s![sz, .., ..]));
+                    });
+                out
+            }
+        }
+    }
+
+    fn random(shape: [usize; 3], seed: u64) -> Array3<f32> {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+        Array3::from_shape_fn((shape[0], shape[1], shape[2]), |_| rng.gen_range(-1.0..1.0))
+    }
+
+    /// Hermitian OTFs: spectra of real random kernels.
+    fn plan(pad: [usize; 3], data: [usize; 3], k: usize, mode: PadMode) -> TikhonovPlan {
+        let otfs: Vec<Array3<C32>> = (0..k)
+            .map(|i| fft::fft3_real(random(pad, 100 + i as u64).view()))
+            .collect();
+        let views: Vec<_> = otfs.iter().map(|o| o.view()).collect();
+        TikhonovPlan::new(&views, data, mode).unwrap()
+    }
+
+    /// The replaced `spectra`: every padded stack through fft::rfft3, one f64 pass over all K.
+    fn reference_spectra(p: &TikhonovPlan, data: &[ArrayView3<f32>]) -> Spectra {
+        let specs: Vec<Array3<C32>> = data
+            .iter()
+            .map(|d| fft::rfft3(pad_data(d.view(), p.pad_shape, p.pad_mode).view()))
+            .collect();
+        let px = p.pad_shape[2];
+        let thr = (p.support_rel * p.s_max) as f32;
+        let mut b = specs[0].clone();
+        let mut tot = [0f64; 3];
+        for (i, v) in b.iter_mut().enumerate() {
+            let w = half_weight(i % (px / 2 + 1), px);
+            let (mut br, mut bi, mut e) = (0f64, 0f64, 0f64);
+            for (k, sk) in specs.iter().enumerate() {
+                let d = sk.as_slice().unwrap()[i];
+                let t = p.half[k].as_slice().unwrap()[i];
+                let (dr, di, tr, ti) = (d.re as f64, d.im as f64, t.re as f64, t.im as f64);
+                br += tr * dr + ti * di;
+                bi += tr * di - ti * dr;
+                e += dr * dr + di * di;
+            }
+            *v = C32::new(br as f32, bi as f32);
+            tot[0] += w * e;
+            if p.s.as_slice().unwrap()[i] <= thr {
+                tot[1] += w * e;
+                tot[2] += w;
+            }
+        }
+        Spectra {
+            b,
+            energy: tot[0],
+            noise_sum: tot[1],
+            noise_count: tot[2],
+        }
+    }
+
+    fn max_rel(a: &Array3<f32>, b: &Array3<f32>) -> f32 {
+        let m = b.iter().fold(0f32, |m, v| m.max(v.abs()));
+        a.iter().zip(b).fold(0f32, |d, (x, y)| d.max((x - y).abs())) / m
+    }
+
+    const CASES: [([usize; 3], [usize; 3], PadMode); 5] = [
+        ([5, 12, 10], [7, 16, 15], PadMode::Zero), // odd px, z padded
+        ([6, 12, 10], [6, 16, 16], PadMode::Zero), // even px, no z padding
+        ([3, 9, 7], [8, 12, 12], PadMode::Reflect), // z mirrored, nz < 4
+        ([2, 5, 6], [3, 5, 6], PadMode::Zero),     // nz < 4 planes (unfused core path)
+        ([1, 16, 16], [1, 20, 24], PadMode::Reflect), // Nz = 1
+    ];
+
+    #[test]
+    fn padded_forward_equals_rfft3_of_the_padded_copy() {
+        for (i, (ds, pad, mode)) in CASES.into_iter().enumerate() {
+            let d = random(ds, i as u64);
+            let want = fft::rfft3(pad_data(d.view(), pad, mode).view());
+            // A dirty buffer: every element must be overwritten.
+            let mut got = Array3::from_elem(want.dim(), C32::new(f32::NAN, 7.0));
+            assert!(rfft3_padded_into(d.view(), pad, mode, &mut got).is_none());
+            assert!(got == want, "case {i}: {ds:?} -> {pad:?} {mode:?}");
+            // A non-standard-layout input (an x-reversed view) reads the same samples.
+            let r = Array3::from_shape_fn(d.dim(), |(z, y, x)| d[[z, y, ds[2] - 1 - x]]);
+            let rev = r.slice(s![.., .., ..;-1]);
+            assert!(!rev.is_standard_layout(), "case {i}: {:?}", rev.strides());
+            assert!(rfft3_padded_into(rev, pad, mode, &mut got).is_none());
+            assert!(got == want, "case {i}: strided input");
+        }
+    }
+
+    #[test]
+    fn cropped_inverse_equals_irfft3_then_crop() {
+        for (i, (ds, pad, _)) in CASES.into_iter().enumerate() {
+            let spec = fft::rfft3(random(pad, 50 + i as u64).view());
+            let want = fft::crop(fft::irfft3(spec.clone(), pad[2]).view(), ds);
+            let mut scratch = spec.clone();
+            let got = irfft3_cropped(&mut scratch, pad[2], ds);
+            assert!(got == want, "case {i}: {pad:?} -> {ds:?}");
+        }
+    }
+
+    #[test]
+    fn fused_nan_scan_reports_what_check_finite_reports() {
+        let (ds, pad) = ([5, 12, 10], [7, 16, 15]);
+        let mut d = random(ds, 3);
+        d[[3, 7, 2]] = f32::INFINITY;
+        d[[3, 2, 9]] = f32::NAN; // first in C order
+        d[[4, 0, 0]] = f32::NAN;
+        let mut out = Array3::<C32>::zeros((pad[0], pad[1], pad[2] / 2 + 1));
+        for mode in [PadMode::Zero, PadMode::Reflect] {
+            let (z, y, x, v) = rfft3_padded_into(d.view(), pad, mode, &mut out).unwrap();
+            assert_eq!((z, y, x), (3, 2, 9));
+            assert!(v.is_nan());
+        }
+        match crate::util::check_finite(d.view(), "stack 1") {
+            Err(ReconError::NonFinite { plane, y, x, .. }) => assert_eq!((plane, y, x), (3, 2, 9)),
+            other => panic!("check_finite: {other:?}"),
+        }
+        let p = plan(pad, ds, 2, PadMode::Zero);
+        let ok = random(ds, 4);
+        let err = p
+            .spectra(&[ok.view(), d.view()], &Job::silent())
+            .unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("stack 1") && msg.contains('3'), "{msg}");
+    }
+
+    #[test]
+    fn streamed_solve_equals_the_unstreamed_solve() {
+        let job = Job::silent();
+        for (i, (ds, pad, mode)) in CASES.into_iter().enumerate() {
+            for k in 1..=3 {
+                let p = plan(pad, ds, k, mode);
+                let data: Vec<Array3<f32>> = (0..k)
+                    .map(|j| random(ds, 10 * i as u64 + j as u64))
+                    .collect();
+                let views: Vec<_> = data.iter().map(|d| d.view()).collect();
+                let got = p.spectra(&views, &job).unwrap();
+                let want = reference_spectra(&p, &views);
+                let alpha = 1e-2 * p.s_max();
+                let (xg, xw) = (p.solve_spectra(got, alpha), {
+                    let mut b = want.b.clone();
+                    p.divide(&mut b, alpha);
+                    fft::crop(fft::irfft3(b, pad[2]).view(), ds)
+                });
+                let got = p.spectra(&views, &job).unwrap();
+                let e = |a: f64, b: f64| (a - b).abs() <= 1e-12 * b.abs().max(1e-300);
+                if k <= 2 {
+                    // One f64 accumulation and one rounding per frequency, as before.
+                    assert!(got.b == want.b, "case {i}, K = {k}: b");
+                    assert!(xg == xw, "case {i}, K = {k}: x");
+                    assert_eq!(
+                        (got.energy, got.noise_sum, got.noise_count),
+                        (want.energy, want.noise_sum, want.noise_count),
+                        "case {i}, K = {k}"
+                    );
+                } else {
+                    // K > 2 rounds the running sum to f32 once per extra stack.
+                    assert!(
+                        max_rel(&xg, &xw) < 1e-6,
+                        "case {i}, K = {k}: {}",
+                        max_rel(&xg, &xw)
+                    );
+                    assert!(e(got.energy, want.energy), "case {i}, K = {k}: energy");
+                    assert!(e(got.noise_sum, want.noise_sum), "case {i}, K = {k}: noise");
+                    assert_eq!(got.noise_count, want.noise_count, "case {i}, K = {k}");
+                }
+                // The whole solve (GCV) against the reference spectra's α and inversion.
+                let (x, ch) = p.solve(&views, Alpha::Gcv, &job).unwrap();
+                let cw = p.choose_alpha(&want, Alpha::Gcv).unwrap();
+                let tol = if k <= 2 { 0.0 } else { 1e-6 };
+                assert!(
+                    (ch.alpha / cw.alpha - 1.0).abs() <= tol,
+                    "case {i}, K = {k}: alpha {} vs {}",
+                    ch.alpha,
+                    cw.alpha
+                );
+                let mut b = want.b.clone();
+                p.divide(&mut b, cw.alpha);
+                let xr = fft::crop(fft::irfft3(b, pad[2]).view(), ds);
+                assert!(max_rel(&x, &xr) < 1e-6, "case {i}, K = {k}: GCV solve");
+            }
+        }
+    }
 }

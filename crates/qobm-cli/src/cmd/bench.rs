@@ -41,12 +41,15 @@ pub enum Kind {
         #[arg(long, default_value = "bench-recon")]
         out: PathBuf,
     },
+    /// Cost (FFT-equivalents) and peak memory (bytes per voxel) of one Tikhonov solve
+    Tikhonov(super::bench_tikhonov::Args),
 }
 
 /// Runs the chosen benchmark.
 pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     match args.kind {
         Kind::Recon { out } => bench_recon(&out, &g.job),
+        Kind::Tikhonov(a) => super::bench_tikhonov::run(a, &g.job),
     }
 }
 

@@ -19,6 +19,8 @@
 //! Exit codes are the binary's, not the subcommand's: `Ok` → 0, `Err` → 1 (printed with
 //! its cause chain), usage errors → 2 (clap).
 
+pub mod bench_tikhonov;
+
 macro_rules! subcommands {
     ($($(#[$doc:meta])* $variant:ident => $module:ident,)*) => {
         $(pub mod $module;)*
