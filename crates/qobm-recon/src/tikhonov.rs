@@ -302,21 +302,34 @@ impl TikhonovPlan {
             .enumerate()
             .map(|(c, ch)| {
                 let mut acc = [0f64; 3];
+                let i0 = c * CHUNK;
+                let r = i0..i0 + ch.len();
+                let (t0, ss) = (&t0[r.clone()], &ss[r.clone()]);
+                let (dn, tn) = if tn.is_empty() {
+                    (&[][..], &[][..])
+                } else {
+                    (&dn[r.clone()], &tn[r])
+                };
+                // Column of the first sample, then counted (no division per sample).
+                let mut col = i0 % ph;
                 for (j, v) in ch.iter_mut().enumerate() {
-                    let i = c * CHUNK + j;
-                    let w = half_weight(i % ph, px);
+                    let w = half_weight(col, px);
+                    col += 1;
+                    if col == ph {
+                        col = 0;
+                    }
                     let mut a = (0f64, 0f64, 0f64);
                     if first {
-                        term(&mut a, *v, t0[i]);
+                        term(&mut a, *v, t0[j]);
                     } else {
                         (a.0, a.1) = (v.re as f64, v.im as f64);
                     }
                     if !tn.is_empty() {
-                        term(&mut a, dn[i], tn[i]);
+                        term(&mut a, dn[j], tn[j]);
                     }
                     *v = C32::new(a.0 as f32, a.1 as f32);
                     acc[0] += w * a.2;
-                    if ss[i] <= thr {
+                    if ss[j] <= thr {
                         acc[1] += w * a.2;
                         if first {
                             acc[2] += w;
