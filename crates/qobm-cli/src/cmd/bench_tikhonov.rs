@@ -223,7 +223,6 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
         drop(x);
         mem.push(Mem { base_kb, peak_kb });
     }
-    let lifetime_hwm_kb = status_kb("VmHWM");
 
     // Report.
     let np = (pad[0] * pad[1] * pad[2]) as f64;
@@ -260,7 +259,7 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
     }
     out += &format!("\nGCV α_rel = {alpha_rel:.3e}\n\n");
     out += &format!(
-        "baseline resident: plan {:.1} MB = {:.2} B/padded voxel (K half-spectrum OTFs + Σ|T|²), \
+        "resident before each solve: plan {:.1} MB = {:.2} B/padded voxel (K half-spectrum OTFs + Σ|T|²), \
          data {:.1} MB = {:.2} B/data voxel (K f32 stacks)\n\n",
         plan_b / 1e6,
         plan_b / np,
@@ -294,10 +293,11 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
             "accounted_b_per_data_voxel": acct / nd,
         }));
     }
-    if let Some(h) = lifetime_hwm_kb {
+    if let Some(m) = mem.first() {
+        let other = m.base_kb as f64 * 1024.0 - plan_b - data_b;
         out += &format!(
-            "\nprocess lifetime VmHWM after the last reset: {:.1} MB\n",
-            h as f64 * 1024.0 / 1e6
+            "\nrest of the baseline (binary, libraries, thread stacks, allocator): {:.1} MB\n",
+            other / 1e6
         );
     }
     if plan_b / 2.0 < 32.0 * 1024.0 * 1024.0 {
