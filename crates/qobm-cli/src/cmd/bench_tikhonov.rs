@@ -12,7 +12,8 @@
 //!
 //! Timing: one complex in-place 3D FFT of the padded shape and one r2c + c2r pair, then
 //! the solve with a fixed α and with GCV and its three stages, each the median of
-//! `--repeats` runs (min and max reported too).
+//! `--repeats` runs (min and max reported too), interleaved (see `run`); also the ratio of
+//! the best solve to the best FFT (each the run least disturbed by other processes).
 //!
 //! Memory: `VmRSS` just before the solve is the baseline (the plan and the two data stacks
 //! resident, plus the process itself); the high-water mark is then reset by writing "5" to
@@ -238,7 +239,7 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
         np / nd,
         plan.len()
     );
-    out += "| operation | s (median) | [min, max] s | FFT-eq (median) | FFT-eq [min, max] |\n|---|---|---|---|---|\n";
+    out += "| operation | s (median) | [min, max] s | FFT-eq (median) | FFT-eq [min, max] | FFT-eq best/best |\n|---|---|---|---|---|---|\n";
     let rows: [(&str, &[f64; 3]); 7] = [
         ("complex 3D FFT, padded (the unit)", &t_fft),
         ("r2c + c2r pair, padded", &t_rpair),
@@ -253,8 +254,14 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
     ];
     for ((name, t), e) in rows.iter().zip(&eq) {
         out += &format!(
-            "| {name} | {:.4} | [{:.4}, {:.4}] | {:.2} | [{:.2}, {:.2}] |\n",
-            t[0], t[1], t[2], e[0], e[1], e[2]
+            "| {name} | {:.4} | [{:.4}, {:.4}] | {:.2} | [{:.2}, {:.2}] | {:.2} |\n",
+            t[0],
+            t[1],
+            t[2],
+            e[0],
+            e[1],
+            e[2],
+            t[1] / t_fft[1]
         );
     }
     out += &format!("\nGCV α_rel = {alpha_rel:.3e}\n\n");
@@ -312,7 +319,8 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
         "solve_fixed_seconds": t_fixed, "solve_gcv_seconds": t_gcv,
         "stage_spectra_seconds": t_spec, "stage_choose_alpha_gcv_seconds": t_choose,
         "stage_solve_spectra_seconds": t_inv,
-        "solve_fixed_fft_eq": eq[2], "solve_gcv_fft_eq": eq[3], "r2c_c2r_fft_eq": eq[1],
+        "solve_fixed_fft_eq": eq[2], "solve_gcv_fft_eq": eq[3],
+        "solve_fixed_fft_eq_best": t_fixed[1] / t_fft[1], "solve_gcv_fft_eq_best": t_gcv[1] / t_fft[1], "r2c_c2r_fft_eq": eq[1],
         "stage_fft_eq": [eq[4], eq[5], eq[6]],
         "plan_bytes": plan_b, "data_bytes": data_b, "memory": json_mem,
     });
