@@ -988,4 +988,23 @@ mod tests {
             }
         }
     }
+
+    #[test]
+    fn streamed_solve_is_bitwise_identical_for_1_and_3_threads() {
+        // Half spectrum 8·64·36 = 18432 samples: two reduction chunks.
+        let (ds, pad) = ([8, 60, 64], [8, 64, 70]);
+        let p = plan(pad, ds, 3, PadMode::Zero);
+        let data: Vec<Array3<f32>> = (0..3).map(|j| random(ds, 70 + j)).collect();
+        let views: Vec<_> = data.iter().map(|d| d.view()).collect();
+        let run = |n: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(n)
+                .build()
+                .unwrap();
+            pool.install(|| p.solve(&views, Alpha::Gcv, &Job::silent()).unwrap())
+        };
+        let ((x1, c1), (x3, c3)) = (run(1), run(3));
+        assert_eq!(c1.alpha.to_bits(), c3.alpha.to_bits());
+        assert!(x1.iter().zip(&x3).all(|(a, b)| a.to_bits() == b.to_bits()));
+    }
 }
