@@ -8,8 +8,9 @@
 //! the three components) or anisotropic (sum of absolute values).
 //!
 //! Splitting: z₁ = ∇_w x, z₂ = x. Each iteration costs one real-to-complex forward and one
-//! inverse 3D FFT (≈ 1 complex FFT), the diagonal Fourier step and two real-space passes over
-//! the interleaved 8-float state (row-wise neighbour indexing, no per-voxel division).
+//! inverse 3D FFT (≈ 1 complex FFT), the diagonal Fourier step and two real-space passes
+//! (row-wise neighbour indexing, no per-voxel division): the first reads only z − u
+//! (4 floats per voxel), the second updates z − u and u (8).
 
 use ndarray::{Array3, ArrayView3};
 use rayon::prelude::*;
@@ -45,10 +46,13 @@ pub struct TvOptions {
     /// ADMM penalty ρ (same normalisation), default 0.01 (converges ≈ 3× faster than 0.1
     /// on the bench scenes); 0 = 10·λ / rms|∇x| of the warm start.
     pub rho: f64,
-    /// Iteration cap (default 30: on the bench beads core Δn moves by ≤ 3 points of % and
-    /// FWHM_z by ≤ 0.05 between 30 and 150 iterations, while the cost grows 5×).
+    /// Iteration cap. Default 20: on the bench beads core Δn and FWHM_z settle by then (they
+    /// move by ≤ 3 points of % and ≤ 0.05 up to 150 iterations) while the relative RMSE
+    /// keeps falling slowly (0.37 → 0.34 → 0.24 at 20, 30, 150 on the 3 µm bead) at 5–7×
+    /// the cost; raise it when the whole volume matters more than the objects' values.
     pub max_iter: usize,
-    /// Stop when ‖x_{k+1} − x_k‖ / ‖x_k‖ < `tol`.
+    /// Stop when ‖x_{k+1} − x_k‖ / ‖x_k‖ < `tol` (default 5e-3; ≈ 1e-2 after 20 iterations
+    /// on the bench beads).
     pub tol: f64,
     /// Isotropic (true) or anisotropic TV.
     pub isotropic: bool,
@@ -71,8 +75,8 @@ impl Default for TvOptions {
         TvOptions {
             lambda: 6e-6,
             rho: 0.01,
-            max_iter: 30,
-            tol: 1e-3,
+            max_iter: 20,
+            tol: 5e-3,
             isotropic: true,
             constraint: Constraint::NonNegative,
             voxel_um: [1.0, 1.0, 1.0],
@@ -209,21 +213,22 @@ fn admm(
             .collect()
     };
     let (lz, ly, lx) = (sym(pz, w[0]), sym(py, w[1]), sym(px, w[2]));
-    // State per voxel: z₁ (3), u₁ (3), z₂, u₂.
+    // State per voxel, two arrays of 4 floats: `qa` = (z₁ − u₁ (3), z₂ − u₂), all that step 1
+    // reads, and `ub` = (u₁ (3), u₂). Start: z₁ = ∇x₀, z₂ = Π(x₀), u = 0.
     let sh = [pz, py, px];
     let wf = w.map(|v| v as f32);
     let xs = std_slice(&mut x);
-    let mut state = vec![0f32; 8 * n];
+    let mut qa = vec![0f32; 4 * n];
+    let mut ub = vec![0f32; 4 * n];
     {
         let xr: &[f32] = xs;
-        state
-            .par_chunks_mut(8 * plane)
+        qa.par_chunks_mut(4 * plane)
             .enumerate()
             .for_each(|(z, st)| {
-                for_grad_plane(xr, z, sh, wf, |j, g| {
-                    let s = &mut st[8 * j..8 * j + 8];
+                for_grad_plane(xr, z, sh, wf, |j, g, _| {
+                    let s = &mut st[4 * j..4 * j + 4];
                     s[..3].copy_from_slice(&g);
-                    s[6] = project(xr[z * plane + j], opts.constraint);
+                    s[3] = project(xr[z * plane + j], opts.constraint);
                 });
             });
     }
@@ -256,7 +261,7 @@ fn admm(
         job.check()?;
         // 1. r = ρ₁ ∇ᵀ(z₁ − u₁) + ρ₂ (z₂ − u₂)
         {
-            let st: &[f32] = &state;
+            let st: &[f32] = &qa;
             let (r1, r2) = (rho1 as f32, rho2 as f32);
             std_slice(&mut r)
                 .par_chunks_mut(plane)
@@ -274,15 +279,20 @@ fn admm(
             .map(|(iz, sp_plane)| {
                 let mut acc = 0f64;
                 let o = iz * hplane;
-                for (j, v) in sp_plane.iter_mut().enumerate() {
-                    let i = o + j;
-                    let b = bs[i] * inv_smax;
-                    let xv = (b + *v) * inv_den[i];
-                    *v = xv;
-                    // ½‖Tx − d‖²/S_max in Fourier space: S|X|² − 2 Re(X b*) (+ ‖d‖², added below)
-                    let (xr, xi, br, bi) = (xv.re as f64, xv.im as f64, b.re as f64, b.im as f64);
-                    acc += half_weight(j % ph, px)
-                        * (ss[i] as f64 / smax * (xr * xr + xi * xi) - 2.0 * (xr * br + xi * bi));
+                for (iy, rowv) in sp_plane.chunks_mut(ph).enumerate() {
+                    let mut rs = 0f32;
+                    for (ix, v) in rowv.iter_mut().enumerate() {
+                        let i = o + iy * ph + ix;
+                        let b = bs[i] * inv_smax;
+                        let xv = (b + *v) * inv_den[i];
+                        *v = xv;
+                        // ½‖Tx − d‖²/S_max in Fourier space: S|X|² − 2 Re(X b*) (+ ‖d‖², added
+                        // below); f32 per row, f64 across rows
+                        rs += half_weight(ix, px) as f32
+                            * (ss[i] * inv_smax * xv.norm_sqr()
+                                - 2.0 * (xv.re * b.re + xv.im * b.im));
+                    }
+                    acc += rs as f64;
                 }
                 acc
             })
@@ -294,32 +304,42 @@ fn admm(
         let xp: &[f32] = xprev.as_slice().unwrap_or(&[]);
         // 3. z₁ = shrink(∇x + u₁), z₂ = Π(x + u₂), dual updates, TV(x), change
         let tau = (lam / rho1) as f32;
-        let parts: Vec<[f64; 4]> = state
-            .par_chunks_mut(8 * plane)
+        let parts: Vec<[f64; 4]> = qa
+            .par_chunks_mut(4 * plane)
+            .zip(ub.par_chunks_mut(4 * plane))
             .enumerate()
-            .map(|(z, st)| {
+            .map(|(z, (qp, up))| {
+                // f32 sums per row, f64 across rows (deterministic: fixed order)
                 let mut acc = [0f64; 4];
-                for_grad_plane(xs, z, sh, wf, |j, g| {
+                let mut row = [0f32; 4];
+                for_grad_plane(xs, z, sh, wf, |j, g, last| {
                     let i = z * plane + j;
-                    let s = &mut st[8 * j..8 * j + 8];
-                    acc[0] += if opts.isotropic {
-                        ((g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) as f64).sqrt()
+                    let (q, u) = (&mut qp[4 * j..4 * j + 4], &mut up[4 * j..4 * j + 4]);
+                    row[0] += if opts.isotropic {
+                        (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt()
                     } else {
-                        (g[0].abs() + g[1].abs() + g[2].abs()) as f64
+                        g[0].abs() + g[1].abs() + g[2].abs()
                     };
-                    let v = [g[0] + s[3], g[1] + s[4], g[2] + s[5]];
+                    let v = [g[0] + u[0], g[1] + u[1], g[2] + u[2]];
                     let zz = shrink(v, tau, opts.isotropic);
                     for a in 0..3 {
-                        s[a] = zz[a];
-                        s[3 + a] = v[a] - zz[a];
+                        u[a] = v[a] - zz[a];
+                        q[a] = zz[a] - u[a];
                     }
-                    let q = xs[i] + s[7];
-                    s[6] = project(q, opts.constraint);
-                    s[7] = q - s[6];
-                    let d = (xs[i] - xp[i]) as f64;
-                    acc[1] += d * d;
-                    acc[2] += (xp[i] as f64) * (xp[i] as f64);
-                    acc[3] += (xs[i] as f64) * (xs[i] as f64);
+                    let t = xs[i] + u[3];
+                    let z2 = project(t, opts.constraint);
+                    u[3] = t - z2;
+                    q[3] = z2 - u[3];
+                    let d = xs[i] - xp[i];
+                    row[1] += d * d;
+                    row[2] += xp[i] * xp[i];
+                    row[3] += xs[i] * xs[i];
+                    if last {
+                        for a in 0..4 {
+                            acc[a] += row[a] as f64;
+                        }
+                        row = [0.0; 4];
+                    }
                 });
                 acc
             })
@@ -390,15 +410,16 @@ fn shrink(v: [f32; 3], tau: f32, iso: bool) -> [f32; 3] {
     }
 }
 
-/// Calls `f(j, [g_z, g_y, g_x])` for every voxel `j` (flat index within the plane) of
-/// plane `z`: the weighted forward differences w_a (x[i + e_a] − x[i]), periodic.
+/// Calls `f(j, [g_z, g_y, g_x], last)` for every voxel `j` (flat index within the plane) of
+/// plane `z`: the weighted forward differences w_a (x[i + e_a] − x[i]), periodic; `last` is
+/// true at the end of each row.
 #[inline]
 fn for_grad_plane(
     x: &[f32],
     z: usize,
     [nz, ny, nx]: [usize; 3],
     w: [f32; 3],
-    mut f: impl FnMut(usize, [f32; 3]),
+    mut f: impl FnMut(usize, [f32; 3], bool),
 ) {
     let plane = ny * nx;
     let (o, oz) = (z * plane, ((z + 1) % nz) * plane);
@@ -406,7 +427,8 @@ fn for_grad_plane(
         let (r, ry, rz) = (o + y * nx, o + ((y + 1) % ny) * nx, oz + y * nx);
         for xi in 0..nx {
             let v = x[r + xi];
-            let xn = if xi + 1 == nx { 0 } else { xi + 1 };
+            let last = xi + 1 == nx;
+            let xn = if last { 0 } else { xi + 1 };
             f(
                 y * nx + xi,
                 [
@@ -414,13 +436,14 @@ fn for_grad_plane(
                     w[1] * (x[ry + xi] - v),
                     w[2] * (x[r + xn] - v),
                 ],
+                last,
             );
         }
     }
 }
 
 /// Calls `f(j, div, pos)` for every voxel `j` of plane `z` with div = ∇_wᵀ(z₁ − u₁) =
-/// Σ_a w_a (g_a[i − e_a] − g_a[i]) and pos = z₂ − u₂, from the interleaved state.
+/// Σ_a w_a (g_a[i − e_a] − g_a[i]) and pos = z₂ − u₂, from `qa` (4 floats per voxel).
 #[inline]
 fn for_div_plane(
     st: &[f32],
@@ -431,7 +454,7 @@ fn for_div_plane(
 ) {
     let plane = ny * nx;
     let (o, om) = (z * plane, ((z + nz - 1) % nz) * plane);
-    let g = |j: usize, a: usize| st[8 * j + a] - st[8 * j + 3 + a];
+    let g = |j: usize, a: usize| st[4 * j + a];
     for y in 0..ny {
         let (r, rym, rzm) = (o + y * nx, o + ((y + ny - 1) % ny) * nx, om + y * nx);
         for xi in 0..nx {
@@ -440,7 +463,7 @@ fn for_div_plane(
             let div = w[0] * (g(rzm + xi, 0) - g(i, 0))
                 + w[1] * (g(rym + xi, 1) - g(i, 1))
                 + w[2] * (g(r + xm, 2) - g(i, 2));
-            f(y * nx + xi, div, st[8 * i + 6] - st[8 * i + 7]);
+            f(y * nx + xi, div, st[4 * i + 3]);
         }
     }
 }
@@ -454,7 +477,7 @@ fn grad_rms(x: &Array3<f32>, w: [f64; 3]) -> f64 {
         .into_par_iter()
         .map(|z| {
             let mut acc = 0f64;
-            for_grad_plane(xs, z, sh, wf, |_, g| {
+            for_grad_plane(xs, z, sh, wf, |_, g, _| {
                 acc += (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]) as f64;
             });
             acc

@@ -254,7 +254,7 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
             });
         }
         let d = TvOptions::default();
-        for it in [10, d.max_iter, 60, 150] {
+        for it in [10, d.max_iter, 30, 60, 150] {
             let o = TvOptions {
                 voxel_um: v,
                 max_iter: it,
