@@ -65,8 +65,11 @@ pub struct TvOptions {
     /// Ridge weight r of ½ r ‖x‖² in the objective (same normalisation as the data term, so
     /// comparable to a relative Tikhonov α). The data term of a difference stack does not
     /// see the mean of x (T(0) = 0), and neither does TV: without a ridge the sign
-    /// constraint lifts the background by the clipped noise (+6 % of a 6 µm bead's Δn in
-    /// the bench, and +10 % on its projected path). Default 5e-5.
+    /// constraint lifts the background by the clipped noise (on the 6 µm bench bead: a
+    /// background of +3e-4, 6 % of its Δn, and a projected path +9.8 % with r = 0; −1.0 %
+    /// with r = 1e-4; λ = 1e-5, 200 iterations). It acts on the mean
+    /// at a rate ≈ r/(r + ρ) per iteration, so within the default 20 iterations only partly.
+    /// Default 5e-5.
     pub ridge: f64,
 }
 

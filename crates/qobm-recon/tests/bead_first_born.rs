@@ -144,6 +144,40 @@ fn tv_improves_core_dn_and_axial_width_over_tikhonov() {
     );
 }
 
+/// The ridge pins the mean that neither the difference data (T(0) = 0) nor TV sees: without
+/// it the sign constraint lifts the background by the clipped noise. It acts on the mean at
+/// a rate ≈ r/(r + ρ) per iteration, hence 150 iterations here. A negative ridge is an error
+/// naming the field.
+#[test]
+fn tv_ridge_keeps_the_background_at_zero() {
+    let s = scene(1.5, 0.01, 0.005);
+    let p = plan(&s);
+    let views = [s.data[0].view(), s.data[1].view()];
+    let background = |ridge: f64| {
+        let opts = TvOptions {
+            voxel_um: s.grid.voxel_um(),
+            ridge,
+            max_iter: 150,
+            tol: 0.0,
+            ..Default::default()
+        };
+        let r = tv(&p, &views, &opts, &Job::silent()).unwrap();
+        qobm_recon::metrics::shell_mean(r.x.view(), &s.grid, &s.bead, 2.0 * 1.5, 1e9)
+    };
+    let (free, pinned) = (background(0.0), background(TvOptions::default().ridge));
+    eprintln!("background mean Δn: ridge 0 {free:.2e}, default ridge {pinned:.2e}");
+    assert!(pinned < 0.5 * free, "ridge 0: {free}, default: {pinned}");
+    assert!(pinned < 0.05 * s.bead.dn, "background {pinned}");
+    let bad = TvOptions {
+        ridge: -1.0,
+        ..Default::default()
+    };
+    let e = tv(&p, &views, &bad, &Job::silent())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("ridge"), "{e}");
+}
+
 /// Known failure: on first-Born data of this scene stack2d's bead is peaked (xy centre/edge
 /// 1.92), not the hollow bead the seed reports from its experiment; kept as the acceptance
 /// check (run with --ignored).
