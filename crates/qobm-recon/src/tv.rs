@@ -488,3 +488,111 @@ fn grad_rms(x: &Array3<f32>, w: [f64; 3]) -> f64 {
         .collect();
     (parts.iter().sum::<f64>() / xs.len() as f64).sqrt()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Deterministic pseudo-random values in [−1, 1) (no RNG crate needed for a test pattern).
+    fn pattern(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((s >> 40) as f64 / (1u64 << 24) as f64 * 2.0 - 1.0) as f32
+            })
+            .collect()
+    }
+
+    fn grad_and_div(x: &[f32], q: &[f32], sh: [usize; 3], w: [f32; 3]) -> (Vec<f32>, Vec<f32>) {
+        let plane = sh[1] * sh[2];
+        let mut g = vec![0f32; 3 * x.len()];
+        let mut d = vec![0f32; x.len()];
+        for z in 0..sh[0] {
+            for_grad_plane(x, z, sh, w, |j, gv, _| {
+                g[3 * (z * plane + j)..3 * (z * plane + j) + 3].copy_from_slice(&gv)
+            });
+            for_div_plane(q, z, sh, w, |j, dv, _| d[z * plane + j] = dv);
+        }
+        (g, d)
+    }
+
+    /// The divergence pass is the exact adjoint of the gradient pass (⟨∇x, q⟩ = ⟨x, ∇ᵀq⟩),
+    /// periodic, on prime and degenerate shapes.
+    #[test]
+    fn divergence_is_the_adjoint_of_the_gradient() {
+        for sh in [[5, 7, 11], [1, 1, 3], [2, 3, 1], [3, 1, 1], [13, 2, 5]] {
+            let n = sh[0] * sh[1] * sh[2];
+            let w = [0.3, 1.0, 0.7];
+            let x = pattern(n, 1);
+            let q4 = pattern(4 * n, 2);
+            let (g, d) = grad_and_div(&x, &q4, sh, w);
+            let lhs: f64 = (0..n)
+                .map(|i| {
+                    (0..3)
+                        .map(|a| g[3 * i + a] as f64 * q4[4 * i + a] as f64)
+                        .sum::<f64>()
+                })
+                .sum();
+            let rhs: f64 = (0..n).map(|i| x[i] as f64 * d[i] as f64).sum();
+            assert!(
+                (lhs - rhs).abs() <= 1e-5 * (lhs.abs() + rhs.abs() + 1.0),
+                "{sh:?}: <grad x, q> = {lhs}, <x, div q> = {rhs}"
+            );
+        }
+    }
+
+    /// ∇ᵀ∇ applied in real space equals the Fourier symbol the x-step divides by,
+    /// Σ_a w_a² 4 sin²(π k_a / N_a) (checked against a direct DFT on a prime shape).
+    #[test]
+    fn laplacian_symbol_matches_the_real_space_operator() {
+        let sh = [3, 5, 7];
+        let n = 105;
+        let w = [0.3f32, 1.0, 0.7];
+        let x = pattern(n, 3);
+        let (g, _) = grad_and_div(&x, &vec![0.0; 4 * n], sh, w);
+        let mut q4 = vec![0f32; 4 * n];
+        for i in 0..n {
+            q4[4 * i..4 * i + 3].copy_from_slice(&g[3 * i..3 * i + 3]);
+        }
+        let (_, lap) = grad_and_div(&x, &q4, sh, w);
+        // direct DFT of x and of ∇ᵀ∇x (f64)
+        let dft = |v: &[f32], k: [usize; 3]| {
+            let (mut re, mut im) = (0f64, 0f64);
+            for z in 0..3 {
+                for y in 0..5 {
+                    for xx in 0..7 {
+                        let ph = -2.0 * std::f64::consts::PI * (k[0] * z) as f64 / 3.0
+                            - 2.0 * std::f64::consts::PI * (k[1] * y) as f64 / 5.0
+                            - 2.0 * std::f64::consts::PI * (k[2] * xx) as f64 / 7.0;
+                        let a = v[(z * 5 + y) * 7 + xx] as f64;
+                        re += a * ph.cos();
+                        im += a * ph.sin();
+                    }
+                }
+            }
+            (re, im)
+        };
+        for k in [[0, 0, 0], [1, 2, 3], [2, 4, 6], [0, 1, 0], [1, 0, 5]] {
+            let sym: f64 = (0..3)
+                .map(|a| {
+                    let nn = sh[a] as f64;
+                    4.0 * (w[a] as f64).powi(2)
+                        * (std::f64::consts::PI * k[a] as f64 / nn).sin().powi(2)
+                })
+                .sum();
+            let (xr, xi) = dft(&x, k);
+            let (lr, li) = dft(&lap, k);
+            assert!(
+                (lr - sym * xr).abs() < 1e-4 && (li - sym * xi).abs() < 1e-4,
+                "k {k:?}: DFT(∇ᵀ∇x) = ({lr}, {li}), symbol × DFT(x) = ({}, {})",
+                sym * xr,
+                sym * xi
+            );
+        }
+    }
+}
