@@ -43,6 +43,15 @@ pub enum Kind {
     },
     /// Cost (FFT-equivalents) and peak memory (bytes per voxel) of one Tikhonov solve
     Tikhonov(super::bench_tikhonov::Args),
+    /// Fast otf3d against one complex 3D FFT of the same size, and fast vs reference accuracy
+    Otf {
+        /// Small sizes only (32×128×128; the default is 64×256×256 and 128×512×512).
+        #[arg(long)]
+        quick: bool,
+        /// Repeats per size (the best is kept).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
 }
 
 /// Runs the chosen benchmark.
@@ -50,6 +59,17 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     match args.kind {
         Kind::Recon { out } => bench_recon(&out, &g.job),
         Kind::Tikhonov(a) => super::bench_tikhonov::run(a, &g.job),
+        Kind::Otf { quick, repeats } => {
+            let sizes: Vec<[usize; 3]> = if quick {
+                vec![[32, 128, 128]]
+            } else {
+                vec![[64, 256, 256], [128, 512, 512]]
+            };
+            let rows = qobm_optics::bench::bench_otf(&sizes, Some([32, 64, 64]), repeats.max(1))?;
+            println!("threads: {}", rayon::current_num_threads());
+            print!("{}", qobm_optics::bench::bench_table(&rows));
+            Ok(())
+        }
     }
 }
 
