@@ -100,5 +100,42 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
     );
     let back = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
     assert_eq!(back.shape(), grid.shape());
+
+    // stack2d: the default slice thickness is the OTF-calibrated one; an explicit plane step
+    // scales the result by exactly L / dz (seed Eq. 3 is linear in 1/Δz).
+    let dz = grid.voxel_um()[0];
+    let l =
+        qobm_recon::effective_slice_um(&[otfs[0].data.view(), otfs[1].data.view()], dz).unwrap();
+    let s2 = |dz_slice_um| {
+        let o = ReconOptions {
+            cache: None,
+            method: qobm_recon::pipeline::Method::Stack2d,
+            dz_slice_um,
+            ..Default::default()
+        };
+        reconstruct(&dir, &o, &Job::silent()).unwrap().dn
+    };
+    let (cal, step) = (s2(None), s2(Some(dz)));
+    let peak = step.view().iter().fold(0f32, |m, v| m.max(v.abs()));
+    let dev = cal
+        .view()
+        .iter()
+        .zip(step.view().iter())
+        .fold(0f32, |m, (a, b)| m.max((a * (l / dz) as f32 - b).abs()));
+    assert!(l > 2.0 * dz, "L = {l}");
+    assert!(
+        dev < 1e-4 * peak,
+        "calibrated × L/dz vs plane step: {dev} (peak {peak})"
+    );
+
+    // TV through the pipeline: finite, Δn ≥ 0, and not the Tikhonov result.
+    let o = ReconOptions {
+        cache: None,
+        method: qobm_recon::pipeline::Method::Tv,
+        ..Default::default()
+    };
+    let tv = reconstruct(&dir, &o, &Job::silent()).unwrap();
+    assert!(tv.dn.view().iter().all(|v| v.is_finite() && *v >= 0.0));
+    assert!(tv.iterations > 0);
     let _ = std::fs::remove_dir_all(&dir);
 }
