@@ -128,7 +128,7 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
         "calibrated × L/dz vs plane step: {dev} (peak {peak})"
     );
 
-    // TV through the pipeline: finite, Δn ≥ 0, and not the Tikhonov result.
+    // TV through the pipeline: finite, Δn ≥ 0, iterations recorded.
     let o = ReconOptions {
         cache: None,
         method: qobm_recon::pipeline::Method::Tv,
