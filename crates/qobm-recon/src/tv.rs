@@ -493,19 +493,13 @@ fn grad_rms(x: &Array3<f32>, w: [f64; 3]) -> f64 {
 mod tests {
     use super::*;
 
-    /// Deterministic pseudo-random values in [−1, 1) (no RNG crate needed for a test pattern).
+    use rand::{Rng, SeedableRng};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    /// Seeded uniform values in [−1, 1).
     fn pattern(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
-        (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 40) as f64 / (1u64 << 24) as f64 * 2.0 - 1.0) as f32
-            })
-            .collect()
+        let mut r = Xoshiro256PlusPlus::seed_from_u64(seed);
+        (0..n).map(|_| r.gen_range(-1.0f32..1.0)).collect()
     }
 
     fn grad_and_div(x: &[f32], q: &[f32], sh: [usize; 3], w: [f32; 3]) -> (Vec<f32>, Vec<f32>) {

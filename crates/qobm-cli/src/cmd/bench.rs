@@ -15,9 +15,9 @@ use ndarray::{Array2, Array3, ArrayView3};
 use qobm_core::fft::{self, Direction, PadMode};
 use qobm_core::progress::Job;
 use qobm_core::{Grid, Optics, Volume, C32};
-use qobm_optics::{otf2d, otf3d, pair, OtfOptions, Target};
+use qobm_optics::{otf2d, pair};
 use qobm_recon::metrics::{bead_metrics, Bead, BeadMetrics};
-use qobm_recon::pipeline::{default_source, ReconOptions};
+use qobm_recon::pipeline::default_source;
 use qobm_recon::{
     effective_slice_um, stack2d, subtract, tv, Alpha, SubtractOptions, TikhonovPlan, TvOptions,
 };
@@ -81,8 +81,7 @@ fn median_secs(n: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::R
         f()?;
         t.push(s.elapsed().as_secs_f64());
     }
-    t.sort_by(f64::total_cmp);
-    Ok(t[t.len() / 2])
+    Ok(super::bench_tikhonov::stats(t)[0])
 }
 
 struct Row {
@@ -110,25 +109,9 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
         seed: 3,
         ..Default::default()
     };
-    // OTFs (two pairs) on the default padded grid, and 2D OTFs.
+    // OTFs (two pairs) as the reconstruction pipeline builds them, and 2D OTFs.
     let t = Instant::now();
-    let otfs: Vec<_> = [0.0, 90.0]
-        .iter()
-        .map(|&a| {
-            otf3d(
-                &grid,
-                &optics,
-                &pair(&src, a),
-                &OtfOptions {
-                    target: Target::Dn,
-                    // As the reconstruction pipeline: the OTF on the stack's own z grid.
-                    pad_z: ReconOptions::default().otf_pad_z,
-                    ..Default::default()
-                },
-                &job,
-            )
-        })
-        .collect::<Result<_, _>>()?;
+    let otfs = super::bench_tikhonov::pair_otfs(&grid, &optics, &job)?;
     let t_otf = t.elapsed().as_secs_f64();
     let pad = otfs[0].pad;
     let t2: Vec<Array2<C32>> = [0.0, 90.0]

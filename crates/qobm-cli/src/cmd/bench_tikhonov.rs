@@ -36,6 +36,9 @@ use qobm_core::{Grid, Optics, C32};
 use qobm_optics::{otf3d, pair, Otf, OtfOptions, Target};
 use qobm_recon::pipeline::{default_source, ReconOptions};
 use qobm_recon::{Alpha, TikhonovPlan};
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use rand_xoshiro::Xoshiro256PlusPlus;
 
 /// Arguments of `qobm bench tikhonov`.
 #[derive(clap::Args, Debug)]
@@ -72,28 +75,9 @@ fn status_kb(field: &str) -> Option<u64> {
 }
 
 /// (median, min, max) of a non-empty list.
-fn stats(mut t: Vec<f64>) -> [f64; 3] {
+pub(super) fn stats(mut t: Vec<f64>) -> [f64; 3] {
     t.sort_by(f64::total_cmp);
     [t[t.len() / 2], t[0], t[t.len() - 1]]
-}
-
-/// Seeded standard normal samples (SplitMix64 + Box–Muller): deterministic noise without a
-/// dependency; statistical quality is irrelevant to a cost benchmark.
-struct Gauss(u64);
-
-impl Gauss {
-    fn uniform(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn next(&mut self) -> f64 {
-        let u = 1.0 - self.uniform(); // (0, 1]
-        let v = self.uniform();
-        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
-    }
 }
 
 /// The two pair OTFs (0° and 90°) of the reconstruction benchmarks: the default lobe
@@ -136,12 +120,13 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
     };
     // Data: first-Born images of a bead field plus seeded noise.
     let truth = qobm_sim::phantom::beads(&grid, 40, 1.5, 0.01, 0.5, 7);
-    let mut g = Gauss(11);
+    let mut g = Xoshiro256PlusPlus::seed_from_u64(11);
+    let noise = Normal::new(0.0, 0.005)?;
     let data: Vec<Array3<f32>> = otfs
         .iter()
         .map(|o| {
             let mut d = o.apply(truth.view())?;
-            d.iter_mut().for_each(|v| *v += (0.005 * g.next()) as f32);
+            d.iter_mut().for_each(|v| *v += noise.sample(&mut g) as f32);
             Ok(d)
         })
         .collect::<anyhow::Result<_>>()?;
