@@ -4,7 +4,8 @@
 //! constraint, on the padded grid with periodic boundaries (so the data step is diagonal
 //! in Fourier space), where S_max = max Σ|T_k|² makes λ independent of the OTF's scale.
 //! TV(x) = Σ_voxels |∇_w x| with forward differences weighted by h_min/h_axis (voxel-size
-//! weighting: a gradient is measured per smallest voxel size), isotropic (Euclidean norm of
+//! weighting: a gradient is measured per smallest voxel size; the z weight can be scaled by
+//! [`TvOptions::z_weight`]), isotropic (Euclidean norm of
 //! the three components) or anisotropic (sum of absolute values).
 //!
 //! Splitting: z₁ = ∇_w x, z₂ = x. Each iteration costs one real-to-complex forward and one
@@ -71,6 +72,15 @@ pub struct TvOptions {
     /// at a rate ≈ r/(r + ρ) per iteration, so within the default 20 iterations only partly.
     /// Default 5e-5.
     pub ridge: f64,
+    /// Multiplier of the z-gradient weight h_min/dz (default 1: TV measured per µm along
+    /// every axis). The data leave the missing cone free, and for a fixed projected path TV
+    /// is lowest for an axially *stretched* object (its top and bottom faces shrink as the
+    /// height grows, the sides do not change), so the z weight sets the axial spread: on the
+    /// 3 µm bench bead (40 planes, λ 6e-6, 20 it) z weights 3.3 / 1 / 0.4 / 0.13 give core
+    /// Δn −22 / −7 / +4 / +10 % and FWHM_z/true 1.29 / 1.05 / 0.91 / 0.83. The weight that
+    /// lands a bead's core on truth depends on the stack depth and the bead (BENCHMARKS "TV z
+    /// weight"), so it is a knob, not a calibration.
+    pub z_weight: f64,
 }
 
 impl Default for TvOptions {
@@ -85,6 +95,7 @@ impl Default for TvOptions {
             voxel_um: [1.0, 1.0, 1.0],
             warm_alpha: Alpha::Gcv,
             ridge: 5e-5,
+            z_weight: 1.0,
         }
     }
 }
@@ -148,6 +159,13 @@ pub fn tv(
             "must be finite and >= 0",
         ));
     }
+    if !(opts.z_weight.is_finite() && opts.z_weight >= 0.0) {
+        return Err(ReconError::invalid(
+            "z_weight",
+            opts.z_weight,
+            "must be finite and >= 0",
+        ));
+    }
     if opts.voxel_um.iter().any(|h| !(h.is_finite() && *h > 0.0)) {
         return Err(ReconError::invalid(
             "voxel_um",
@@ -190,7 +208,7 @@ fn admm(
     let plane = py * px;
     let hmin = opts.voxel_um.iter().cloned().fold(f64::INFINITY, f64::min);
     let w = [
-        hmin / opts.voxel_um[0],
+        opts.z_weight * hmin / opts.voxel_um[0],
         hmin / opts.voxel_um[1],
         hmin / opts.voxel_um[2],
     ];

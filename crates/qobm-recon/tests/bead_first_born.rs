@@ -178,6 +178,44 @@ fn tv_ridge_keeps_the_background_at_zero() {
     assert!(e.contains("ridge"), "{e}");
 }
 
+/// The z weight sets TV's axial spread: with the data silent in the missing cone, a weaker
+/// z-gradient penalty gives a shorter, higher bead and a stronger one a longer, lower bead
+/// (same λ, same data). A negative weight is an error naming the field.
+#[test]
+fn tv_z_weight_sets_the_axial_spread() {
+    let s = scene(1.5, 0.01, 0.005);
+    let p = plan(&s);
+    let views = [s.data[0].view(), s.data[1].view()];
+    let run = |z_weight: f64| {
+        let opts = TvOptions {
+            voxel_um: s.grid.voxel_um(),
+            z_weight,
+            max_iter: 60,
+            tol: 0.0,
+            ..Default::default()
+        };
+        let r = tv(&p, &views, &opts, &Job::silent()).unwrap();
+        bead_metrics(r.x.view(), &s.grid, &s.bead, Some(s.truth.view())).unwrap()
+    };
+    let (weak, base, strong) = (run(0.2), run(1.0), run(5.0));
+    for (w, m) in [(0.2, &weak), (1.0, &base), (5.0, &strong)] {
+        eprintln!(
+            "z weight {w}: core {:+.1} %, FWHM_z/true {:.2}",
+            m.core_err_pct, m.fwhm_z_ratio
+        );
+    }
+    assert!(weak.fwhm_z_ratio < base.fwhm_z_ratio && base.fwhm_z_ratio < strong.fwhm_z_ratio);
+    assert!(weak.core_dn > base.core_dn && base.core_dn > strong.core_dn);
+    let bad = TvOptions {
+        z_weight: -0.5,
+        ..Default::default()
+    };
+    let e = tv(&p, &views, &bad, &Job::silent())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("z_weight"), "{e}");
+}
+
 /// Known failure: on first-Born data of this scene stack2d's bead is peaked (xy centre/edge
 /// 1.92), not the hollow bead the seed reports from its experiment; kept as the acceptance
 /// check (run with --ignored).

@@ -78,4 +78,6 @@ fn mismatched_arguments_are_errors_naming_them() {
     assert!(e.contains("stacks[1]"), "{e}");
     let e = run("deconvolve([d0], [t0], #{ alfa: 1 })").unwrap_err();
     assert!(e.contains("accepted options"), "{e}");
+    let e = run("deconvolve([d0], [t0], #{ method: \"tv\", tv_z_weight: -1.0 })").unwrap_err();
+    assert!(e.contains("z_weight"), "{e}");
 }

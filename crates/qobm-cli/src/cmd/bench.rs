@@ -40,6 +40,10 @@ pub enum Kind {
         /// Output folder for table.md and error_vs_time.png.
         #[arg(long, default_value = "bench-recon")]
         out: PathBuf,
+        /// Focus planes of the simulated stacks (0.4 µm apart, beads at the centre); the
+        /// acceptance scenes have 40, deeper stacks show how the methods depend on depth.
+        #[arg(long, default_value_t = 40)]
+        planes: usize,
     },
     /// Cost (FFT-equivalents) and peak memory (bytes per voxel) of one Tikhonov solve
     Tikhonov(super::bench_tikhonov::Args),
@@ -57,7 +61,7 @@ pub enum Kind {
 /// Runs the chosen benchmark.
 pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     match args.kind {
-        Kind::Recon { out } => bench_recon(&out, &g.job),
+        Kind::Recon { out, planes } => bench_recon(&out, planes, &g.job),
         Kind::Tikhonov(a) => super::bench_tikhonov::run(a, &g.job),
         Kind::Otf { quick, repeats } => {
             let sizes: Vec<[usize; 3]> = if quick {
@@ -91,10 +95,13 @@ struct Row {
     m: Option<BeadMetrics>,
 }
 
-fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
+fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::Result<()> {
     let job = job.clone();
     let optics = Optics::new(0.72, 1.533, 0.7)?;
-    let grid = Grid::new([40, 96, 96], [0.4, 0.12, 0.12])?;
+    if planes < 16 {
+        anyhow::bail!("--planes {planes}: the 6 µm bead needs at least 16 planes of 0.4 µm");
+    }
+    let grid = Grid::new([planes, 96, 96], [0.4, 0.12, 0.12])?;
     let v = grid.voxel_um();
     let c = qobm_sim::phantom::center_of(&grid);
     let src = default_source(&grid, &optics)?;
@@ -186,11 +193,15 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
         });
         let views: [ArrayView3<f32>; 2] = [d0.view(), d1.view()];
         let met = |x: &Array3<f32>| bead_metrics(x.view(), &grid, &bead, Some(truth.view())).ok();
-        // stack2d: GCV and larger α (the seed's hollow bead is a loss of low frequencies)
+        // stack2d: GCV and larger α (the seed's hollow bead is a loss of low frequencies;
+        // here it appears only once α suppresses most of the low-frequency content)
         for (lab, rule) in [
-            ("GCV".to_string(), Alpha::Gcv),
-            ("a_rel=1e-2".to_string(), Alpha::Relative(1e-2)),
-            ("a_rel=1e-1".to_string(), Alpha::Relative(1e-1)),
+            ("GCV", Alpha::Gcv),
+            ("a_rel=1e-2", Alpha::Relative(1e-2)),
+            ("a_rel=1e-1", Alpha::Relative(1e-1)),
+            ("a_rel=0.3", Alpha::Relative(0.3)),
+            ("a_rel=1", Alpha::Relative(1.0)),
+            ("a_rel=3", Alpha::Relative(3.0)),
         ] {
             let t = Instant::now();
             let (x, _) = stack2d(
@@ -257,17 +268,23 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
             });
         }
         let d = TvOptions::default();
-        for it in [10, d.max_iter, 30, 60, 150] {
+        let tv_runs = [10, d.max_iter, 30, 60, 150]
+            .map(|it| (it, d.z_weight))
+            .into_iter()
+            .chain([0.5, 0.25].map(|w| (d.max_iter, w)));
+        for (it, z_weight) in tv_runs {
             let o = TvOptions {
                 voxel_um: v,
                 max_iter: it,
                 tol: 0.0,
+                z_weight,
                 ..Default::default()
             };
+            let default = it == d.max_iter && z_weight == d.z_weight;
             let t = Instant::now();
             let r = tv(&plan, &views, &o, &job)?;
             let s = t.elapsed().as_secs_f64();
-            if it == d.max_iter {
+            if default {
                 notes.push(format!(
                     "{name}: TV default ({it} it) {s:.3} s = {:.0}× the GCV Tikhonov solve ({t_gcv:.3} s)",
                     s / t_gcv
@@ -276,10 +293,15 @@ fn bench_recon(out_dir: &std::path::Path, job: &Job) -> anyhow::Result<()> {
             rows.push(Row {
                 scene: name.into(),
                 method: format!(
-                    "tv {it} it (λ {:.0e}, ridge {:.0e}, warm GCV){}",
+                    "tv {it} it (λ {:.0e}, ridge {:.0e}, warm GCV{}){}",
                     o.lambda,
                     o.ridge,
-                    if it == d.max_iter { " default" } else { "" }
+                    if z_weight == d.z_weight {
+                        String::new()
+                    } else {
+                        format!(", z weight {z_weight}")
+                    },
+                    if default { " default" } else { "" }
                 ),
                 secs: s,
                 m: met(&r.x),

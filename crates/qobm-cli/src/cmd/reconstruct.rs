@@ -36,6 +36,9 @@ pub struct Args {
     /// TV: ridge weight of ½ r‖x‖² (pins the mean the difference data cannot see).
     #[arg(long, default_value_t = TvOptions::default().ridge)]
     pub tv_ridge: f64,
+    /// TV: multiplier of the z-gradient weight (< 1: less axial spread, > 1: more).
+    #[arg(long, default_value_t = TvOptions::default().z_weight)]
+    pub tv_z_weight: f64,
 }
 
 /// Reconstructs the acquisition and writes every output into `--out`.
@@ -62,6 +65,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
             max_iter: args.tv_iter,
             lambda: args.tv_lambda,
             ridge: args.tv_ridge,
+            z_weight: args.tv_z_weight,
             ..Default::default()
         },
         ..Default::default()
@@ -71,6 +75,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     let params = serde_json::json!({
         "method": args.method, "alpha": args.alpha, "alpha_rel": args.alpha_rel, "pad": args.pad,
         "tv_iter": args.tv_iter, "tv_lambda": args.tv_lambda, "tv_ridge": args.tv_ridge,
+        "tv_z_weight": args.tv_z_weight,
     });
     let files = write_outputs(&rec, &args.acq_dir, &args.out, params)
         .with_context(|| format!("writing {}", args.out.display()))?;
