@@ -196,26 +196,21 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
         ),
     };
     let views: Vec<ArrayView3<f32>> = diffs.iter().map(|(_, d)| d.view()).collect();
-    // One Δn OTF per opposed pair, `pad_z` planes added along z, through the cache.
-    let pair_otfs = |pad_z: Option<usize>| {
+    // The Δn OTF of opposed pair k, `pad_z` planes added along z, through the cache.
+    let pair_otf = |k: usize, pad_z: Option<usize>| {
         let oopts = OtfOptions {
             target: Target::Dn,
             pad_z,
             ..Default::default()
         };
-        diffs
-            .iter()
-            .map(|(az, _)| {
-                otf3d_cached(
-                    &grid,
-                    &optics,
-                    &pair(&source, *az),
-                    &oopts,
-                    opts.cache.as_ref(),
-                    job,
-                )
-            })
-            .collect::<std::result::Result<Vec<_>, _>>()
+        otf3d_cached(
+            &grid,
+            &optics,
+            &pair(&source, diffs[k].0),
+            &oopts,
+            opts.cache.as_ref(),
+            job,
+        )
     };
     let (dn, alpha, iterations) = match opts.method {
         Method::Stack2d => {
@@ -229,7 +224,9 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
                 Some(d) => d,
                 None => {
                     // seed Eq. 3's Δz calibrated from the 3D OTF (see effective_slice_um)
-                    let t3 = pair_otfs(Some(0))?;
+                    let t3 = (0..diffs.len())
+                        .map(|k| pair_otf(k, Some(0)))
+                        .collect::<std::result::Result<Vec<_>, _>>()?;
                     let v: Vec<_> = t3.iter().map(|o| o.data.view()).collect();
                     let l = crate::stack2d::effective_slice_um(&v, grid.voxel_um()[0])?;
                     tracing::info!(slice_um = l, "stack2d: slice thickness from the 3D OTF");
@@ -240,11 +237,11 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
             (x, (c.alpha, c.alpha_rel), 0)
         }
         Method::Tikhonov | Method::Tv => {
-            let otfs = pair_otfs(opts.otf_pad_z)?;
+            // one full OTF in memory at a time: each is halved into the plan, then dropped
+            let plan = TikhonovPlan::from_fn(diffs.len(), grid.shape(), opts.pad, |k| {
+                Ok(ndarray::CowArray::from(pair_otf(k, opts.otf_pad_z)?.data))
+            })?;
             lap("otf3d", &mut t);
-            let ov: Vec<_> = otfs.iter().map(|o| o.data.view()).collect();
-            let plan = TikhonovPlan::new(&ov, grid.shape(), opts.pad)?;
-            drop(otfs);
             if opts.method == Method::Tikhonov {
                 let (x, c) = plan.solve(&views, opts.alpha, job)?;
                 (x, (c.alpha, c.alpha_rel), 0)

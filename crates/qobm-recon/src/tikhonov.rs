@@ -97,6 +97,29 @@ pub const SUPPORT_REL: f64 = 1e-4;
 /// Frequencies with Σ|T|² + α below `FLOOR_REL · max Σ|T|²` are set to 0 (keeps α = 0 finite).
 pub const FLOOR_REL: f64 = 1e-12;
 
+/// The half spectrum (`[.., .., ..px/2+1]`) of OTF `k`, after checking it is finite and
+/// warning (tracing) when it is not Hermitian.
+fn half_spectrum(k: usize, t: ArrayView3<C32>) -> Result<Array3<C32>> {
+    if let Some(((z, y, x), v)) = t
+        .indexed_iter()
+        .find(|(_, v)| !(v.re.is_finite() && v.im.is_finite()))
+    {
+        return Err(ReconError::NonFinite {
+            source_name: format!("OTF {k}"),
+            plane: z,
+            y,
+            x,
+            value: v.re,
+        });
+    }
+    let dev = hermitian_deviation(&t);
+    if dev > 1e-3 {
+        tracing::warn!("OTF {k} is not Hermitian (max |T(q) - T*(-q)| / max|T| = {dev:.2e}); its Hermitian part is used");
+    }
+    let ph = t.shape()[2] / 2 + 1;
+    Ok(t.slice(s![.., .., ..ph]).as_standard_layout().into_owned())
+}
+
 impl TikhonovPlan {
     /// Prepares `otfs` (full complex spectra in FFT order on the padded grid, all one shape,
     /// each ≥ `data_shape`) for data stacks of shape `data_shape`, padded with `pad_mode`
@@ -107,48 +130,50 @@ impl TikhonovPlan {
         data_shape: [usize; 3],
         pad_mode: PadMode,
     ) -> Result<Self> {
-        let Some(first) = otfs.first() else {
+        if otfs.is_empty() {
             return Err(ReconError::invalid("otfs", 0, "at least one OTF is needed"));
-        };
-        let pad_shape = shape3(first);
-        for (k, t) in otfs.iter().enumerate() {
-            if shape3(t) != pad_shape {
+        }
+        Self::from_fn(otfs.len(), data_shape, pad_mode, |k| {
+            Ok(ndarray::CowArray::from(otfs[k].view()))
+        })
+    }
+
+    /// As [`TikhonovPlan::new`], but the K OTFs come one at a time from `next(k)` and each
+    /// full spectrum is dropped once its half has been taken: peak memory is one full OTF
+    /// (8 bytes per padded voxel) plus the plan, instead of all K full OTFs plus the plan
+    /// (the reconstruction pipeline computes or loads its OTFs this way).
+    pub fn from_fn<'a>(
+        k: usize,
+        data_shape: [usize; 3],
+        pad_mode: PadMode,
+        mut next: impl FnMut(usize) -> Result<ndarray::CowArray<'a, C32, ndarray::Ix3>>,
+    ) -> Result<Self> {
+        if k == 0 {
+            return Err(ReconError::invalid("otfs", 0, "at least one OTF is needed"));
+        }
+        let mut pad_shape = [0; 3];
+        let mut half = Vec::with_capacity(k);
+        for i in 0..k {
+            let t = next(i)?;
+            if i == 0 {
+                pad_shape = shape3(&t.view());
+                if (0..3).any(|a| data_shape[a] > pad_shape[a] || data_shape[a] == 0) {
+                    return Err(ReconError::ShapeMismatch {
+                        context: "Tikhonov: data larger than the OTF's padded grid".into(),
+                        expected: pad_shape.to_vec(),
+                        got: data_shape.to_vec(),
+                    });
+                }
+            } else if shape3(&t.view()) != pad_shape {
                 return Err(ReconError::ShapeMismatch {
-                    context: format!("Tikhonov: OTF {k} vs OTF 0"),
+                    context: format!("Tikhonov: OTF {i} vs OTF 0"),
                     expected: pad_shape.to_vec(),
                     got: t.shape().to_vec(),
                 });
             }
+            half.push(half_spectrum(i, t.view())?);
         }
-        if (0..3).any(|i| data_shape[i] > pad_shape[i] || data_shape[i] == 0) {
-            return Err(ReconError::ShapeMismatch {
-                context: "Tikhonov: data larger than the OTF's padded grid".into(),
-                expected: pad_shape.to_vec(),
-                got: data_shape.to_vec(),
-            });
-        }
-        let ph = pad_shape[2] / 2 + 1;
-        let mut half = Vec::with_capacity(otfs.len());
-        for (k, t) in otfs.iter().enumerate() {
-            if let Some(((z, y, x), v)) = t
-                .indexed_iter()
-                .find(|(_, v)| !(v.re.is_finite() && v.im.is_finite()))
-            {
-                return Err(ReconError::NonFinite {
-                    source_name: format!("OTF {k}"),
-                    plane: z,
-                    y,
-                    x,
-                    value: v.re,
-                });
-            }
-            let dev = hermitian_deviation(t);
-            if dev > 1e-3 {
-                tracing::warn!("OTF {k} is not Hermitian (max |T(q) - T*(-q)| / max|T| = {dev:.2e}); its Hermitian part is used");
-            }
-            half.push(t.slice(s![.., .., ..ph]).as_standard_layout().into_owned());
-        }
-        let mut sarr = Array3::<f32>::zeros((pad_shape[0], pad_shape[1], ph));
+        let mut sarr = Array3::<f32>::zeros((pad_shape[0], pad_shape[1], pad_shape[2] / 2 + 1));
         {
             let hs: Vec<&[C32]> = half.iter().map(|h| h.as_slice().unwrap_or(&[])).collect();
             std_slice(&mut sarr)

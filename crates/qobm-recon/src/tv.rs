@@ -1,11 +1,11 @@
 //! Total-variation regularised, sign-constrained deconvolution by ADMM.
 //!
-//! Minimises J(x) = ½ Σ_k ‖T_k x − d_k‖² / S_max + ½ r ‖x‖² + λ · TV(x) subject to the sign
-//! constraint, on the padded grid with periodic boundaries (so the data step is diagonal
-//! in Fourier space), where S_max = max Σ|T_k|² makes λ independent of the OTF's scale.
-//! TV(x) = Σ_voxels |∇_w x| with forward differences weighted by h_min/h_axis (voxel-size
-//! weighting: a gradient is measured per smallest voxel size; the z weight can be scaled by
-//! [`TvOptions::z_weight`]), isotropic (Euclidean norm of
+//! Minimises J(x) = ½ Σ_k ‖T_k x − d_k‖² / S_max + ½ r ‖x‖² + ½ m Σ_z N⊥ mean_z(x)² +
+//! λ · TV(x) subject to the sign constraint, on the padded grid with periodic boundaries (so
+//! the data step is diagonal in Fourier space), where S_max = max Σ|T_k|² makes λ independent
+//! of the OTF's scale. TV(x) = Σ_voxels |∇_w x| with forward differences weighted by
+//! h_min/h_axis (voxel-size weighting: a gradient is measured per smallest voxel size; the z
+//! weight can be scaled by [`TvOptions::z_weight`]), isotropic (Euclidean norm of
 //! the three components) or anisotropic (sum of absolute values).
 //!
 //! Splitting: z₁ = ∇_w x, z₂ = x. Each iteration costs one real-to-complex forward and one
@@ -81,6 +81,17 @@ pub struct TvOptions {
     /// lands a bead's core on truth depends on the stack depth and the bead (BENCHMARKS "TV z
     /// weight"), so it is a knob, not a calibration.
     pub z_weight: f64,
+    /// Weight m of ½ m Σ_z N⊥ · mean_z(x)², a ridge on the plane means only (the q⊥ = 0
+    /// line of the spectrum, which a difference stack's OTF is zero on and TV does not see
+    /// either). Without it the sign constraint lifts every plane by its clipped noise and the
+    /// projected path of a bead grows with the number of empty planes; unlike `ridge` it
+    /// leaves every frequency the data see alone. Default 1e-3: it acts at a rate
+    /// ≈ m/(m + ρ) per iteration (9 % at ρ = 0.01). On the bench beads (20 it) it takes
+    /// TV's projected-path error from +6.1 / +7.7 / +11.3 % to +0.7 / −0.5 / +3.0 % on 40
+    /// planes, from +8.4 / +12.5 / +26.5 % to +3.4 / +3.8 / +10.6 % on 64, lowers the RMSE in
+    /// all six cases and moves core Δn by ≤ 3.5 points; 1e-2 also pulls down the beads' own
+    /// plane means (6 µm core −25 %).
+    pub mean_ridge: f64,
 }
 
 impl Default for TvOptions {
@@ -96,6 +107,7 @@ impl Default for TvOptions {
             warm_alpha: Alpha::Gcv,
             ridge: 5e-5,
             z_weight: 1.0,
+            mean_ridge: 1e-3,
         }
     }
 }
@@ -124,7 +136,8 @@ pub struct TvResult {
 /// TV-ADMM deconvolution (see the module docs), warm-started from Tikhonov with
 /// `opts.warm_alpha`, stopping when the relative change drops below `opts.tol`.
 /// Logs the objective per iteration (tracing, debug level), reports progress per
-/// iteration and honours cancellation. Allocates ≈ 48 bytes per padded voxel.
+/// iteration and honours cancellation. Allocates ≈ 53 bytes per padded voxel beyond the plan
+/// and the data (peak RSS, `qobm bench tikhonov --tv` at 64×512×512).
 pub fn tv(
     plan: &TikhonovPlan,
     data: &[ArrayView3<f32>],
@@ -156,6 +169,13 @@ pub fn tv(
         return Err(ReconError::invalid(
             "ridge",
             opts.ridge,
+            "must be finite and >= 0",
+        ));
+    }
+    if !(opts.mean_ridge.is_finite() && opts.mean_ridge >= 0.0) {
+        return Err(ReconError::invalid(
+            "mean_ridge",
+            opts.mean_ridge,
             "must be finite and >= 0",
         ));
     }
@@ -226,7 +246,7 @@ fn admm(
         }
     };
     let (rho1, rho2) = (rho, rho);
-    let ridge = opts.ridge;
+    let (ridge, mean_ridge) = (opts.ridge, opts.mean_ridge);
     // Fourier symbol of ∇_wᵀ∇_w: Σ_a w_a² · 4 sin²(π k_a / N_a).
     let sym = |nn: usize, wa: f64| -> Vec<f64> {
         (0..nn)
@@ -253,11 +273,13 @@ fn admm(
                 });
             });
     }
-    let mut xprev = x.clone();
+    // `r` (step 1's right-hand side) is free once transformed: it then keeps x_k while the
+    // inverse transform writes x_{k+1}, so no separate copy of the previous iterate.
     let mut r = Array3::<f32>::zeros((pz, py, px));
     let mut spec = Array3::<C32>::zeros((pz, py, ph));
     let ss = plan.s().as_slice().unwrap_or(&[]);
-    // The x-step's denominator S/S_max + r + ρ₁|∇̂|² + ρ₂ does not change between iterations.
+    // The x-step's denominator S/S_max + r (+ m on q⊥ = 0) + ρ₁|∇̂|² + ρ₂ does not change
+    // between iterations.
     let hplane = py * ph;
     let inv_smax = (1.0 / smax) as f32;
     let mut inv_den = vec![0f32; pz * hplane];
@@ -268,8 +290,9 @@ fn admm(
             for iy in 0..py {
                 for ix in 0..ph {
                     let i = iz * hplane + iy * ph + ix;
+                    let m = if iy == 0 && ix == 0 { mean_ridge } else { 0.0 };
                     let den =
-                        ss[i] as f64 / smax + ridge + rho1 * (lz[iz] + ly[iy] + lx[ix]) + rho2;
+                        ss[i] as f64 / smax + ridge + m + rho1 * (lz[iz] + ly[iy] + lx[ix]) + rho2;
                     p[iy * ph + ix] = (1.0 / den) as f32;
                 }
             }
@@ -319,20 +342,20 @@ fn admm(
             })
             .collect();
         let data_term = 0.5 * (parts.iter().sum::<f64>() + sp.energy / smax) / n as f64;
-        std::mem::swap(&mut x, &mut xprev);
+        std::mem::swap(&mut x, &mut r);
         fft::irfft3_into(&mut spec, &mut x);
         let xs: &[f32] = x.as_slice().unwrap_or(&[]);
-        let xp: &[f32] = xprev.as_slice().unwrap_or(&[]);
+        let xp: &[f32] = r.as_slice().unwrap_or(&[]);
         // 3. z₁ = shrink(∇x + u₁), z₂ = Π(x + u₂), dual updates, TV(x), change
         let tau = (lam / rho1) as f32;
-        let parts: Vec<[f64; 4]> = qa
+        let parts: Vec<[f64; 5]> = qa
             .par_chunks_mut(4 * plane)
             .zip(ub.par_chunks_mut(4 * plane))
             .enumerate()
             .map(|(z, (qp, up))| {
                 // f32 sums per row, f64 across rows (deterministic: fixed order)
-                let mut acc = [0f64; 4];
-                let mut row = [0f32; 4];
+                let mut acc = [0f64; 5];
+                let mut row = [0f32; 5];
                 for_grad_plane(xs, z, sh, wf, |j, g, last| {
                     let i = z * plane + j;
                     let (q, u) = (&mut qp[4 * j..4 * j + 4], &mut up[4 * j..4 * j + 4]);
@@ -355,23 +378,26 @@ fn admm(
                     row[1] += d * d;
                     row[2] += xp[i] * xp[i];
                     row[3] += xs[i] * xs[i];
+                    row[4] += xs[i];
                     if last {
-                        for a in 0..4 {
+                        for a in 0..5 {
                             acc[a] += row[a] as f64;
                         }
-                        row = [0.0; 4];
+                        row = [0.0; 5];
                     }
                 });
+                // the plane's share of Σ_z N⊥·mean_z² = Σ_z (plane sum)² / N⊥
+                acc[4] = acc[4] * acc[4] / plane as f64;
                 acc
             })
             .collect();
-        let mut tot = [0f64; 4];
+        let mut tot = [0f64; 5];
         for p in &parts {
-            for a in 0..4 {
+            for a in 0..5 {
                 tot[a] += p[a];
             }
         }
-        let obj = data_term + 0.5 * ridge * tot[3] + lam * tot[0];
+        let obj = data_term + 0.5 * ridge * tot[3] + 0.5 * mean_ridge * tot[4] + lam * tot[0];
         let change = if tot[2] > 0.0 {
             (tot[1] / tot[2]).sqrt()
         } else {

@@ -157,6 +157,7 @@ fn tv_ridge_keeps_the_background_at_zero() {
         let opts = TvOptions {
             voxel_um: s.grid.voxel_um(),
             ridge,
+            mean_ridge: 0.0,
             max_iter: 150,
             tol: 0.0,
             ..Default::default()
@@ -176,6 +177,41 @@ fn tv_ridge_keeps_the_background_at_zero() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("ridge"), "{e}");
+}
+
+/// The plane-mean ridge removes what the sign constraint adds to the plane means (which
+/// neither the difference data nor TV see) within the default 20 iterations, without the
+/// uniform ridge: background and projected-path error both fall. A negative weight is an
+/// error naming the field.
+#[test]
+fn tv_mean_ridge_removes_the_clipped_noise_from_the_plane_means() {
+    let s = scene(1.5, 0.01, 0.005);
+    let p = plan(&s);
+    let views = [s.data[0].view(), s.data[1].view()];
+    let run = |mean_ridge: f64| {
+        let opts = TvOptions {
+            voxel_um: s.grid.voxel_um(),
+            ridge: 0.0,
+            mean_ridge,
+            ..Default::default()
+        };
+        let r = tv(&p, &views, &opts, &Job::silent()).unwrap();
+        let bg = qobm_recon::metrics::shell_mean(r.x.view(), &s.grid, &s.bead, 2.0 * 1.5, 1e9);
+        let m = bead_metrics(r.x.view(), &s.grid, &s.bead, Some(s.truth.view())).unwrap();
+        (bg, m.opl_err_pct.abs())
+    };
+    let ((bg0, opl0), (bg1, opl1)) = (run(0.0), run(TvOptions::default().mean_ridge));
+    eprintln!("mean ridge 0: background {bg0:.2e}, |OPL err| {opl0:.1} %; default: {bg1:.2e}, {opl1:.1} %");
+    assert!(bg1 < 0.5 * bg0, "background {bg0} -> {bg1}");
+    assert!(opl1 < opl0, "|OPL error| {opl0} -> {opl1}");
+    let bad = TvOptions {
+        mean_ridge: f64::NAN,
+        ..Default::default()
+    };
+    let e = tv(&p, &views, &bad, &Job::silent())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("mean_ridge"), "{e}");
 }
 
 /// The z weight sets TV's axial spread: with the data silent in the missing cone, a weaker

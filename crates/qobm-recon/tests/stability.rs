@@ -232,3 +232,55 @@ fn to_ri_inverts_the_scattering_potential_exactly() {
     let e = to_ri(&bad, Quantity::V, &o).unwrap_err().to_string();
     assert!(e.contains("[0, 0, 2]"), "{e}");
 }
+
+/// The streaming constructor (one owned OTF at a time, as the pipeline builds its plan)
+/// solves exactly as `new` on views; an OTF of another shape, and an error from the
+/// producer, stop it with that error.
+#[test]
+#[allow(clippy::result_large_err)] // the closures return the crate's own Result type
+fn plan_from_owned_otfs_one_at_a_time_equals_the_plan_from_views() {
+    let t0 = sparse_otf([8, 8, 10]);
+    let t1 = t0.mapv(|v| v * C32::new(0.5, 0.0));
+    let a = vol([6, 8, 10], |z, y, x| {
+        ((z * 7 + y * 3 + x) % 5) as f32 * 0.01
+    });
+    let b = vol([6, 8, 10], |z, y, x| {
+        ((z + y * 5 + x * 2) % 7) as f32 * 0.01
+    });
+    let views = [a.view(), b.view()];
+    let byref = TikhonovPlan::new(&[t0.view(), t1.view()], [6, 8, 10], PadMode::Zero).unwrap();
+    let owned = [t0.clone(), t1.clone()];
+    let streamed = TikhonovPlan::from_fn(2, [6, 8, 10], PadMode::Zero, |k| {
+        Ok(ndarray::CowArray::from(owned[k].clone()))
+    })
+    .unwrap();
+    let (x0, c0) = byref.solve(&views, Alpha::Gcv, &Job::silent()).unwrap();
+    let (x1, c1) = streamed.solve(&views, Alpha::Gcv, &Job::silent()).unwrap();
+    assert_eq!(c0.alpha, c1.alpha);
+    assert_eq!(x0, x1);
+    let t2 = sparse_otf([8, 8, 9]);
+    let e = TikhonovPlan::from_fn(2, [6, 8, 9], PadMode::Zero, |k| {
+        Ok(ndarray::CowArray::from(if k == 0 {
+            t0.view()
+        } else {
+            t2.view()
+        }))
+    })
+    .unwrap_err();
+    assert!(
+        matches!(&e, ReconError::ShapeMismatch { context, .. } if context.contains("OTF 1")),
+        "{e}"
+    );
+    let e = TikhonovPlan::from_fn(2, [6, 8, 10], PadMode::Zero, |k| {
+        if k == 0 {
+            Ok(ndarray::CowArray::from(t0.view()))
+        } else {
+            Err(ReconError::Acquisition {
+                dir: "acq".into(),
+                reason: "cache file truncated".into(),
+            })
+        }
+    })
+    .unwrap_err();
+    assert!(e.to_string().contains("cache file truncated"), "{e}");
+}

@@ -283,8 +283,10 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             let default = it == d.max_iter && z_weight == d.z_weight;
             let t = Instant::now();
             let r = tv(&plan, &views, &o, &job)?;
-            let s = t.elapsed().as_secs_f64();
+            let mut s = t.elapsed().as_secs_f64();
             if default {
+                // the cost ratio of record: median of 3 like the Tikhonov solves
+                s = median_secs(3, || Ok(tv(&plan, &views, &o, &job).map(|_| ())?))?;
                 notes.push(format!(
                     "{name}: TV default ({it} it) {s:.3} s = {:.0}× the GCV Tikhonov solve ({t_gcv:.3} s)",
                     s / t_gcv
@@ -293,9 +295,10 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             rows.push(Row {
                 scene: name.into(),
                 method: format!(
-                    "tv {it} it (λ {:.0e}, ridge {:.0e}, warm GCV{}){}",
+                    "tv {it} it (λ {:.0e}, ridge {:.0e}, mean ridge {:.0e}, warm GCV{}){}",
                     o.lambda,
                     o.ridge,
+                    o.mean_ridge,
                     if z_weight == d.z_weight {
                         String::new()
                     } else {

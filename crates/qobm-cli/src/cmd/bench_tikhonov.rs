@@ -35,7 +35,7 @@ use qobm_core::progress::Job;
 use qobm_core::{Grid, Optics, C32};
 use qobm_optics::{otf3d, pair, Otf, OtfOptions, Target};
 use qobm_recon::pipeline::{default_source, ReconOptions};
-use qobm_recon::{Alpha, TikhonovPlan};
+use qobm_recon::{tv, Alpha, TikhonovPlan, TvOptions};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -57,6 +57,10 @@ pub struct Args {
     /// Print the result as JSON on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// Also time TV-ADMM with its defaults (20 iterations, warm GCV) `--repeats` times and
+    /// measure its peak memory: the TV/Tikhonov cost ratio at this size.
+    #[arg(long)]
+    pub tv: bool,
     /// Output folder for table.md and tikhonov.json.
     #[arg(long, default_value = "bench-tikhonov")]
     pub out: PathBuf,
@@ -210,6 +214,38 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
         mem.push(Mem { base_kb, peak_kb });
     }
 
+    // TV-ADMM with its defaults: time (interleaved with the unit FFT) and memory.
+    let tv_fig = if args.tv {
+        let o = TvOptions {
+            voxel_um: grid.voxel_um(),
+            ..Default::default()
+        };
+        let mut cbuf = Array3::<C32>::from_elem((pad[0], pad[1], pad[2]), C32::new(1.0, 0.5));
+        let (mut tt, mut tf) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        let mut iters = 0;
+        for _ in 0..n {
+            tf.push(clock(&mut || {
+                fft::fft3(&mut cbuf, Direction::Forward);
+                Ok(())
+            })?);
+            tt.push(clock(&mut || {
+                iters = tv(&plan, &views, &o, job)?.iterations;
+                Ok(())
+            })?);
+        }
+        drop(cbuf);
+        let eq = stats(tt.iter().zip(&tf).map(|(a, b)| a / b).collect());
+        let base_kb = status_kb("VmRSS").context("reading VmRSS from /proc/self/status")?;
+        std::fs::write("/proc/self/clear_refs", "5")
+            .context("resetting the RSS high-water mark (/proc/self/clear_refs)")?;
+        let r = tv(&plan, &views, &o, job)?;
+        let peak_kb = status_kb("VmHWM").context("reading VmHWM")?;
+        drop(r);
+        Some((stats(tt), eq, iters, Mem { base_kb, peak_kb }))
+    } else {
+        None
+    };
+
     // Report.
     let np = (pad[0] * pad[1] * pad[2]) as f64;
     let nd = grid.len() as f64;
@@ -292,6 +328,25 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
             other / 1e6
         );
     }
+    let mut json_tv = serde_json::Value::Null;
+    if let Some((t, eq, iters, m)) = &tv_fig {
+        let (base, peak) = (m.base_kb as f64 * 1024.0, m.peak_kb as f64 * 1024.0);
+        let tr = (peak - base).max(0.0);
+        out += &format!(
+            "\nTV-ADMM, defaults ({iters} iterations, warm start GCV): {:.3} s median [{:.3}, {:.3}], \
+             {:.1} FFT-eq [{:.1}, {:.1}], {:.1}× the median GCV Tikhonov solve; \
+             transient {:.1} MB = {:.2} B/padded voxel, peak {:.1} MB = {:.2} B/data voxel \
+             (plan + data + TV transient: {:.2} B/data voxel)\n",
+            t[0], t[1], t[2], eq[0], eq[1], eq[2], t[0] / t_gcv[0],
+            tr / 1e6, tr / np, peak / 1e6, peak / nd, (plan_b + data_b + tr) / nd
+        );
+        json_tv = serde_json::json!({
+            "iterations": iters, "seconds": t, "fft_eq": eq, "ratio_to_gcv_solve": t[0] / t_gcv[0],
+            "vmrss_before_bytes": base, "vmhwm_bytes": peak, "transient_bytes": tr,
+            "transient_b_per_padded_voxel": tr / np, "peak_b_per_data_voxel": peak / nd,
+            "accounted_b_per_data_voxel": (plan_b + data_b + tr) / nd,
+        });
+    }
     if plan_b / 2.0 < 32.0 * 1024.0 * 1024.0 {
         out +=
             "\nnote: a half-spectrum volume is below glibc's 32 MiB mmap threshold at this shape, \
@@ -307,7 +362,7 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
         "solve_fixed_fft_eq": eq[2], "solve_gcv_fft_eq": eq[3],
         "solve_fixed_fft_eq_best": t_fixed[1] / t_fft[1], "solve_gcv_fft_eq_best": t_gcv[1] / t_fft[1], "r2c_c2r_fft_eq": eq[1],
         "stage_fft_eq": [eq[4], eq[5], eq[6]],
-        "plan_bytes": plan_b, "data_bytes": data_b, "memory": json_mem,
+        "plan_bytes": plan_b, "data_bytes": data_b, "memory": json_mem, "tv": json_tv,
     });
     if args.json {
         println!("{}", serde_json::to_string_pretty(&json)?);

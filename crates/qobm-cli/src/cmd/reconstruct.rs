@@ -39,6 +39,9 @@ pub struct Args {
     /// TV: multiplier of the z-gradient weight (< 1: less axial spread, > 1: more).
     #[arg(long, default_value_t = TvOptions::default().z_weight)]
     pub tv_z_weight: f64,
+    /// TV: weight of the ridge on the plane means (which difference data cannot see).
+    #[arg(long, default_value_t = TvOptions::default().mean_ridge)]
+    pub tv_mean_ridge: f64,
 }
 
 /// Reconstructs the acquisition and writes every output into `--out`.
@@ -66,6 +69,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
             lambda: args.tv_lambda,
             ridge: args.tv_ridge,
             z_weight: args.tv_z_weight,
+            mean_ridge: args.tv_mean_ridge,
             ..Default::default()
         },
         ..Default::default()
@@ -75,7 +79,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     let params = serde_json::json!({
         "method": args.method, "alpha": args.alpha, "alpha_rel": args.alpha_rel, "pad": args.pad,
         "tv_iter": args.tv_iter, "tv_lambda": args.tv_lambda, "tv_ridge": args.tv_ridge,
-        "tv_z_weight": args.tv_z_weight,
+        "tv_z_weight": args.tv_z_weight, "tv_mean_ridge": args.tv_mean_ridge,
     });
     let files = write_outputs(&rec, &args.acq_dir, &args.out, params)
         .with_context(|| format!("writing {}", args.out.display()))?;

@@ -44,7 +44,8 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         .option(OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(TvOptions::default().max_iter as i64))
         .option(OptionSpec::new("tv_lambda", OptType::Float, "TV weight λ (data term normalised by max Σ|T|²)").default(TvOptions::default().lambda))
         .option(OptionSpec::new("tv_ridge", OptType::Float, "TV ridge weight of ½ r‖x‖² (pins the mean the data cannot see)").default(TvOptions::default().ridge))
-        .option(OptionSpec::new("tv_z_weight", OptType::Float, "TV multiplier of the z-gradient weight (< 1: less axial spread)").default(TvOptions::default().z_weight)),
+        .option(OptionSpec::new("tv_z_weight", OptType::Float, "TV multiplier of the z-gradient weight (< 1: less axial spread)").default(TvOptions::default().z_weight))
+        .option(OptionSpec::new("tv_mean_ridge", OptType::Float, "TV ridge weight on the plane means (which difference data cannot see)").default(TvOptions::default().mean_ridge)),
     );
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn("deconvolve", move |d: Array, t: Array, m: Map| {
@@ -196,6 +197,7 @@ fn deconvolve(
             lambda: o.f64("tv_lambda")?,
             ridge: o.f64("tv_ridge")?,
             z_weight: o.f64("tv_z_weight")?,
+            mean_ridge: o.f64("tv_mean_ridge")?,
             voxel_um: grid.voxel_um(),
             warm_alpha: alpha,
             ..Default::default()
