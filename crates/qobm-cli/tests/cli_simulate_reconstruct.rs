@@ -65,6 +65,51 @@ fn simulate_then_reconstruct_through_the_cli() {
     assert!(worst < 1e-5, "ri − (n0 + Δn) up to {worst}");
     assert!(dn.view().iter().cloned().fold(f32::MIN, f32::max) > 0.001);
     assert!(out.join("provenance.json").is_file());
+
+    // TV through the CLI and through the `reconstruct` primitive: its options reach the
+    // solver (recorded in provenance.json); a bad value is exit code 1 naming the field.
+    let out_tv = tmp.path().join("recon-tv");
+    let o = qobm(&[
+        "-q",
+        "reconstruct",
+        &acq.display().to_string(),
+        "--out",
+        &out_tv.display().to_string(),
+        "--method",
+        "tv",
+        "--tv-iter",
+        "3",
+        "--tv-z-weight",
+        "0.5",
+    ]);
+    assert_eq!(
+        code(&o),
+        0,
+        "reconstruct --method tv failed:\n{}",
+        stderr(&o)
+    );
+    let prov = std::fs::read_to_string(out_tv.join("provenance.json")).unwrap();
+    assert!(prov.contains("\"tv_z_weight\": 0.5"), "{prov}");
+    let script = tmp.path().join("tv.rhai");
+    let run = |opts: &str| {
+        std::fs::write(
+            &script,
+            format!(
+                "reconstruct({:?}, {:?}, #{{ method: \"tv\", tv_iter: 3, {opts} }});",
+                acq.display().to_string(),
+                tmp.path().join("recon-tv2").display().to_string()
+            ),
+        )
+        .unwrap();
+        qobm(&["-q", "run", &script.display().to_string()])
+    };
+    let o = run("tv_mean_ridge: 0.002");
+    assert_eq!(code(&o), 0, "script reconstruct failed:\n{}", stderr(&o));
+    let prov = std::fs::read_to_string(tmp.path().join("recon-tv2/provenance.json")).unwrap();
+    assert!(prov.contains("\"tv_mean_ridge\": 0.002"), "{prov}");
+    let o = run("tv_mean_ridge: -1.0");
+    assert_eq!(code(&o), 1);
+    assert!(stderr(&o).contains("mean_ridge"), "{}", stderr(&o));
 }
 
 #[test]

@@ -32,7 +32,7 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     let s = spec;
     engine.register_fn("subtract", move |a: Vol, b: Vol| subtract(&s, &a, &b, None));
 
-    let spec = reg.add(
+    let spec = reg.add(tv_option_specs(
         PrimitiveSpec::new(
             "deconvolve",
             "deconvolve(stacks: [Volume], otfs: [Otf], opts?: Map) -> Volume",
@@ -40,13 +40,8 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         )
         .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv"]), "deconvolution method").default("tikhonov"))
         .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
-        .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero"))
-        .option(OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(TvOptions::default().max_iter as i64))
-        .option(OptionSpec::new("tv_lambda", OptType::Float, "TV weight λ (data term normalised by max Σ|T|²)").default(TvOptions::default().lambda))
-        .option(OptionSpec::new("tv_ridge", OptType::Float, "TV ridge weight of ½ r‖x‖² (pins the mean the data cannot see)").default(TvOptions::default().ridge))
-        .option(OptionSpec::new("tv_z_weight", OptType::Float, "TV multiplier of the z-gradient weight (< 1: less axial spread)").default(TvOptions::default().z_weight))
-        .option(OptionSpec::new("tv_mean_ridge", OptType::Float, "TV ridge weight on the plane means (which difference data cannot see)").default(TvOptions::default().mean_ridge)),
-    );
+        .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero")),
+    ));
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn("deconvolve", move |d: Array, t: Array, m: Map| {
         deconvolve(&s, &c, d, t, Some(m))
@@ -75,7 +70,7 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     );
     engine.register_fn("to_ri", move |x: Vol, m: Map| to_ri(&spec, &x, m));
 
-    let spec = reg.add(
+    let spec = reg.add(tv_option_specs(
         PrimitiveSpec::new(
             "reconstruct",
             "reconstruct(acq_dir: String, out_dir: String, opts?: Map) -> Volume",
@@ -83,9 +78,8 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         )
         .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv", "stack2d"]), "deconvolution method").default("tikhonov"))
         .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
-        .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero"))
-        .option(OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(TvOptions::default().max_iter as i64)),
-    );
+        .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero")),
+    ));
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn(
         "reconstruct",
@@ -122,6 +116,58 @@ fn to_ri(spec: &PrimitiveSpec, x: &Vol, m: Map) -> RhaiResult<Vol> {
         Quantity::Dn
     };
     qobm_recon::to_ri(x, q, &optics).map_err(|e| rust_err(&e))
+}
+
+/// The TV options shared by `deconvolve` and `reconstruct`.
+fn tv_option_specs(spec: PrimitiveSpec) -> PrimitiveSpec {
+    let d = TvOptions::default();
+    spec.option(
+        OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(d.max_iter as i64),
+    )
+    .option(
+        OptionSpec::new(
+            "tv_lambda",
+            OptType::Float,
+            "TV weight λ (data term normalised by max Σ|T|²)",
+        )
+        .default(d.lambda),
+    )
+    .option(
+        OptionSpec::new(
+            "tv_ridge",
+            OptType::Float,
+            "TV ridge weight of ½ r‖x‖² (pins the mean the data cannot see)",
+        )
+        .default(d.ridge),
+    )
+    .option(
+        OptionSpec::new(
+            "tv_z_weight",
+            OptType::Float,
+            "TV multiplier of the z-gradient weight (< 1: less axial spread)",
+        )
+        .default(d.z_weight),
+    )
+    .option(
+        OptionSpec::new(
+            "tv_mean_ridge",
+            OptType::Float,
+            "TV ridge weight on the plane means (which difference data cannot see)",
+        )
+        .default(d.mean_ridge),
+    )
+}
+
+/// The TV options read from a call's option map (values checked by `qobm_recon::tv`).
+fn tv_options(o: &crate::registry::Opts, max_iter: usize) -> RhaiResult<TvOptions> {
+    Ok(TvOptions {
+        max_iter,
+        lambda: o.f64("tv_lambda")?,
+        ridge: o.f64("tv_ridge")?,
+        z_weight: o.f64("tv_z_weight")?,
+        mean_ridge: o.f64("tv_mean_ridge")?,
+        ..Default::default()
+    })
 }
 
 /// The `alpha`, `pad` and `tv_iter` options shared by `deconvolve` and `reconstruct`.
@@ -193,14 +239,9 @@ fn deconvolve(
     let job = ctx.job();
     let x = if o.str("method")? == "tv" {
         let opts = TvOptions {
-            max_iter: iters,
-            lambda: o.f64("tv_lambda")?,
-            ridge: o.f64("tv_ridge")?,
-            z_weight: o.f64("tv_z_weight")?,
-            mean_ridge: o.f64("tv_mean_ridge")?,
             voxel_um: grid.voxel_um(),
             warm_alpha: alpha,
-            ..Default::default()
+            ..tv_options(&o, iters)?
         };
         qobm_recon::tv(&plan, &data, &opts, &job)
             .map_err(|e| rust_err(&e))?
@@ -219,15 +260,16 @@ fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) 
         method,
         alpha,
         pad,
-        tv: TvOptions {
-            max_iter: iters,
-            ..Default::default()
-        },
+        tv: tv_options(&o, iters)?,
         ..Default::default()
     };
     let acq_dir = Path::new(acq);
     let rec = reconstruct(acq_dir, &opts, &ctx.job()).map_err(|e| rust_err(&e))?;
-    let params = serde_json::json!({"method": o.str("method")?, "alpha": o.str("alpha")?, "pad": o.str("pad")?, "tv_iter": iters});
+    let params = serde_json::json!({
+        "method": o.str("method")?, "alpha": o.str("alpha")?, "pad": o.str("pad")?, "tv_iter": iters,
+        "tv_lambda": opts.tv.lambda, "tv_ridge": opts.tv.ridge, "tv_z_weight": opts.tv.z_weight,
+        "tv_mean_ridge": opts.tv.mean_ridge,
+    });
     let files = write_outputs(&rec, acq_dir, Path::new(out), params).map_err(|e| rust_err(&e))?;
     for f in files {
         if let Err(e) = ctx.provenance().output_file(&f) {
