@@ -68,7 +68,9 @@ pub struct ReconOptions {
     /// on the stack's own z grid (periodic model). Zero-padded planes would enter the
     /// least-squares fit as measured zeros the model cannot explain: on the demo bead
     /// (multi-slice + camera noise) the default OTF padding gave a projected-path error of
-    /// −16 % and core Δn −64 %; `Some(0)` gives −4.5 % and +2.8 %.
+    /// −16 % and core Δn −64 %; `Some(0)` gives −4.5 % and +2.8 %. On the 40-plane bench
+    /// beads 16 added planes give TV core Δn −22.9 / −0.8 / −23.5 % (zero) and −44.5 / −56.5 /
+    /// −57.3 % (reflect) against −7.9 / −0.3 / −1.0 % without (BENCHMARKS "z padding").
     pub otf_pad_z: Option<usize>,
 }
 
@@ -160,6 +162,13 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
     let optics = acq.optics;
     let pairs = opposed_pairs(&acq)?;
     let mut warnings = Vec::new();
+    if opts.pad == PadMode::Reflect && opts.otf_pad_z == Some(0) && opts.method != Method::Stack2d {
+        warnings.push(
+            "pad = reflect mirrors the stacks along z only, and pad_z = 0 adds no z planes: \
+             it has no effect (set pad_z > 0 to mirror into added planes)"
+                .to_string(),
+        );
+    }
     let mut diffs = Vec::new();
     for &(i, j) in &pairs {
         let mut a = acq.load_led(i)?;

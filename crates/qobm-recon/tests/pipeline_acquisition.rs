@@ -137,5 +137,29 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
     let tv = reconstruct(&dir, &o, &Job::silent()).unwrap();
     assert!(tv.dn.view().iter().all(|v| v.is_finite() && *v >= 0.0));
     assert!(tv.iterations > 0);
+
+    // z padding: reflect without added planes changes nothing and says so; with pad_z > 0
+    // the stacks are mirrored into the added planes (no warning, a different solution).
+    let padded = |pad, otf_pad_z| {
+        let o = ReconOptions {
+            cache: None,
+            pad,
+            otf_pad_z,
+            ..Default::default()
+        };
+        reconstruct(&dir, &o, &Job::silent()).unwrap()
+    };
+    let r0 = padded(PadMode::Reflect, Some(0));
+    assert_eq!(r0.dn.view(), rec.dn.view());
+    assert!(
+        r0.warnings.iter().any(|w| w.contains("no effect")),
+        "{:?}",
+        r0.warnings
+    );
+    let r8 = padded(PadMode::Reflect, Some(8));
+    assert!(!r8.warnings.iter().any(|w| w.contains("no effect")));
+    assert_eq!(r8.dn.shape(), rec.dn.shape());
+    assert!(r8.dn.view().iter().all(|v| v.is_finite()));
+    assert_ne!(r8.dn.view(), rec.dn.view());
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -24,9 +24,14 @@ pub struct Args {
     /// Regularisation as a fraction of max Σ|T|² (overrides --alpha).
     #[arg(long)]
     pub alpha_rel: Option<f64>,
-    /// Padding of the stacks to the OTF grid: zero (default) or reflect (mirror along z).
+    /// Padding of the stacks to the OTF grid: zero (default) or reflect (mirror along z,
+    /// into the planes --pad-z adds).
     #[arg(long, default_value = "zero")]
     pub pad: String,
+    /// Planes added along z against wrap-around (default 0: the periodic model on the
+    /// stack's own planes, which measured best; see BENCHMARKS "z padding").
+    #[arg(long, default_value_t = 0)]
+    pub pad_z: usize,
     /// TV: iteration cap.
     #[arg(long, default_value_t = TvOptions::default().max_iter)]
     pub tv_iter: usize,
@@ -64,6 +69,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         method,
         alpha: args.alpha_rel.map_or(alpha, Alpha::Relative),
         pad,
+        otf_pad_z: Some(args.pad_z),
         tv: TvOptions {
             max_iter: args.tv_iter,
             lambda: args.tv_lambda,
@@ -77,7 +83,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     let rec = reconstruct(&args.acq_dir, &opts, &g.job)
         .with_context(|| format!("reconstructing {}", args.acq_dir.display()))?;
     let params = serde_json::json!({
-        "method": args.method, "alpha": args.alpha, "alpha_rel": args.alpha_rel, "pad": args.pad,
+        "method": args.method, "alpha": args.alpha, "alpha_rel": args.alpha_rel, "pad": args.pad, "pad_z": args.pad_z,
         "tv_iter": args.tv_iter, "tv_lambda": args.tv_lambda, "tv_ridge": args.tv_ridge,
         "tv_z_weight": args.tv_z_weight, "tv_mean_ridge": args.tv_mean_ridge,
     });

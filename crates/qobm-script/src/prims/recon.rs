@@ -78,7 +78,8 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         )
         .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv", "stack2d"]), "deconvolution method").default("tikhonov"))
         .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
-        .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero")),
+        .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero"))
+        .option(OptionSpec::new("pad_z", OptType::Int, "planes added along z against wrap-around (0: the periodic model, measured best)").default(0)),
     ));
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn(
@@ -256,17 +257,24 @@ fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) 
     let o = spec.parse(m)?;
     let method: Method = o.str("method")?.parse().map_err(|e| rust_err(&e))?;
     let (alpha, pad, iters) = solver_options("reconstruct", &o)?;
+    let pad_z = usize::try_from(o.i64("pad_z")?).map_err(|_| {
+        script_err(format!(
+            "reconstruct: pad_z = {}: must be >= 0",
+            o.i64("pad_z").unwrap_or(0)
+        ))
+    })?;
     let opts = ReconOptions {
         method,
         alpha,
         pad,
         tv: tv_options(&o, iters)?,
+        otf_pad_z: Some(pad_z),
         ..Default::default()
     };
     let acq_dir = Path::new(acq);
     let rec = reconstruct(acq_dir, &opts, &ctx.job()).map_err(|e| rust_err(&e))?;
     let params = serde_json::json!({
-        "method": o.str("method")?, "alpha": o.str("alpha")?, "pad": o.str("pad")?, "tv_iter": iters,
+        "method": o.str("method")?, "alpha": o.str("alpha")?, "pad": o.str("pad")?, "pad_z": pad_z, "tv_iter": iters,
         "tv_lambda": opts.tv.lambda, "tv_ridge": opts.tv.ridge, "tv_z_weight": opts.tv.z_weight,
         "tv_mean_ridge": opts.tv.mean_ridge,
     });
