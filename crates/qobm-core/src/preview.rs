@@ -399,6 +399,38 @@ fn glyph(ch: char) -> Option<[u8; 5]> {
         '-' => [0, 0, 7, 0, 0],
         '+' => [0, 2, 7, 2, 0],
         'e' => [0, 7, 7, 4, 7],
+        // upper case, for legends (other text is drawn upper-cased, see `legend`)
+        'A' => [2, 5, 7, 5, 5],
+        'B' => [6, 5, 6, 5, 6],
+        'C' => [3, 4, 4, 4, 3],
+        'D' => [6, 5, 5, 5, 6],
+        'E' => [7, 4, 6, 4, 7],
+        'F' => [7, 4, 6, 4, 4],
+        'G' => [3, 4, 5, 5, 3],
+        'H' => [5, 5, 7, 5, 5],
+        'I' => [7, 2, 2, 2, 7],
+        'J' => [1, 1, 1, 5, 2],
+        'K' => [5, 5, 6, 5, 5],
+        'L' => [4, 4, 4, 4, 7],
+        'M' => [5, 7, 7, 5, 5],
+        'N' => [6, 5, 5, 5, 5],
+        'O' => [2, 5, 5, 5, 2],
+        'P' => [6, 5, 6, 4, 4],
+        'Q' => [2, 5, 5, 6, 3],
+        'R' => [6, 5, 6, 5, 5],
+        'S' => [3, 4, 2, 1, 6],
+        'T' => [7, 2, 2, 2, 2],
+        'U' => [5, 5, 5, 5, 7],
+        'V' => [5, 5, 5, 5, 2],
+        'W' => [5, 5, 7, 7, 5],
+        'X' => [5, 5, 2, 5, 5],
+        'Y' => [5, 5, 2, 2, 2],
+        'Z' => [7, 1, 2, 4, 7],
+        '_' => [0, 0, 0, 0, 7],
+        '=' => [0, 7, 0, 7, 0],
+        '/' => [1, 1, 2, 4, 4],
+        '(' => [1, 2, 2, 2, 1],
+        ')' => [4, 2, 2, 2, 4],
         _ => return None,
     })
 }
@@ -432,6 +464,15 @@ fn label(v: f64) -> String {
 /// axes box, min/max labels on both axes, one colour per series. Non-finite points break
 /// the line. For profiles and entropy-vs-depth curves.
 pub fn line_plot_png(x: &[f64], ys: &[&[f64]], path: &Path) -> Result<()> {
+    let named: Vec<(&str, &[f64])> = ys.iter().map(|y| ("", *y)).collect();
+    line_plot_png_named(x, &named, path)
+}
+
+/// [`line_plot_png`] with a legend: each non-empty name is written, upper-cased, in its
+/// series' colour in the top-right corner (letters, digits and `_ = / ( ) . - +`; other
+/// characters are left out).
+pub fn line_plot_png_named(x: &[f64], series: &[(&str, &[f64])], path: &Path) -> Result<()> {
+    let ys: Vec<&[f64]> = series.iter().map(|s| s.1).collect();
     if x.len() < 2 {
         return Err(CoreError::invalid(
             "x",
@@ -504,6 +545,14 @@ pub fn line_plot_png(x: &[f64], ys: &[&[f64]], path: &Path) -> Result<()> {
                 c.set(px.round() as usize, py.round() as usize, col);
             }
         }
+    }
+    for (k, (name, _)) in series.iter().enumerate() {
+        if name.is_empty() {
+            continue;
+        }
+        let up = name.to_uppercase();
+        let px = r.saturating_sub(up.chars().count() * 8 + 4);
+        text(&mut c, &up, px, t + 4 + 14 * k, PALETTE[k % PALETTE.len()]);
     }
     c.save(path)
 }

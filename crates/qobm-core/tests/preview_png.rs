@@ -187,6 +187,24 @@ fn image2d_and_line_plot() {
         preview::line_plot_png(&x, &[&y1[..10]], &q),
         Err(CoreError::ShapeMismatch { .. })
     ));
+
+    // Named series: the legend writes each name in its series' colour, top right, where
+    // the unnamed plot has none of that colour (the series runs along the bottom).
+    let low: Vec<f64> = x.iter().map(|_| -2.0).collect();
+    let top_right_red = |named: bool| {
+        let (a, b) = if named { ("truth", "tv") } else { ("", "") };
+        preview::line_plot_png_named(&x, &[(a, &y1), (b, &low)], &q).unwrap();
+        let img = rgb(&q);
+        let (w, _) = preview::PLOT_SIZE;
+        img.enumerate_pixels()
+            .filter(|(px, py, p)| *px as usize > w / 2 && *py < 40 && p.0 == [214, 39, 40])
+            .count()
+    };
+    assert_eq!(top_right_red(false), 0);
+    assert!(
+        top_right_red(true) > 20,
+        "legend text for the second series"
+    );
 }
 
 #[test]

@@ -12,7 +12,9 @@
 //! * **centre/edge ratio**: mean within R/4 over mean in the shell R/2 < r ≤ R (< 1 for
 //!   the "hollow bead" of the 2D model);
 //! * **Shannon entropy** per z plane, in bits, of a 256-bin histogram spanning the whole
-//!   volume's range (so planes are comparable).
+//!   volume's range (so planes are comparable);
+//! * **line profiles** (seed Fig. 2c–d): the lines along x and along z through a point,
+//!   written as CSV (position µm, one column per series) and PNG with a legend.
 
 use std::io::Write;
 use std::path::Path;
@@ -169,6 +171,103 @@ pub fn centre_lines(x: ArrayView3<f32>, grid: &Grid, bead: &Bead) -> (Vec<f32>, 
     let lx = x.slice(ndarray::s![cz, cy, ..]).to_vec();
     let lz = x.slice(ndarray::s![.., cy, cx]).to_vec();
     (lx, lz)
+}
+
+/// The lines through a point along x and along z ([`line_profiles`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LineProfiles {
+    /// The voxel the lines pass through, `[z, y, x]`.
+    pub voxel: [usize; 3],
+    /// Positions along x (µm, voxel centres from voxel 0).
+    pub x_um: Vec<f64>,
+    /// Values along x.
+    pub along_x: Vec<f64>,
+    /// Positions along z (µm).
+    pub z_um: Vec<f64>,
+    /// Values along z.
+    pub along_z: Vec<f64>,
+}
+
+/// The lines along x and along z through the voxel nearest `at_um` (`[z, y, x]` µm from
+/// voxel 0's centre). A point outside the grid (by more than half a voxel) or not finite
+/// is an error naming it.
+pub fn line_profiles(x: ArrayView3<f32>, grid: &Grid, at_um: [f64; 3]) -> Result<LineProfiles> {
+    check_shape(&x, grid)?;
+    let h = grid.voxel_um();
+    let s = grid.shape();
+    let mut voxel = [0usize; 3];
+    for a in 0..3 {
+        let i = at_um[a] / h[a];
+        if !(i.is_finite() && i > -0.5 && i < s[a] as f64 - 0.5) {
+            return Err(ReconError::invalid(
+                "profile point",
+                format!("{at_um:?} µm"),
+                format!(
+                    "must lie inside the grid (0 … {:.3} µm along axis {a} of [z, y, x])",
+                    (s[a] - 1) as f64 * h[a]
+                ),
+            ));
+        }
+        voxel[a] = (i.round().max(0.0) as usize).min(s[a] - 1);
+    }
+    let [cz, cy, cx] = voxel;
+    Ok(LineProfiles {
+        voxel,
+        x_um: (0..s[2]).map(|i| i as f64 * h[2]).collect(),
+        along_x: x
+            .slice(ndarray::s![cz, cy, ..])
+            .iter()
+            .map(|v| *v as f64)
+            .collect(),
+        z_um: (0..s[0]).map(|i| i as f64 * h[0]).collect(),
+        along_z: x
+            .slice(ndarray::s![.., cy, cx])
+            .iter()
+            .map(|v| *v as f64)
+            .collect(),
+    })
+}
+
+/// Writes `<stem>.csv` (header `<axis>_um,<name>,…`, one row per position) and `<stem>.png`
+/// (the series against position, legend with the names) and returns both paths. Every
+/// series must have one value per position.
+pub fn write_profile(
+    stem: &Path,
+    axis: &str,
+    pos_um: &[f64],
+    series: &[(&str, &[f64])],
+) -> Result<Vec<std::path::PathBuf>> {
+    if let Some((name, _)) = series
+        .iter()
+        .find(|(n, _)| n.contains([',', '\n', '\r', '"']))
+    {
+        return Err(ReconError::invalid(
+            "profile series name",
+            format!("{name:?}"),
+            "must not contain a comma, quote or line break (it is a CSV column name)",
+        ));
+    }
+    if let Some((name, v)) = series.iter().find(|(_, v)| v.len() != pos_um.len()) {
+        return Err(ReconError::ShapeMismatch {
+            context: format!("profile series {name:?}"),
+            expected: vec![pos_um.len()],
+            got: vec![v.len()],
+        });
+    }
+    let with_ext = |e: &str| {
+        let mut p = stem.as_os_str().to_owned();
+        p.push(e);
+        std::path::PathBuf::from(p)
+    };
+    let (csv, png) = (with_ext(".csv"), with_ext(".png"));
+    let head = format!("{axis}_um");
+    let mut header = vec![head.as_str()];
+    header.extend(series.iter().map(|s| s.0));
+    let mut cols = vec![pos_um];
+    cols.extend(series.iter().map(|s| s.1));
+    write_csv(&csv, &header, &cols)?;
+    qobm_core::preview::line_plot_png_named(pos_um, series, &png)?;
+    Ok(vec![csv, png])
 }
 
 /// Mean ∫x dz (µm) over the columns within r_xy ≤ R/2 of the bead axis.

@@ -308,13 +308,16 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
 }
 
 /// Writes `dn.tif`, `ri.tif`, previews (`*_ortho.png`, `dn_mip.png`, `dn_fourier.png`),
-/// `entropy.csv` and `provenance.json` (parameters, input hashes, timings, thread count)
+/// `entropy.csv`, Δn line profiles along x and z (`profile_x.csv/.png`, `profile_z.csv/.png`)
+/// through `profile_at_um` (`[z, y, x]` µm; `None` = the voxel of largest |Δn|) and
+/// `provenance.json` (parameters, input hashes, timings, thread count, the profile point)
 /// into `out`. Returns the files written.
 pub fn write_outputs(
     rec: &Reconstruction,
     acq_dir: &Path,
     out: &Path,
     params: serde_json::Value,
+    profile_at_um: Option<[f64; 3]>,
 ) -> Result<Vec<PathBuf>> {
     let io = |p: &Path| {
         let p = p.to_path_buf();
@@ -325,6 +328,22 @@ pub fn write_outputs(
             })
         }
     };
+    // the profile point first: a bad one fails before anything is written
+    let h = rec.dn.grid().voxel_um();
+    let at = match profile_at_um {
+        Some(p) => p,
+        None => {
+            let (mut best, mut at) = (-1f32, [0usize; 3]);
+            for ((iz, iy, ix), v) in rec.dn.view().indexed_iter() {
+                if v.abs() > best {
+                    (best, at) = (v.abs(), [iz, iy, ix]);
+                }
+            }
+            [0, 1, 2].map(|a| at[a] as f64 * h[a])
+        }
+    };
+    let lp = crate::metrics::line_profiles(rec.dn.view(), rec.dn.grid(), at)?;
+    let lp_um = [0, 1, 2].map(|a| lp.voxel[a] as f64 * h[a]);
     std::fs::create_dir_all(out).map_err(io(out))?;
     let mut files = Vec::new();
     let mut w = |name: &str| {
@@ -345,6 +364,15 @@ pub fn write_outputs(
     let z: Vec<f64> = (0..ent.len()).map(|i| i as f64 * dz).collect();
     write_csv(&w("entropy.csv"), &["z_um", "entropy_bits"], &[&z, &ent])?;
     qobm_core::preview::line_plot_png(&z, &[&ent], &w("entropy.png"))?;
+    let mut profile_files = Vec::new();
+    for (stem, axis, pos, vals) in [
+        ("profile_x", "x", &lp.x_um, &lp.along_x),
+        ("profile_z", "z", &lp.z_um, &lp.along_z),
+    ] {
+        let written =
+            crate::metrics::write_profile(&out.join(stem), axis, pos, &[("dn", vals.as_slice())])?;
+        profile_files.extend(written);
+    }
     // Input hashes.
     let mut inputs = serde_json::Map::new();
     if let Ok(rd) = std::fs::read_dir(acq_dir) {
@@ -380,9 +408,15 @@ pub fn write_outputs(
         "timings_s": rec.timings.iter().map(|(k, v)| serde_json::json!({"step": k, "seconds": v})).collect::<Vec<_>>(),
         "threads": rayon::current_num_threads(),
         "warnings": rec.warnings,
+        "profiles": {
+            "through_voxel_zyx": lp.voxel,
+            "through_um_zyx": lp_um,
+            "chosen": if profile_at_um.is_some() { "given" } else { "largest |dn|" },
+        },
     });
     let pp = w("provenance.json");
     std::fs::write(&pp, serde_json::to_string_pretty(&prov).unwrap_or_default())
         .map_err(io(&pp))?;
+    files.extend(profile_files);
     Ok(files)
 }

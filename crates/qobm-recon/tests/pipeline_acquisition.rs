@@ -78,7 +78,7 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
     assert!(err < 1e-3, "pipeline vs direct solve: {err}");
     assert!((rec.ri.view()[[6, 16, 16]] - (1.533 + rec.dn.view()[[6, 16, 16]])).abs() < 1e-6);
     let out = dir.join("out");
-    let files = write_outputs(&rec, &dir, &out, serde_json::json!({"test": true})).unwrap();
+    let files = write_outputs(&rec, &dir, &out, serde_json::json!({"test": true}), None).unwrap();
     for f in [
         "dn.tif",
         "ri.tif",
@@ -86,6 +86,10 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
         "dn_mip.png",
         "dn_fourier.png",
         "entropy.csv",
+        "profile_x.csv",
+        "profile_x.png",
+        "profile_z.csv",
+        "profile_z.png",
         "provenance.json",
     ] {
         assert!(
@@ -100,6 +104,37 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
     );
     let back = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
     assert_eq!(back.shape(), grid.shape());
+    // The profiles pass through the largest |Δn| and hold the volume's values there.
+    let (mut best, mut at) = (-1f32, [0usize; 3]);
+    for ((z, y, x), v) in rec.dn.view().indexed_iter() {
+        if v.abs() > best {
+            (best, at) = (v.abs(), [z, y, x]);
+        }
+    }
+    let csv = std::fs::read_to_string(out.join("profile_z.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("z_um,dn"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), grid.shape()[0]);
+    for (z, r) in rows.iter().enumerate() {
+        assert!((r[0] - z as f64 * 0.4).abs() < 1e-9);
+        let v = rec.dn.view()[[z, at[1], at[2]]] as f64;
+        assert!((r[1] - v).abs() <= 1e-6 * v.abs().max(1e-9), "{r:?} vs {v}");
+    }
+    assert!(prov.contains("largest |dn|"), "{prov}");
+    // A point outside the grid is an error naming it, before anything is half-written.
+    let e = write_outputs(
+        &rec,
+        &dir,
+        &dir.join("out2"),
+        serde_json::json!({}),
+        Some([0.0, 0.0, 99.0]),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("profile point"), "{e}");
 
     // stack2d: the default slice thickness is the OTF-calibrated one; an explicit plane step
     // scales the result by exactly L / dz (seed Eq. 3 is linear in 1/Δz).

@@ -284,3 +284,29 @@ fn plan_from_owned_otfs_one_at_a_time_equals_the_plan_from_views() {
     .unwrap_err();
     assert!(e.to_string().contains("cache file truncated"), "{e}");
 }
+
+/// Line-profile output: a series of the wrong length or a name that would break the CSV is
+/// an error naming it, and nothing is written.
+#[test]
+fn bad_profile_series_are_errors_naming_them() {
+    let dir = std::env::temp_dir().join(format!("qobm-profile-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let stem = dir.join("p");
+    let pos = [0.0, 0.5, 1.0];
+    let e = qobm_recon::metrics::write_profile(&stem, "x", &pos, &[("a,b", &[1.0, 2.0, 3.0])])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("a,b") && e.contains("comma"), "{e}");
+    let e = qobm_recon::metrics::write_profile(&stem, "x", &pos, &[("tv", &[1.0, 2.0])])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("tv"), "{e}");
+    assert!(!dir.join("p.csv").exists() && !dir.join("p.png").exists());
+    let g = Grid::new([2, 3, 4], [0.5, 0.1, 0.1]).unwrap();
+    let v = Array3::<f32>::zeros((2, 3, 4));
+    let e = qobm_recon::metrics::line_profiles(v.view(), &g, [0.0, f64::NAN, 0.0])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("profile point"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -192,6 +192,14 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             m: None,
         });
         let views: [ArrayView3<f32>; 2] = [d0.view(), d1.view()];
+        // line profiles through the bead centre (seed Fig. 2c–d), one per method of record
+        let lp = |x: &Array3<f32>| -> anyhow::Result<qobm_recon::metrics::LineProfiles> {
+            Ok(qobm_recon::metrics::line_profiles(x.view(), &grid, c)?)
+        };
+        let mut profiles = vec![(
+            "truth",
+            qobm_recon::metrics::line_profiles(truth.view(), &grid, c)?,
+        )];
         let met = |x: &Array3<f32>| bead_metrics(x.view(), &grid, &bead, Some(truth.view())).ok();
         // stack2d: GCV and larger α (the seed's hollow bead is a loss of low frequencies;
         // here it appears only once α suppresses most of the low-frequency content)
@@ -213,6 +221,9 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
                 &job,
             )?;
             let secs = t.elapsed().as_secs_f64();
+            if matches!(rule, Alpha::Gcv) {
+                profiles.push(("stack2d", lp(&x)?));
+            }
             rows.push(Row {
                 scene: name.into(),
                 method: format!("stack2d ({lab}, Δz {dz_slice:.2} µm)"),
@@ -251,6 +262,7 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             let s = median_secs(3, || Ok(plan.solve(&views, rule, &job).map(|_| ())?))?;
             if rule == Alpha::Gcv {
                 t_gcv = s;
+                profiles.push(("tikhonov", lp(&x)?));
             }
             let ratio = ch.alpha_rel / best.0;
             notes.push(format!(
@@ -285,6 +297,7 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             let r = tv(&plan, &views, &o, &job)?;
             let mut s = t.elapsed().as_secs_f64();
             if default {
+                profiles.push(("tv", lp(&r.x)?));
                 // the cost ratio of record: median of 3 like the Tikhonov solves
                 s = median_secs(3, || Ok(tv(&plan, &views, &o, &job).map(|_| ())?))?;
                 notes.push(format!(
@@ -309,6 +322,23 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
                 secs: s,
                 m: met(&r.x),
             });
+        }
+        std::fs::create_dir_all(out_dir)?;
+        for axis in ["x", "z"] {
+            let pick = |p: &qobm_recon::metrics::LineProfiles| {
+                if axis == "x" {
+                    (p.x_um.clone(), p.along_x.clone())
+                } else {
+                    (p.z_um.clone(), p.along_z.clone())
+                }
+            };
+            let pos = pick(&profiles[0].1).0;
+            let vals: Vec<(&str, Vec<f64>)> =
+                profiles.iter().map(|(n, p)| (*n, pick(p).1)).collect();
+            let series: Vec<(&str, &[f64])> =
+                vals.iter().map(|(n, v)| (*n, v.as_slice())).collect();
+            let stem = out_dir.join(format!("profiles_{name}_{axis}"));
+            qobm_recon::metrics::write_profile(&stem, axis, &pos, &series)?;
         }
     }
     // Table.

@@ -116,6 +116,10 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     );
     println!("  simulate    {t_sim:6.1} s");
     let mut dirs = Vec::new();
+    // Line profiles through the bead centre (seed Fig. 2c–d): truth and each method.
+    let c = scene.bead.center_um;
+    let truth_lp = qobm_recon::metrics::line_profiles(scene.truth.view(), &scene.grid, c)?;
+    let mut lps = Vec::new();
     for (method, name, sub) in [
         (Method::Tikhonov, "tikhonov", "recon"),
         (Method::Tv, "tv", "recon-tv"),
@@ -134,7 +138,12 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
             &acq,
             &out,
             serde_json::json!({"demo": true, "method": name, "alpha": "auto"}),
+            Some(c),
         )?;
+        lps.push((
+            name,
+            qobm_recon::metrics::line_profiles(rec.dn.view(), &scene.grid, c)?,
+        ));
         let m = bead_metrics(
             rec.dn.view(),
             &scene.grid,
@@ -150,6 +159,30 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         }
         dirs.push(out.display().to_string());
     }
-    println!("  wrote {}, {}", acq.display(), dirs.join(" and "));
+    for (stem, axis) in [("profiles_x", "x"), ("profiles_z", "z")] {
+        let pick = |p: &qobm_recon::metrics::LineProfiles| -> Vec<f64> {
+            if axis == "x" {
+                p.along_x.clone()
+            } else {
+                p.along_z.clone()
+            }
+        };
+        let pos = if axis == "x" {
+            &truth_lp.x_um
+        } else {
+            &truth_lp.z_um
+        };
+        let vals: Vec<(&str, Vec<f64>)> = std::iter::once(("truth", pick(&truth_lp)))
+            .chain(lps.iter().map(|(n, p)| (*n, pick(p))))
+            .collect();
+        let series: Vec<(&str, &[f64])> = vals.iter().map(|(n, v)| (*n, v.as_slice())).collect();
+        qobm_recon::metrics::write_profile(&args.out.join(stem), axis, pos, &series)?;
+    }
+    println!(
+        "  wrote {}, {}; line profiles through the bead centre: {}",
+        acq.display(),
+        dirs.join(" and "),
+        args.out.join("profiles_{x,z}.{csv,png}").display()
+    );
     Ok(())
 }

@@ -32,6 +32,10 @@ pub struct Args {
     /// stack's own planes, which measured best; see BENCHMARKS "z padding").
     #[arg(long, default_value_t = 0)]
     pub pad_z: usize,
+    /// Point the Δn line profiles (profile_x/z.csv/.png) pass through, `Z,Y,X` in µm from
+    /// voxel 0 (default: the voxel of largest |Δn|).
+    #[arg(long, value_delimiter = ',', value_name = "Z,Y,X")]
+    pub profile_at: Option<Vec<f64>>,
     /// TV: iteration cap.
     #[arg(long, default_value_t = TvOptions::default().max_iter)]
     pub tv_iter: usize,
@@ -80,6 +84,11 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         },
         ..Default::default()
     };
+    let at = match args.profile_at.as_deref() {
+        None => None,
+        Some(&[z, y, x]) => Some([z, y, x]),
+        Some(v) => anyhow::bail!("--profile-at needs three numbers Z,Y,X (µm), got {v:?}"),
+    };
     let rec = reconstruct(&args.acq_dir, &opts, &g.job)
         .with_context(|| format!("reconstructing {}", args.acq_dir.display()))?;
     let params = serde_json::json!({
@@ -87,7 +96,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         "tv_iter": args.tv_iter, "tv_lambda": args.tv_lambda, "tv_ridge": args.tv_ridge,
         "tv_z_weight": args.tv_z_weight, "tv_mean_ridge": args.tv_mean_ridge,
     });
-    let files = write_outputs(&rec, &args.acq_dir, &args.out, params)
+    let files = write_outputs(&rec, &args.acq_dir, &args.out, params, at)
         .with_context(|| format!("writing {}", args.out.display()))?;
     for w in &rec.warnings {
         tracing::warn!("{w}");

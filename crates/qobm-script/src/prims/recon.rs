@@ -74,12 +74,13 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         PrimitiveSpec::new(
             "reconstruct",
             "reconstruct(acq_dir: String, out_dir: String, opts?: Map) -> Volume",
-            "acquisition folder → Δn (returned) + dn.tif, ri.tif, previews, entropy.csv, provenance.json in out_dir",
+            "acquisition folder → Δn (returned) + dn.tif, ri.tif, previews, entropy.csv, Δn line profiles, provenance.json in out_dir",
         )
         .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv", "stack2d"]), "deconvolution method").default("tikhonov"))
         .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
         .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero"))
-        .option(OptionSpec::new("pad_z", OptType::Int, "planes added along z against wrap-around (0: the periodic model, measured best)").default(0)),
+        .option(OptionSpec::new("pad_z", OptType::Int, "planes added along z against wrap-around (0: the periodic model, measured best)").default(0))
+        .option(OptionSpec::new("profile_at_um", OptType::Vec3, "point [z, y, x] µm the Δn line profiles pass through (default: the largest |Δn|)")),
     ));
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn(
@@ -278,7 +279,11 @@ fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) 
         "tv_lambda": opts.tv.lambda, "tv_ridge": opts.tv.ridge, "tv_z_weight": opts.tv.z_weight,
         "tv_mean_ridge": opts.tv.mean_ridge,
     });
-    let files = write_outputs(&rec, acq_dir, Path::new(out), params).map_err(|e| rust_err(&e))?;
+    let at = o
+        .floats("profile_at_um")
+        .and_then(|v| <[f64; 3]>::try_from(v).ok());
+    let files =
+        write_outputs(&rec, acq_dir, Path::new(out), params, at).map_err(|e| rust_err(&e))?;
     for f in files {
         if let Err(e) = ctx.provenance().output_file(&f) {
             tracing::warn!("provenance: cannot hash {}: {e}", f.display());
