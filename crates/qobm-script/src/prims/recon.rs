@@ -10,7 +10,7 @@ use rhai::{Array, Engine, ImmutableString, Map};
 
 use super::optics::OtfRef;
 use crate::registry::{OptType, OptionSpec, PrimitiveSpec, Registry, RhaiResult};
-use crate::values::{rust_err, script_err, Vol};
+use crate::values::{rust_err, script_err, CVol, Vol};
 use crate::Ctx;
 
 /// Registers `subtract`, `deconvolve`, `to_ri` and `reconstruct`.
@@ -23,7 +23,8 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         )
         .option(OptionSpec::new("offset_adu", OptType::Float, "camera offset subtracted first").default(0.0).unit("ADU"))
         .option(OptionSpec::new("mode", OptType::Choice(&["normalized", "difference"]), "normalised or raw difference").default("normalized"))
-        .option(OptionSpec::new("threshold", OptType::Float, "mask pixels with a + b at or below this").default(0.0).unit("ADU")),
+        .option(OptionSpec::new("threshold", OptType::Float, "mask pixels with a + b at or below this").default(0.0).unit("ADU"))
+        .option(OptionSpec::new("flat", OptType::Any("Volume"), "flat field dividing both frames after the offset: [1, ny, nx] (every plane) or the stacks' shape; pixels where it is <= 0 are masked")),
     );
     let s = spec.clone();
     engine.register_fn("subtract", move |a: Vol, b: Vol, m: Map| {
@@ -38,7 +39,9 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
             "deconvolve(stacks: [Volume], otfs: [Otf], opts?: Map) -> Volume",
             "normalised-difference stacks + their pair OTFs → Δn or V (Tikhonov, seed Eq. 17, or TV-ADMM)",
         )
-        .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv"]), "deconvolution method").default("tikhonov"))
+        .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv", "stack2d"]), "deconvolution method (stack2d: otfs are otf2d CVolumes, needs slice_um and wavelength_um)").default("tikhonov"))
+        .option(OptionSpec::new("slice_um", OptType::Float, "stack2d: slice thickness Δz of seed Eq. 3 (effective_slice(otfs3d) gives the OTF-calibrated one)").unit("µm"))
+        .option(OptionSpec::new("wavelength_um", OptType::Float, "stack2d: vacuum wavelength (phase → Δn)").unit("µm"))
         .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
         .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero")),
     ));
@@ -70,6 +73,26 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     );
     engine.register_fn("to_ri", move |x: Vol, m: Map| to_ri(&spec, &x, m));
 
+    reg.add(PrimitiveSpec::new(
+        "effective_slice",
+        "effective_slice(otfs: [Otf]) -> float",
+        "stack2d's slice thickness Δz (µm, seed Eq. 3) calibrated from 3D OTFs on the stack's own z grid (pad_z: 0): dz · T(q⊥, q_z = 0) / mean_qz T, least squares",
+    ));
+    engine.register_fn("effective_slice", move |otfs: Array| -> RhaiResult<f64> {
+        let otfs: Vec<OtfRef> = cast_all(otfs, "effective_slice", "otfs", "an Otf")?;
+        let Some(first) = otfs.first() else {
+            return Err(script_err("effective_slice: no OTF given"));
+        };
+        if let Some((i, t)) = otfs.iter().enumerate().find(|(_, t)| t.pad[0] != t.input_shape[0]) {
+            return Err(script_err(format!(
+                "effective_slice: otfs[{i}] is padded along z ({} planes for {}): compute it with pad_z: 0",
+                t.pad[0], t.input_shape[0]
+            )));
+        }
+        let views: Vec<_> = otfs.iter().map(|t| t.data.view()).collect();
+        qobm_recon::effective_slice_um(&views, first.grid.voxel_um()[0]).map_err(|e| rust_err(&e))
+    });
+
     let spec = reg.add(tv_option_specs(
         PrimitiveSpec::new(
             "reconstruct",
@@ -100,7 +123,7 @@ fn subtract(spec: &PrimitiveSpec, a: &Vol, b: &Vol, m: Option<Map>) -> RhaiResul
     let opts = SubtractOptions {
         offset_adu: o.f64("offset_adu")? as f32,
         mode,
-        flat: None,
+        flat: o.cast::<Vol>("flat")?,
         threshold: o.f64("threshold")? as f32,
     };
     qobm_recon::subtract(a, b, &opts).map_err(|e| rust_err(&e))
@@ -118,6 +141,24 @@ fn to_ri(spec: &PrimitiveSpec, x: &Vol, m: Map) -> RhaiResult<Vol> {
         Quantity::Dn
     };
     qobm_recon::to_ri(x, q, &optics).map_err(|e| rust_err(&e))
+}
+
+/// The elements of a script array as `T`; an element of another type is an error
+/// `<who>: <what>[i] is <type>, not <expected>`.
+fn cast_all<T: Clone + Send + Sync + 'static>(
+    a: Array,
+    who: &str,
+    what: &str,
+    expected: &str,
+) -> RhaiResult<Vec<T>> {
+    a.into_iter()
+        .enumerate()
+        .map(|(i, v)| {
+            let t = v.type_name();
+            v.try_cast::<T>()
+                .ok_or_else(|| script_err(format!("{who}: {what}[{i}] is {t}, not {expected}")))
+        })
+        .collect()
 }
 
 /// The TV options shared by `deconvolve` and `reconstruct`.
@@ -209,24 +250,11 @@ fn deconvolve(
 ) -> RhaiResult<Vol> {
     let o = spec.parse(m)?;
     let (alpha, pad, iters) = solver_options("deconvolve", &o)?;
-    let stacks: Vec<Vol> = stacks
-        .into_iter()
-        .enumerate()
-        .map(|(i, v)| {
-            let t = v.type_name();
-            v.try_cast::<Vol>()
-                .ok_or_else(|| script_err(format!("deconvolve: stacks[{i}] is {t}, not a Volume")))
-        })
-        .collect::<RhaiResult<_>>()?;
-    let otfs: Vec<OtfRef> = otfs
-        .into_iter()
-        .enumerate()
-        .map(|(i, v)| {
-            let t = v.type_name();
-            v.try_cast::<OtfRef>()
-                .ok_or_else(|| script_err(format!("deconvolve: otfs[{i}] is {t}, not an Otf")))
-        })
-        .collect::<RhaiResult<_>>()?;
+    let stacks: Vec<Vol> = cast_all(stacks, "deconvolve", "stacks", "a Volume")?;
+    if o.str("method")? == "stack2d" {
+        return deconvolve_stack2d(&o, ctx, &stacks, otfs, alpha);
+    }
+    let otfs: Vec<OtfRef> = cast_all(otfs, "deconvolve", "otfs", "an Otf")?;
     if stacks.is_empty() || stacks.len() != otfs.len() {
         return Err(script_err(format!(
             "deconvolve: {} stacks and {} OTFs: give one OTF per stack (at least one)",
@@ -252,6 +280,50 @@ fn deconvolve(
         plan.solve(&data, alpha, &job).map_err(|e| rust_err(&e))?.0
     };
     Vol::new(grid, x).map_err(|e| rust_err(&e))
+}
+
+/// `deconvolve(..., #{ method: "stack2d" })`: every plane with the 2D OTFs (`otf2d`
+/// CVolumes, one plane each), phase → Δn with `slice_um` (seed Eq. 3).
+fn deconvolve_stack2d(
+    o: &crate::registry::Opts,
+    ctx: &Ctx,
+    stacks: &[Vol],
+    otfs: Array,
+    alpha: Alpha,
+) -> RhaiResult<Vol> {
+    let t2: Vec<CVol> = cast_all(otfs, "deconvolve (stack2d)", "otfs", "a CVolume from otf2d")?;
+    if stacks.is_empty() || stacks.len() != t2.len() {
+        return Err(script_err(format!(
+            "deconvolve (stack2d): {} stacks and {} 2D OTFs: give one per stack (at least one)",
+            stacks.len(),
+            t2.len()
+        )));
+    }
+    if let Some((i, t)) = t2.iter().enumerate().find(|(_, t)| t.shape()[0] != 1) {
+        return Err(script_err(format!(
+            "deconvolve (stack2d): otfs[{i}] has {} planes: a 2D OTF (otf2d) has one",
+            t.shape()[0]
+        )));
+    }
+    let need = |k: &str| {
+        o.opt_f64(k)
+            .ok_or_else(|| script_err(format!("deconvolve (stack2d): option {k} is required")))
+    };
+    let (slice, wl) = (need("slice_um")?, need("wavelength_um")?);
+    if !(wl.is_finite() && wl > 0.0) {
+        return Err(script_err(format!(
+            "deconvolve (stack2d): wavelength_um = {wl}: must be finite and > 0"
+        )));
+    }
+    let views: Vec<_> = t2
+        .iter()
+        .map(|t| t.view().index_axis_move(ndarray::Axis(0), 0))
+        .collect();
+    let data: Vec<_> = stacks.iter().map(|v| v.view()).collect();
+    let k0 = 2.0 * std::f64::consts::PI / wl;
+    let (x, _) = qobm_recon::stack2d(&data, &views, alpha, k0, slice, &ctx.job())
+        .map_err(|e| rust_err(&e))?;
+    Vol::new(*stacks[0].grid(), x).map_err(|e| rust_err(&e))
 }
 
 fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) -> RhaiResult<Vol> {
