@@ -110,6 +110,30 @@ fn simulate_then_reconstruct_through_the_cli() {
     let o = run("tv_mean_ridge: -1.0");
     assert_eq!(code(&o), 1);
     assert!(stderr(&o).contains("mean_ridge"), "{}", stderr(&o));
+
+    // --flat: a missing file is exit 1 naming the option; a flat of the wrong lateral size
+    // is exit 1 naming the flat field.
+    let recon_with_flat = |flat: &std::path::Path| {
+        qobm(&[
+            "-q",
+            "reconstruct",
+            &acq.display().to_string(),
+            "--out",
+            &tmp.path().join("recon-flat").display().to_string(),
+            "--flat",
+            &flat.display().to_string(),
+        ])
+    };
+    let o = recon_with_flat(&tmp.path().join("no-such-flat.tif"));
+    assert_eq!(code(&o), 1);
+    assert!(stderr(&o).contains("--flat"), "{}", stderr(&o));
+    let small = tmp.path().join("small-flat.tif");
+    let g = qobm_core::Grid::new([1, 5, 7], [1.0, 0.1, 0.1]).unwrap();
+    let v = qobm_core::Volume::new(g, ndarray::Array3::from_elem((1, 5, 7), 1.0f32)).unwrap();
+    qobm_core::tiff::write_f32(&small, &v).unwrap();
+    let o = recon_with_flat(&small);
+    assert_eq!(code(&o), 1);
+    assert!(stderr(&o).to_lowercase().contains("flat"), "{}", stderr(&o));
 }
 
 #[test]

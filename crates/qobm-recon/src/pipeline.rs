@@ -62,6 +62,10 @@ pub struct ReconOptions {
     /// Slice thickness for stack2d (µm); `None` = calibrated from the 3D OTF
     /// ([`crate::effective_slice_um`]; the focus step would overestimate Δn ≈ 5×).
     pub dz_slice_um: Option<f64>,
+    /// Flat field dividing every LED frame after the camera offset (shape `[1, ny, nx]` or
+    /// the stacks' shape; pixels where it is ≤ 0 are masked and counted), e.g. the mean of
+    /// frames of a uniform target. `None`: no flat-field correction.
+    pub flat: Option<Volume<f32>>,
     /// On-disk OTF cache (`None` = compute every time).
     pub cache: Option<OtfCache>,
     /// Planes the OTF adds along z ([`OtfOptions::pad_z`]). Default `Some(0)`: the OTF lives
@@ -82,6 +86,7 @@ impl Default for ReconOptions {
             pad: PadMode::Zero,
             tv: TvOptions::default(),
             dz_slice_um: None,
+            flat: None,
             cache: OtfCache::from_env(),
             otf_pad_z: Some(0),
         }
@@ -185,7 +190,11 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
                 .map(|p| p.display().to_string())
                 .unwrap_or_default(),
         );
-        let d = subtract(&a, &b, &SubtractOptions::default())?;
+        let so = SubtractOptions {
+            flat: opts.flat.clone(),
+            ..Default::default()
+        };
+        let d = subtract(&a, &b, &so)?;
         let masked = d.meta().get("masked_pixels").cloned().unwrap_or_default();
         if masked != "0" {
             warnings.push(format!(

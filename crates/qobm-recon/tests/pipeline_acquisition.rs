@@ -196,5 +196,32 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
     assert_eq!(r8.dn.shape(), rec.dn.shape());
     assert!(r8.dn.view().iter().all(|v| v.is_finite()));
     assert_ne!(r8.dn.view(), rec.dn.view());
+
+    // A flat field reaches the subtraction: where it is 0 the differences are masked (and
+    // counted in a warning), elsewhere a uniform flat leaves them unchanged.
+    let fg = Grid::new([1, 32, 32], grid.voxel_um()).unwrap();
+    let flat =
+        ndarray::Array3::from_shape_fn((1, 32, 32), |(_, _, x)| if x < 8 { 0.0 } else { 2.0 });
+    let o = ReconOptions {
+        cache: None,
+        flat: Some(Volume::new(fg, flat).unwrap()),
+        ..Default::default()
+    };
+    let rf = reconstruct(&dir, &o, &Job::silent()).unwrap();
+    assert!(
+        rf.warnings.iter().any(|w| w.contains("masked")),
+        "{:?}",
+        rf.warnings
+    );
+    for ((az, f), (az0, p)) in rf.differences.iter().zip(rec.differences.iter()) {
+        assert_eq!(az, az0);
+        for ((z, y, x), v) in f.view().indexed_iter() {
+            if x < 8 {
+                assert_eq!(*v, 0.0);
+            } else {
+                assert!((v - p.view()[[z, y, x]]).abs() < 1e-6);
+            }
+        }
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -36,6 +36,10 @@ pub struct Args {
     /// voxel 0 (default: the voxel of largest |Δn|).
     #[arg(long, value_delimiter = ',', value_name = "Z,Y,X")]
     pub profile_at: Option<Vec<f64>>,
+    /// Flat-field TIFF dividing every LED frame after the camera offset (one plane, or the
+    /// stacks' shape; pixels where it is <= 0 are masked).
+    #[arg(long)]
+    pub flat: Option<PathBuf>,
     /// TV: iteration cap.
     #[arg(long, default_value_t = TvOptions::default().max_iter)]
     pub tv_iter: usize,
@@ -69,8 +73,16 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         "reflect" => PadMode::Reflect,
         s => anyhow::bail!("--pad {s}: expected zero or reflect"),
     };
+    let flat = match &args.flat {
+        Some(p) => Some(
+            qobm_core::tiff::read_volume(p)
+                .with_context(|| format!("--flat {}: reading the flat field", p.display()))?,
+        ),
+        None => None,
+    };
     let opts = ReconOptions {
         method,
+        flat,
         alpha: args.alpha_rel.map_or(alpha, Alpha::Relative),
         pad,
         otf_pad_z: Some(args.pad_z),
@@ -93,6 +105,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         .with_context(|| format!("reconstructing {}", args.acq_dir.display()))?;
     let params = serde_json::json!({
         "method": args.method, "alpha": args.alpha, "alpha_rel": args.alpha_rel, "pad": args.pad, "pad_z": args.pad_z,
+        "flat": args.flat.as_ref().map(|p| p.display().to_string()),
         "tv_iter": args.tv_iter, "tv_lambda": args.tv_lambda, "tv_ridge": args.tv_ridge,
         "tv_z_weight": args.tv_z_weight, "tv_mean_ridge": args.tv_mean_ridge,
     });

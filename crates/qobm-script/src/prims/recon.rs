@@ -103,6 +103,7 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
         .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero"))
         .option(OptionSpec::new("pad_z", OptType::Int, "planes added along z against wrap-around (0: the periodic model, measured best)").default(0))
+        .option(OptionSpec::new("flat", OptType::Any("Volume"), "flat field dividing every LED frame after the camera offset ([1, ny, nx] or the stacks' shape)"))
         .option(OptionSpec::new("profile_at_um", OptType::Vec3, "point [z, y, x] µm the Δn line profiles pass through (default: the largest |Δn|)")),
     ));
     let (s, c) = (spec.clone(), ctx.clone());
@@ -342,6 +343,7 @@ fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) 
         pad,
         tv: tv_options(&o, iters)?,
         otf_pad_z: Some(pad_z),
+        flat: o.cast::<Vol>("flat")?,
         ..Default::default()
     };
     let acq_dir = Path::new(acq);
