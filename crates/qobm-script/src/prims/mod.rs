@@ -50,6 +50,7 @@ use crate::{Ctx, Registry};
 
 pub mod core;
 pub mod mc;
+pub mod metrics;
 pub mod optics;
 pub mod recon;
 pub mod sim;
@@ -64,6 +65,7 @@ pub const MODULES: &[(&str, RegisterFn)] = &[
     ("sim", sim::register),
     ("mc", mc::register),
     ("recon", recon::register),
+    ("metrics", metrics::register),
 ];
 
 /// Registers every module's primitives into `engine` and `reg`.

@@ -264,6 +264,20 @@ fn deconvolve(
         )));
     }
     let grid = *stacks[0].grid();
+    if let Some(t) = otfs.iter().find(|t| t.pad[0] > grid.shape()[0]) {
+        tracing::warn!(
+            "deconvolve: the OTF has {} z planes for stacks of {}: the added planes are fitted \
+             as measured {} planes, which biases Δn (BENCHMARKS \"z padding\"); otf3d(..., \
+             #{{ pad_z: 0 }}) puts the OTF on the stacks' own z grid",
+            t.pad[0],
+            grid.shape()[0],
+            if pad == qobm_core::fft::PadMode::Reflect {
+                "mirrored"
+            } else {
+                "zero"
+            }
+        );
+    }
     let views: Vec<_> = otfs.iter().map(|t| t.data.view()).collect();
     let plan = TikhonovPlan::new(&views, grid.shape(), pad).map_err(|e| rust_err(&e))?;
     let data: Vec<_> = stacks.iter().map(|v| v.view()).collect();
