@@ -298,11 +298,20 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             let mut s = t.elapsed().as_secs_f64();
             if default {
                 profiles.push(("tv", lp(&r.x)?));
-                // the cost ratio of record: median of 3 like the Tikhonov solves
-                s = median_secs(3, || Ok(tv(&plan, &views, &o, &job).map(|_| ())?))?;
+                // The cost ratio: 5 repeats, each a GCV Tikhonov solve timed right before a
+                // TV run, the median of the per-repeat ratios (a solve takes milliseconds at
+                // this size, so load changes between separate medians move the ratio).
+                let (mut tt, mut ratios) = (Vec::new(), Vec::new());
+                for _ in 0..5 {
+                    let a = median_secs(1, || Ok(plan.solve(&views, Alpha::Gcv, &job).map(|_| ())?))?;
+                    let b = median_secs(1, || Ok(tv(&plan, &views, &o, &job).map(|_| ())?))?;
+                    tt.push(b);
+                    ratios.push(b / a);
+                }
+                s = super::bench_tikhonov::stats(tt)[0];
+                let [rm, rmin, rmax] = super::bench_tikhonov::stats(ratios);
                 notes.push(format!(
-                    "{name}: TV default ({it} it) {s:.3} s = {:.0}× the GCV Tikhonov solve ({t_gcv:.3} s)",
-                    s / t_gcv
+                    "{name}: TV default ({it} it) {s:.3} s = {rm:.0}× a GCV Tikhonov solve (median of 5 back-to-back pairs, range {rmin:.0}–{rmax:.0}×; median solve {t_gcv:.3} s)"
                 ));
             }
             rows.push(Row {
