@@ -10,8 +10,9 @@
 //!
 //! Splitting: z₁ = ∇_w x, z₂ = x. Each iteration costs one real-to-complex forward and one
 //! inverse 3D FFT (≈ 1 complex FFT), the diagonal Fourier step and two real-space passes
-//! (row-wise neighbour indexing, no per-voxel division): the first reads only z − u
-//! (4 floats per voxel), the second updates z − u and u (8).
+//! (row-wise neighbour indexing): the state is the pre-shrink v = (∇x + u₁, x + u₂), 4
+//! floats per voxel, from which z = (shrink, Π)(v) and u = v − z are recomputed — the first
+//! pass rebuilds z − u plane by plane for the divergence, the second updates v.
 
 use ndarray::{Array3, ArrayView3};
 use rayon::prelude::*;
@@ -136,7 +137,7 @@ pub struct TvResult {
 /// TV-ADMM deconvolution (see the module docs), warm-started from Tikhonov with
 /// `opts.warm_alpha`, stopping when the relative change drops below `opts.tol`.
 /// Logs the objective per iteration (tracing, debug level), reports progress per
-/// iteration and honours cancellation. Allocates ≈ 53 bytes per padded voxel beyond the plan
+/// iteration and honours cancellation. Allocates ≈ 37 bytes per padded voxel beyond the plan
 /// and the data (peak RSS, `qobm bench tikhonov --tv` at 64×512×512).
 pub fn tv(
     plan: &TikhonovPlan,
@@ -218,7 +219,7 @@ type AdmmOut = (Array3<f32>, Vec<f64>, Vec<f64>, bool, f64);
 fn admm(
     plan: &TikhonovPlan,
     sp: &Spectra,
-    mut x: Array3<f32>,
+    x: Array3<f32>,
     opts: &TvOptions,
     job: &Job,
 ) -> Result<AdmmOut> {
@@ -254,25 +255,15 @@ fn admm(
             .collect()
     };
     let (lz, ly, lx) = (sym(pz, w[0]), sym(py, w[1]), sym(px, w[2]));
-    // State per voxel, two arrays of 4 floats: `qa` = (z₁ − u₁ (3), z₂ − u₂), all that step 1
-    // reads, and `ub` = (u₁ (3), u₂). Start: z₁ = ∇x₀, z₂ = Π(x₀), u = 0.
+    // State per voxel, 4 floats: the pre-shrink values v = (∇x + u₁ (3), x + u₂) of the last
+    // step 3. z = (shrink(v₁..₃), Π(v₄)) and u = v − z follow from it, so z and u are
+    // recomputed where needed instead of stored (16 instead of 32 bytes per voxel, the same
+    // f32 operations, so the same iterates). Before the first step 3 the state is the start
+    // z₁ = ∇x₀, z₂ = Π(x₀), u = 0, which step 1 and step 3 build from x₀ themselves.
     let sh = [pz, py, px];
     let wf = w.map(|v| v as f32);
-    let xs = std_slice(&mut x);
-    let mut qa = vec![0f32; 4 * n];
-    let mut ub = vec![0f32; 4 * n];
-    {
-        let xr: &[f32] = xs;
-        qa.par_chunks_mut(4 * plane)
-            .enumerate()
-            .for_each(|(z, st)| {
-                for_grad_plane(xr, z, sh, wf, |j, g, _| {
-                    let s = &mut st[4 * j..4 * j + 4];
-                    s[..3].copy_from_slice(&g);
-                    s[3] = project(xr[z * plane + j], opts.constraint);
-                });
-            });
-    }
+    let tau = (lam / rho1) as f32;
+    let mut state = vec![0f32; 4 * n];
     // `r` (step 1's right-hand side) is free once transformed: it then keeps x_k while the
     // inverse transform writes x_{k+1}, so no separate copy of the previous iterate.
     let mut r = Array3::<f32>::zeros((pz, py, px));
@@ -303,16 +294,47 @@ fn admm(
     let mut x = x;
     for it in 0..opts.max_iter {
         job.check()?;
-        // 1. r = ρ₁ ∇ᵀ(z₁ − u₁) + ρ₂ (z₂ − u₂)
+        // 1. r = ρ₁ ∇ᵀ(z₁ − u₁) + ρ₂ (z₂ − u₂), with z − u of planes z and z − 1 rebuilt into
+        //    per-thread plane buffers
         {
-            let st: &[f32] = &qa;
+            let first = it == 0;
+            let (st, x0): (&[f32], &[f32]) = (&state, x.as_slice().unwrap_or(&[]));
             let (r1, r2) = (rho1 as f32, rho2 as f32);
+            let fill = |zp: usize, q: &mut [f32]| {
+                if first {
+                    for_grad_plane(x0, zp, sh, wf, |j, g, _| {
+                        q[4 * j..4 * j + 3].copy_from_slice(&g);
+                        q[4 * j + 3] = project(x0[zp * plane + j], opts.constraint);
+                    });
+                } else {
+                    let vs = &st[4 * zp * plane..4 * (zp + 1) * plane];
+                    for (qv, v) in q.chunks_exact_mut(4).zip(vs.chunks_exact(4)) {
+                        let (zz, z2) = (
+                            shrink([v[0], v[1], v[2]], tau, opts.isotropic),
+                            project(v[3], opts.constraint),
+                        );
+                        for a in 0..3 {
+                            let u = v[a] - zz[a];
+                            qv[a] = zz[a] - u;
+                        }
+                        let u3 = v[3] - z2;
+                        qv[3] = z2 - u3;
+                    }
+                }
+            };
             std_slice(&mut r)
                 .par_chunks_mut(plane)
                 .enumerate()
-                .for_each(|(z, rp)| {
-                    for_div_plane(st, z, sh, wf, |j, div, pos| rp[j] = r1 * div + r2 * pos);
-                });
+                .for_each_init(
+                    || (vec![0f32; 4 * plane], vec![0f32; 4 * plane]),
+                    |(cur, prev), (z, rp)| {
+                        fill(z, cur);
+                        fill((z + pz - 1) % pz, prev);
+                        div_plane(cur, prev, [py, px], wf, |j, div, pos| {
+                            rp[j] = r1 * div + r2 * pos
+                        });
+                    },
+                );
         }
         // 2. data step, diagonal in Fourier space (one z plane of the half-spectrum per task)
         let bs = sp.b.as_slice().unwrap_or(&[]);
@@ -346,34 +368,40 @@ fn admm(
         fft::irfft3_into(&mut spec, &mut x);
         let xs: &[f32] = x.as_slice().unwrap_or(&[]);
         let xp: &[f32] = r.as_slice().unwrap_or(&[]);
-        // 3. z₁ = shrink(∇x + u₁), z₂ = Π(x + u₂), dual updates, TV(x), change
-        let tau = (lam / rho1) as f32;
-        let parts: Vec<[f64; 5]> = qa
+        // 3. v = (∇x + u₁, x + u₂) with u from the previous v (the z-update and the dual
+        //    update of scaled ADMM, z and u implied by v), TV(x), change
+        let first = it == 0;
+        let parts: Vec<[f64; 5]> = state
             .par_chunks_mut(4 * plane)
-            .zip(ub.par_chunks_mut(4 * plane))
             .enumerate()
-            .map(|(z, (qp, up))| {
+            .map(|(z, vp)| {
                 // f32 sums per row, f64 across rows (deterministic: fixed order)
                 let mut acc = [0f64; 5];
                 let mut row = [0f32; 5];
                 for_grad_plane(xs, z, sh, wf, |j, g, last| {
                     let i = z * plane + j;
-                    let (q, u) = (&mut qp[4 * j..4 * j + 4], &mut up[4 * j..4 * j + 4]);
+                    let v = &mut vp[4 * j..4 * j + 4];
                     row[0] += if opts.isotropic {
                         (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt()
                     } else {
                         g[0].abs() + g[1].abs() + g[2].abs()
                     };
-                    let v = [g[0] + u[0], g[1] + u[1], g[2] + u[2]];
-                    let zz = shrink(v, tau, opts.isotropic);
+                    // u = v − z of the previous step 3 (0 at the start)
+                    let u = if first {
+                        [0f32; 4]
+                    } else {
+                        let zz = shrink([v[0], v[1], v[2]], tau, opts.isotropic);
+                        [
+                            v[0] - zz[0],
+                            v[1] - zz[1],
+                            v[2] - zz[2],
+                            v[3] - project(v[3], opts.constraint),
+                        ]
+                    };
                     for a in 0..3 {
-                        u[a] = v[a] - zz[a];
-                        q[a] = zz[a] - u[a];
+                        v[a] = g[a] + u[a];
                     }
-                    let t = xs[i] + u[3];
-                    let z2 = project(t, opts.constraint);
-                    u[3] = t - z2;
-                    q[3] = z2 - u[3];
+                    v[3] = xs[i] + u[3];
                     let d = xs[i] - xp[i];
                     row[1] += d * d;
                     row[2] += xp[i] * xp[i];
@@ -489,28 +517,26 @@ fn for_grad_plane(
     }
 }
 
-/// Calls `f(j, div, pos)` for every voxel `j` of plane `z` with div = ∇_wᵀ(z₁ − u₁) =
-/// Σ_a w_a (g_a[i − e_a] − g_a[i]) and pos = z₂ − u₂, from `qa` (4 floats per voxel).
+/// Calls `f(j, div, pos)` for every voxel `j` of a plane with div = ∇_wᵀ(z₁ − u₁) =
+/// Σ_a w_a (g_a[i − e_a] − g_a[i]) and pos = z₂ − u₂, from the plane's z − u (`cur`, 4
+/// floats per voxel) and the previous plane's (`prev`, periodic), `[ny, nx]` per plane.
 #[inline]
-fn for_div_plane(
-    st: &[f32],
-    z: usize,
-    [nz, ny, nx]: [usize; 3],
+fn div_plane(
+    cur: &[f32],
+    prev: &[f32],
+    [ny, nx]: [usize; 2],
     w: [f32; 3],
     mut f: impl FnMut(usize, f32, f32),
 ) {
-    let plane = ny * nx;
-    let (o, om) = (z * plane, ((z + nz - 1) % nz) * plane);
-    let g = |j: usize, a: usize| st[4 * j + a];
     for y in 0..ny {
-        let (r, rym, rzm) = (o + y * nx, o + ((y + ny - 1) % ny) * nx, om + y * nx);
+        let (r, rym) = (y * nx, ((y + ny - 1) % ny) * nx);
         for xi in 0..nx {
             let i = r + xi;
             let xm = if xi == 0 { nx - 1 } else { xi - 1 };
-            let div = w[0] * (g(rzm + xi, 0) - g(i, 0))
-                + w[1] * (g(rym + xi, 1) - g(i, 1))
-                + w[2] * (g(r + xm, 2) - g(i, 2));
-            f(y * nx + xi, div, st[4 * i + 3]);
+            let div = w[0] * (prev[4 * i] - cur[4 * i])
+                + w[1] * (cur[4 * (rym + xi) + 1] - cur[4 * i + 1])
+                + w[2] * (cur[4 * (r + xm) + 2] - cur[4 * i + 2]);
+            f(i, div, cur[4 * i + 3]);
         }
     }
 }
@@ -554,7 +580,14 @@ mod tests {
             for_grad_plane(x, z, sh, w, |j, gv, _| {
                 g[3 * (z * plane + j)..3 * (z * plane + j) + 3].copy_from_slice(&gv)
             });
-            for_div_plane(q, z, sh, w, |j, dv, _| d[z * plane + j] = dv);
+            let prev = ((z + sh[0] - 1) % sh[0]) * plane;
+            div_plane(
+                &q[4 * z * plane..4 * (z + 1) * plane],
+                &q[4 * prev..4 * (prev + plane)],
+                [sh[1], sh[2]],
+                w,
+                |j, dv, _| d[z * plane + j] = dv,
+            );
         }
         (g, d)
     }
