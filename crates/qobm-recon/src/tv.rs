@@ -77,7 +77,8 @@ pub struct TvOptions {
     /// every axis). The data leave the missing cone free, and for a fixed projected path TV
     /// is lowest for an axially *stretched* object (its top and bottom faces shrink as the
     /// height grows, the sides do not change), so the z weight sets the axial spread: on the
-    /// 3 µm bench bead (40 planes, λ 6e-6, 20 it) z weights 3.3 / 1 / 0.4 / 0.13 give core
+    /// 3 µm bench bead (40 planes, λ 6e-6, 20 it, before the plane-mean ridge and
+    /// over-relaxation) z weights 3.3 / 1 / 0.4 / 0.13 give core
     /// Δn −22 / −7 / +4 / +10 % and FWHM_z/true 1.29 / 1.05 / 0.91 / 0.83. The weight that
     /// lands a bead's core on truth depends on the stack depth and the bead (BENCHMARKS "TV z
     /// weight"), so it is a knob, not a calibration.
@@ -87,12 +88,19 @@ pub struct TvOptions {
     /// either). Without it the sign constraint lifts every plane by its clipped noise and the
     /// projected path of a bead grows with the number of empty planes; unlike `ridge` it
     /// leaves every frequency the data see alone. Default 1e-3: it acts at a rate
-    /// ≈ m/(m + ρ) per iteration (9 % at ρ = 0.01). On the bench beads (20 it) it takes
+    /// ≈ m/(m + ρ) per iteration (9 % at ρ = 0.01). On the bench beads (20 it, plain ADMM) it takes
     /// TV's projected-path error from +6.1 / +7.7 / +11.3 % to +0.7 / −0.5 / +3.0 % on 40
     /// planes, from +8.4 / +12.5 / +26.5 % to +3.4 / +3.8 / +10.6 % on 64, lowers the RMSE in
     /// all six cases and moves core Δn by ≤ 3.5 points; 1e-2 also pulls down the beads' own
     /// plane means (6 µm core −25 %).
     pub mean_ridge: f64,
+    /// Over-relaxation α of the z- and u-updates (∇x and x replaced by α·(∇x, x) +
+    /// (1 − α)·z of the previous iteration; Eckstein–Bertsekas), in (0, 2); 1 is plain ADMM.
+    /// Default 1.5: on the six bench scenes (3 beads × 40 and 64 planes, λ 6e-6, 20 it) it
+    /// lowers the objective reached in every case, and the rel. RMSE from 0.328 / 0.280 /
+    /// 0.464 to 0.301 / 0.254 / 0.446 (40 planes) and from 0.436 / 0.359 / 0.526 to 0.405 /
+    /// 0.330 / 0.513 (64). The first iteration is not relaxed.
+    pub relax: f64,
 }
 
 impl Default for TvOptions {
@@ -109,6 +117,7 @@ impl Default for TvOptions {
             ridge: 5e-5,
             z_weight: 1.0,
             mean_ridge: 1e-3,
+            relax: 1.5,
         }
     }
 }
@@ -178,6 +187,13 @@ pub fn tv(
             "mean_ridge",
             opts.mean_ridge,
             "must be finite and >= 0",
+        ));
+    }
+    if !(opts.relax.is_finite() && opts.relax > 0.0 && opts.relax < 2.0) {
+        return Err(ReconError::invalid(
+            "relax",
+            opts.relax,
+            "must be in (0, 2) (1 = no over-relaxation)",
         ));
     }
     if !(opts.z_weight.is_finite() && opts.z_weight >= 0.0) {
@@ -263,6 +279,7 @@ fn admm(
     let sh = [pz, py, px];
     let wf = w.map(|v| v as f32);
     let tau = (lam / rho1) as f32;
+    let relax = opts.relax as f32;
     let mut state = vec![0f32; 4 * n];
     // `r` (step 1's right-hand side) is free once transformed: it then keeps x_k while the
     // inverse transform writes x_{k+1}, so no separate copy of the previous iterate.
@@ -387,21 +404,25 @@ fn admm(
                         g[0].abs() + g[1].abs() + g[2].abs()
                     };
                     // u = v − z of the previous step 3 (0 at the start)
-                    let u = if first {
-                        [0f32; 4]
+                    if first {
+                        v[..3].copy_from_slice(&g);
+                        v[3] = xs[i];
                     } else {
                         let zz = shrink([v[0], v[1], v[2]], tau, opts.isotropic);
-                        [
-                            v[0] - zz[0],
-                            v[1] - zz[1],
-                            v[2] - zz[2],
-                            v[3] - project(v[3], opts.constraint),
-                        ]
-                    };
-                    for a in 0..3 {
-                        v[a] = g[a] + u[a];
+                        let z2 = project(v[3], opts.constraint);
+                        let u = [v[0] - zz[0], v[1] - zz[1], v[2] - zz[2], v[3] - z2];
+                        if relax == 1.0 {
+                            for a in 0..3 {
+                                v[a] = g[a] + u[a];
+                            }
+                            v[3] = xs[i] + u[3];
+                        } else {
+                            for a in 0..3 {
+                                v[a] = relax * g[a] + (1.0 - relax) * zz[a] + u[a];
+                            }
+                            v[3] = relax * xs[i] + (1.0 - relax) * z2 + u[3];
+                        }
                     }
-                    v[3] = xs[i] + u[3];
                     let d = xs[i] - xp[i];
                     row[1] += d * d;
                     row[2] += xp[i] * xp[i];

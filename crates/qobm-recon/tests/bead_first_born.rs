@@ -214,6 +214,49 @@ fn tv_mean_ridge_removes_the_clipped_noise_from_the_plane_means() {
     assert!(e.contains("mean_ridge"), "{e}");
 }
 
+/// Over-relaxation speeds ADMM up: after the same number of iterations the objective is
+/// lower with the default α = 1.5 than with plain ADMM (α = 1), and both approach the
+/// 400-iteration value. α outside (0, 2) is an error naming the field.
+#[test]
+fn tv_over_relaxation_reaches_a_lower_objective_in_as_many_iterations() {
+    let s = scene(1.5, 0.01, 0.005);
+    let p = plan(&s);
+    let views = [s.data[0].view(), s.data[1].view()];
+    let obj = |relax: f64, max_iter: usize| {
+        let opts = TvOptions {
+            voxel_um: s.grid.voxel_um(),
+            relax,
+            max_iter,
+            tol: 0.0,
+            ..Default::default()
+        };
+        *tv(&p, &views, &opts, &Job::silent())
+            .unwrap()
+            .objective
+            .last()
+            .unwrap()
+    };
+    let (plain, relaxed, long) = (
+        obj(1.0, 20),
+        obj(TvOptions::default().relax, 20),
+        obj(1.0, 400),
+    );
+    eprintln!("objective after 20 it: plain {plain:.6e}, relaxed {relaxed:.6e}; 400 it {long:.6e}");
+    assert!(relaxed < plain, "relaxed {relaxed} vs plain {plain}");
+    assert!(
+        long <= relaxed,
+        "400 iterations {long} vs relaxed 20 {relaxed}"
+    );
+    for bad in [0.0, 2.0, f64::NAN] {
+        let o = TvOptions {
+            relax: bad,
+            ..Default::default()
+        };
+        let e = tv(&p, &views, &o, &Job::silent()).unwrap_err().to_string();
+        assert!(e.contains("relax"), "{e}");
+    }
+}
+
 /// The z weight sets TV's axial spread: with the data silent in the missing cone, a weaker
 /// z-gradient penalty gives a shorter, higher bead and a stronger one a longer, lower bead
 /// (same λ, same data). A negative weight is an error naming the field.

@@ -317,10 +317,11 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             rows.push(Row {
                 scene: name.into(),
                 method: format!(
-                    "tv {it} it (λ {:.0e}, ridge {:.0e}, mean ridge {:.0e}, warm GCV{}){}",
+                    "tv {it} it (λ {:.0e}, ridge {:.0e}, mean ridge {:.0e}, relax {}, warm GCV{}){}",
                     o.lambda,
                     o.ridge,
                     o.mean_ridge,
+                    o.relax,
                     if z_weight == d.z_weight {
                         String::new()
                     } else {

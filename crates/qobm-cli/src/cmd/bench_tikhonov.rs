@@ -61,6 +61,9 @@ pub struct Args {
     /// measure its peak memory: the TV/Tikhonov cost ratio at this size.
     #[arg(long)]
     pub tv: bool,
+    /// TV over-relaxation for `--tv` (default: TvOptions' default).
+    #[arg(long, default_value_t = TvOptions::default().relax)]
+    pub tv_relax: f64,
     /// Output folder for table.md and tikhonov.json.
     #[arg(long, default_value = "bench-tikhonov")]
     pub out: PathBuf,
@@ -218,6 +221,7 @@ pub fn run(args: Args, job: &Job) -> anyhow::Result<()> {
     let tv_fig = if args.tv {
         let o = TvOptions {
             voxel_um: grid.voxel_um(),
+            relax: args.tv_relax,
             ..Default::default()
         };
         let mut cbuf = Array3::<C32>::from_elem((pad[0], pad[1], pad[2]), C32::new(1.0, 0.5));

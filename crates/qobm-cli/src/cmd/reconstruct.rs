@@ -55,6 +55,9 @@ pub struct Args {
     /// TV: weight of the ridge on the plane means (which difference data cannot see).
     #[arg(long, default_value_t = TvOptions::default().mean_ridge)]
     pub tv_mean_ridge: f64,
+    /// TV: ADMM over-relaxation in (0, 2) (1 = plain ADMM).
+    #[arg(long, default_value_t = TvOptions::default().relax)]
+    pub tv_relax: f64,
 }
 
 /// Reconstructs the acquisition and writes every output into `--out`.
@@ -92,6 +95,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
             ridge: args.tv_ridge,
             z_weight: args.tv_z_weight,
             mean_ridge: args.tv_mean_ridge,
+            relax: args.tv_relax,
             ..Default::default()
         },
         ..Default::default()
@@ -107,7 +111,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         "method": args.method, "alpha": args.alpha, "alpha_rel": args.alpha_rel, "pad": args.pad, "pad_z": args.pad_z,
         "flat": args.flat.as_ref().map(|p| p.display().to_string()),
         "tv_iter": args.tv_iter, "tv_lambda": args.tv_lambda, "tv_ridge": args.tv_ridge,
-        "tv_z_weight": args.tv_z_weight, "tv_mean_ridge": args.tv_mean_ridge,
+        "tv_z_weight": args.tv_z_weight, "tv_mean_ridge": args.tv_mean_ridge, "tv_relax": args.tv_relax,
     });
     let files = write_outputs(&rec, &args.acq_dir, &args.out, params, at)
         .with_context(|| format!("writing {}", args.out.display()))?;

@@ -200,6 +200,14 @@ fn tv_option_specs(spec: PrimitiveSpec) -> PrimitiveSpec {
         )
         .default(d.mean_ridge),
     )
+    .option(
+        OptionSpec::new(
+            "tv_relax",
+            OptType::Float,
+            "TV ADMM over-relaxation in (0, 2) (1 = plain ADMM)",
+        )
+        .default(d.relax),
+    )
 }
 
 /// The TV options read from a call's option map (values checked by `qobm_recon::tv`).
@@ -210,6 +218,7 @@ fn tv_options(o: &crate::registry::Opts, max_iter: usize) -> RhaiResult<TvOption
         ridge: o.f64("tv_ridge")?,
         z_weight: o.f64("tv_z_weight")?,
         mean_ridge: o.f64("tv_mean_ridge")?,
+        relax: o.f64("tv_relax")?,
         ..Default::default()
     })
 }
@@ -365,7 +374,7 @@ fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) 
     let params = serde_json::json!({
         "method": o.str("method")?, "alpha": o.str("alpha")?, "pad": o.str("pad")?, "pad_z": pad_z, "tv_iter": iters,
         "tv_lambda": opts.tv.lambda, "tv_ridge": opts.tv.ridge, "tv_z_weight": opts.tv.z_weight,
-        "tv_mean_ridge": opts.tv.mean_ridge,
+        "tv_mean_ridge": opts.tv.mean_ridge, "tv_relax": opts.tv.relax,
     });
     let at = o
         .floats("profile_at_um")
