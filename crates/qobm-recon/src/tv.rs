@@ -50,7 +50,7 @@ pub struct TvOptions {
     pub rho: f64,
     /// Iteration cap. Default 20: on the bench beads core Δn and FWHM_z settle by then (they
     /// move by ≤ 3 points of % and ≤ 0.05 up to 150 iterations) while the relative RMSE
-    /// keeps falling slowly (0.37 → 0.34 → 0.24 at 20, 30, 150 on the 3 µm bead) at 5–7×
+    /// keeps falling slowly (0.301 → 0.270 → 0.222 at 20, 30, 150 on the 3 µm bead) at 5–7×
     /// the cost; raise it when the whole volume matters more than the objects' values.
     pub max_iter: usize,
     /// Stop when ‖x_{k+1} − x_k‖ / ‖x_k‖ < `tol` (default 5e-3; ≈ 1e-2 after 20 iterations
