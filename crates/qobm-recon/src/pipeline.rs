@@ -73,8 +73,9 @@ pub struct ReconOptions {
     /// least-squares fit as measured zeros the model cannot explain: on the demo bead
     /// (multi-slice + camera noise) the default OTF padding gave a projected-path error of
     /// −16 % and core Δn −64 %; `Some(0)` gives −4.5 % and +2.8 %. On the 40-plane bench
-    /// beads (TV, plain ADMM) 16 added planes give core Δn −22.9 / −0.8 / −23.5 % (zero) and −44.5 / −56.5 /
-    /// −57.3 % (reflect) against −7.9 / −0.3 / −1.0 % without (BENCHMARKS "z padding").
+    /// beads (TV, plain ADMM) 16 added planes give core Δn −22.9 / −0.8 / −23.5 % (zero)
+    /// and −44.5 / −56.5 / −57.3 % (reflect) against −7.9 / −0.3 / −1.0 % without
+    /// (BENCHMARKS "z padding").
     pub otf_pad_z: Option<usize>,
 }
 
