@@ -270,6 +270,42 @@ pub fn write_profile(
     Ok(vec![csv, png])
 }
 
+/// Writes `<prefix>_x.csv/.png` and `<prefix>_z.csv/.png` ([`write_profile`]), one series
+/// per named [`LineProfiles`] (all from volumes on one grid; positions from the first).
+/// Returns the four paths.
+pub fn write_profiles(
+    prefix: &Path,
+    named: &[(&str, &LineProfiles)],
+) -> Result<Vec<std::path::PathBuf>> {
+    let Some((_, first)) = named.first() else {
+        return Err(ReconError::invalid(
+            "profiles",
+            0,
+            "at least one series is needed",
+        ));
+    };
+    let mut files = Vec::with_capacity(4);
+    for (axis, pos) in [("x", &first.x_um), ("z", &first.z_um)] {
+        let series: Vec<(&str, &[f64])> = named
+            .iter()
+            .map(|(n, p)| {
+                (
+                    *n,
+                    if axis == "x" {
+                        &p.along_x[..]
+                    } else {
+                        &p.along_z[..]
+                    },
+                )
+            })
+            .collect();
+        let mut stem = prefix.as_os_str().to_owned();
+        stem.push(format!("_{axis}"));
+        files.extend(write_profile(Path::new(&stem), axis, pos, &series)?);
+    }
+    Ok(files)
+}
+
 /// Mean ∫x dz (µm) over the columns within r_xy ≤ R/2 of the bead axis.
 pub fn projected_opl(x: ArrayView3<f32>, grid: &Grid, bead: &Bead) -> f64 {
     let h = grid.voxel_um();

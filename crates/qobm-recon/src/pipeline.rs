@@ -374,15 +374,7 @@ pub fn write_outputs(
     let z: Vec<f64> = (0..ent.len()).map(|i| i as f64 * dz).collect();
     write_csv(&w("entropy.csv"), &["z_um", "entropy_bits"], &[&z, &ent])?;
     qobm_core::preview::line_plot_png(&z, &[&ent], &w("entropy.png"))?;
-    let mut profile_files = Vec::new();
-    for (stem, axis, pos, vals) in [
-        ("profile_x", "x", &lp.x_um, &lp.along_x),
-        ("profile_z", "z", &lp.z_um, &lp.along_z),
-    ] {
-        let written =
-            crate::metrics::write_profile(&out.join(stem), axis, pos, &[("dn", vals.as_slice())])?;
-        profile_files.extend(written);
-    }
+    let profile_files = crate::metrics::write_profiles(&out.join("profile"), &[("dn", &lp)])?;
     // Input hashes.
     let mut inputs = serde_json::Map::new();
     if let Ok(rd) = std::fs::read_dir(acq_dir) {

@@ -154,53 +154,23 @@ pub fn tv(
     opts: &TvOptions,
     job: &Job,
 ) -> Result<TvResult> {
-    if !(opts.lambda.is_finite() && opts.lambda >= 0.0) {
-        return Err(ReconError::invalid(
-            "lambda",
-            opts.lambda,
-            "must be finite and >= 0",
-        ));
-    }
-    if !(opts.rho.is_finite() && opts.rho >= 0.0) {
-        return Err(ReconError::invalid(
-            "rho",
-            opts.rho,
-            "must be finite and >= 0 (0 = automatic)",
-        ));
-    }
-    if !(opts.tol.is_finite() && opts.tol >= 0.0) {
-        return Err(ReconError::invalid(
-            "tol",
-            opts.tol,
-            "must be finite and >= 0",
-        ));
-    }
-    if !(opts.ridge.is_finite() && opts.ridge >= 0.0) {
-        return Err(ReconError::invalid(
-            "ridge",
-            opts.ridge,
-            "must be finite and >= 0",
-        ));
-    }
-    if !(opts.mean_ridge.is_finite() && opts.mean_ridge >= 0.0) {
-        return Err(ReconError::invalid(
-            "mean_ridge",
-            opts.mean_ridge,
-            "must be finite and >= 0",
-        ));
+    for (field, v, reason) in [
+        ("lambda", opts.lambda, "must be finite and >= 0"),
+        ("rho", opts.rho, "must be finite and >= 0 (0 = automatic)"),
+        ("tol", opts.tol, "must be finite and >= 0"),
+        ("ridge", opts.ridge, "must be finite and >= 0"),
+        ("mean_ridge", opts.mean_ridge, "must be finite and >= 0"),
+        ("z_weight", opts.z_weight, "must be finite and >= 0"),
+    ] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(ReconError::invalid(field, v, reason));
+        }
     }
     if !(opts.relax.is_finite() && opts.relax > 0.0 && opts.relax < 2.0) {
         return Err(ReconError::invalid(
             "relax",
             opts.relax,
             "must be in (0, 2) (1 = no over-relaxation)",
-        ));
-    }
-    if !(opts.z_weight.is_finite() && opts.z_weight >= 0.0) {
-        return Err(ReconError::invalid(
-            "z_weight",
-            opts.z_weight,
-            "must be finite and >= 0",
         ));
     }
     if opts.voxel_um.iter().any(|h| !(h.is_finite() && *h > 0.0)) {

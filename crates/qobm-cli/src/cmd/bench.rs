@@ -334,22 +334,9 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             });
         }
         std::fs::create_dir_all(out_dir)?;
-        for axis in ["x", "z"] {
-            let pick = |p: &qobm_recon::metrics::LineProfiles| {
-                if axis == "x" {
-                    (p.x_um.clone(), p.along_x.clone())
-                } else {
-                    (p.z_um.clone(), p.along_z.clone())
-                }
-            };
-            let pos = pick(&profiles[0].1).0;
-            let vals: Vec<(&str, Vec<f64>)> =
-                profiles.iter().map(|(n, p)| (*n, pick(p).1)).collect();
-            let series: Vec<(&str, &[f64])> =
-                vals.iter().map(|(n, v)| (*n, v.as_slice())).collect();
-            let stem = out_dir.join(format!("profiles_{name}_{axis}"));
-            qobm_recon::metrics::write_profile(&stem, axis, &pos, &series)?;
-        }
+        let named: Vec<(&str, &qobm_recon::metrics::LineProfiles)> =
+            profiles.iter().map(|(n, p)| (*n, p)).collect();
+        qobm_recon::metrics::write_profiles(&out_dir.join(format!("profiles_{name}")), &named)?;
     }
     // Table.
     let mut out = String::new();

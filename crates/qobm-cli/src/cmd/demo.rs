@@ -159,25 +159,10 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         }
         dirs.push(out.display().to_string());
     }
-    for (stem, axis) in [("profiles_x", "x"), ("profiles_z", "z")] {
-        let pick = |p: &qobm_recon::metrics::LineProfiles| -> Vec<f64> {
-            if axis == "x" {
-                p.along_x.clone()
-            } else {
-                p.along_z.clone()
-            }
-        };
-        let pos = if axis == "x" {
-            &truth_lp.x_um
-        } else {
-            &truth_lp.z_um
-        };
-        let vals: Vec<(&str, Vec<f64>)> = std::iter::once(("truth", pick(&truth_lp)))
-            .chain(lps.iter().map(|(n, p)| (*n, pick(p))))
-            .collect();
-        let series: Vec<(&str, &[f64])> = vals.iter().map(|(n, v)| (*n, v.as_slice())).collect();
-        qobm_recon::metrics::write_profile(&args.out.join(stem), axis, pos, &series)?;
-    }
+    let named: Vec<(&str, &qobm_recon::metrics::LineProfiles)> = std::iter::once(("truth", &truth_lp))
+        .chain(lps.iter().map(|(n, p)| (*n, p)))
+        .collect();
+    qobm_recon::metrics::write_profiles(&args.out.join("profiles"), &named)?;
     println!(
         "  wrote {}, {}; line profiles through the bead centre: {}",
         acq.display(),
