@@ -251,6 +251,12 @@ fn admm(
     let tau = (lam / rho1) as f32;
     let relax = opts.relax as f32;
     let mut state = vec![0f32; 4 * n];
+    // Step 1 works on one block of consecutive planes per thread, each with two plane buffers
+    // of z − u allocated once here.
+    let block = pz.div_ceil(rayon::current_num_threads().max(1));
+    let mut zbuf: Vec<(Vec<f32>, Vec<f32>)> = (0..pz.div_ceil(block))
+        .map(|_| (vec![0f32; 4 * plane], vec![0f32; 4 * plane]))
+        .collect();
     // `r` (step 1's right-hand side) is free once transformed: it then keeps x_k while the
     // inverse transform writes x_{k+1}, so no separate copy of the previous iterate.
     let mut r = Array3::<f32>::zeros((pz, py, px));
@@ -281,8 +287,8 @@ fn admm(
     let mut x = x;
     for it in 0..opts.max_iter {
         job.check()?;
-        // 1. r = ρ₁ ∇ᵀ(z₁ − u₁) + ρ₂ (z₂ − u₂), with z − u of planes z and z − 1 rebuilt into
-        //    per-thread plane buffers
+        // 1. r = ρ₁ ∇ᵀ(z₁ − u₁) + ρ₂ (z₂ − u₂), with z − u rebuilt plane by plane into the
+        //    buffers of a block of consecutive planes (plane z's becomes plane z + 1's "previous")
         {
             let first = it == 0;
             let (st, x0): (&[f32], &[f32]) = (&state, x.as_slice().unwrap_or(&[]));
@@ -310,18 +316,20 @@ fn admm(
                 }
             };
             std_slice(&mut r)
-                .par_chunks_mut(plane)
+                .par_chunks_mut(block * plane)
+                .zip(zbuf.par_iter_mut())
                 .enumerate()
-                .for_each_init(
-                    || (vec![0f32; 4 * plane], vec![0f32; 4 * plane]),
-                    |(cur, prev), (z, rp)| {
-                        fill(z, cur);
-                        fill((z + pz - 1) % pz, prev);
+                .for_each(|(b, (rb, (cur, prev)))| {
+                    let z0 = b * block;
+                    fill((z0 + pz - 1) % pz, prev);
+                    for (k, rp) in rb.chunks_mut(plane).enumerate() {
+                        fill(z0 + k, cur);
                         div_plane(cur, prev, [py, px], wf, |j, div, pos| {
                             rp[j] = r1 * div + r2 * pos
                         });
-                    },
-                );
+                        std::mem::swap(cur, prev);
+                    }
+                });
         }
         // 2. data step, diagonal in Fourier space (one z plane of the half-spectrum per task)
         let bs = sp.b.as_slice().unwrap_or(&[]);
