@@ -26,6 +26,7 @@
 #![warn(missing_docs)]
 
 pub mod acquisition;
+pub mod atomic;
 mod error;
 pub mod fft;
 mod grid;
