@@ -115,6 +115,17 @@ pub enum HwError {
         /// The limit it broke, e.g. `[min_um = -100, max_um = 100]` or `max_step_um = 50`.
         limit: String,
     },
+    /// A request the device cannot carry out (a value its protocol cannot express, a
+    /// channel it does not have). Nothing was sent.
+    #[error("{device}: {command} refused: {reason} (nothing was sent)")]
+    Refused {
+        /// The device.
+        device: DeviceId,
+        /// The command that was not sent.
+        command: String,
+        /// Why, with the allowed values.
+        reason: String,
+    },
     /// An I/O error on the port or a file.
     #[error("{device}: {source}")]
     Io {
