@@ -41,6 +41,22 @@ impl AsiMs2000Model {
         self.axes.iter().any(|a| a.busy(now))
     }
 
+    /// Puts the stage at `xy_um` at once (a hand on the joystick).
+    pub fn stage_at_um(&mut self, xy_um: [f64; 2]) {
+        for (a, v) in self.axes.iter_mut().zip(xy_um) {
+            a.set((v * UNITS_PER_UM).round());
+        }
+    }
+
+    /// Starts a move to `xy_um` as `M` would, without a fault.
+    pub fn start_move_um(&mut self, xy_um: [f64; 2]) {
+        let now = Instant::now();
+        for (a, v) in self.axes.iter_mut().zip(xy_um) {
+            let t = (v * UNITS_PER_UM).round();
+            a.start(now, t, t, self.units_per_s, self.settle, Fault::None);
+        }
+    }
+
     fn command(&mut self, line: &str, now: Instant, fault: Fault) -> String {
         let up = line.trim().to_ascii_uppercase();
         let words: Vec<&str> = up.split_whitespace().collect();
