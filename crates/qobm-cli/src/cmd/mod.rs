@@ -61,4 +61,6 @@ subcommands! {
     Demo => demo,
     /// Benchmarks (`bench recon`: reconstruction speed against error)
     Bench => bench,
+    /// Emulate a serial device (arduino-led, mcm3001, xy) on a pseudo-terminal; prints its port
+    Emulate => emulate,
 }

@@ -76,6 +76,31 @@ impl Fault {
     ];
 }
 
+impl Fault {
+    /// The name `qobm emulate --fault` takes.
+    pub fn name(self) -> &'static str {
+        Fault::ALL
+            .iter()
+            .find(|(_, f)| *f == self)
+            .map_or("none", |(n, _)| n)
+    }
+}
+
+impl std::str::FromStr for Fault {
+    type Err = String;
+    /// A fault from its name (`no-reply`, `stall`, ...); the error lists the names.
+    fn from_str(s: &str) -> std::result::Result<Fault, String> {
+        Fault::ALL
+            .iter()
+            .find(|(n, _)| *n == s)
+            .map(|(_, f)| *f)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Fault::ALL.iter().map(|(n, _)| *n).collect();
+                format!("unknown fault {s:?}; one of: {}", names.join(", "))
+            })
+    }
+}
+
 /// Which way bytes went, seen from the emulated device.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Dir {
