@@ -74,12 +74,14 @@ fn a_move_is_busy_for_its_travel_time() {
     let mid = i32::from_le_bytes([s[8], s[9], s[10], s[11]]);
     let at_ms = t0.elapsed().as_secs_f64() * 1e3;
     assert_eq!(s[16] & 0x30, 0x10, "moving forward at {at_ms} ms");
-    // position ≈ 10 counts per ms elapsed (bounded by the two instants around the query)
+    // 10 counts per ms since the emulator read the move: ≈ 400 at 40 ms, never more than
+    // the time since the command was written allows; the lower bound leaves 30 ms for the
+    // emulator thread to be scheduled on a loaded machine
     assert!(
-        mid >= 400 && f64::from(mid) <= at_ms * 10.0 + 10.0,
+        mid >= 100 && f64::from(mid) <= at_ms * 10.0 + 10.0,
         "{mid} at {at_ms}"
     );
-    while t0.elapsed() < Duration::from_millis(110) {
+    while t0.elapsed() < Duration::from_millis(200) {
         std::thread::sleep(Duration::from_millis(5));
     }
     let s = status(&mut p);

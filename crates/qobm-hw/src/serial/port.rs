@@ -199,9 +199,10 @@ impl Port {
             io::ErrorKind::BrokenPipe | io::ErrorKind::UnexpectedEof | io::ErrorKind::NotConnected
         ) || matches!(e.raw_os_error(), Some(EIO | ENXIO | ENODEV))
             || {
-                // serialport reports a hang-up seen by poll(2) as a bare EIO message
+                // serialport reports a hang-up seen by poll(2) as a bare EIO message, and
+                // tcdrain(2) failing on a hung-up tty as "flush failed"
                 let m = e.to_string();
-                m.contains("I/O error") || m.contains("Input/output error")
+                m.contains("I/O error") || m.contains("Input/output error") || m == "flush failed"
             };
         if gone {
             self.disconnected(command)
