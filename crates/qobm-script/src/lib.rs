@@ -45,7 +45,12 @@ pub mod values;
 
 pub use ctx::Ctx;
 pub use provenance::Provenance;
-pub use registry::{OptType, OptionError, OptionSpec, Opts, PrimitiveSpec, Registry, RhaiResult};
+pub use registry::{
+    FloatOr, OptEnum, OptType, OptionError, OptionSpec, Opts, PrimitiveSpec, Range, Registry,
+    RhaiResult,
+};
+/// The Rhai version this crate is built on (for callers building option maps).
+pub use rhai;
 pub use runtime::{
     dynamic_to_json, parse_set, parse_set_value, run_script, ErrorKind, RunReport, Runtime,
     ScriptError,

@@ -46,7 +46,7 @@ fn rel_residual(body: &str) -> f64 {
 
 #[test]
 fn tikhonov_deconvolution_reproduces_the_data_and_the_bead() {
-    let call = "let x = deconvolve([d0, d1], [t0, t1], #{ alpha: \"1e-6\" });";
+    let call = "let x = deconvolve([d0, d1], [t0, t1], #{ alpha: 1e-6 });";
     let res = rel_residual(call);
     assert!(res < 0.05, "data residual {res}");
     let x = run(&format!("{call} x")).unwrap();

@@ -10,7 +10,8 @@ use qobm_core::fft::{self, Direction};
 use qobm_core::{preview, tiff, CoreError, Grid, Optics, Volume, C32};
 use rhai::{Array, Dynamic, Engine, ImmutableString, Map, FLOAT, INT};
 
-use crate::registry::{OptType, OptionSpec, PrimitiveSpec, Registry, RhaiResult};
+use crate::opt_enum;
+use crate::registry::{OptType, OptionSpec, Opts, PrimitiveSpec, Registry, RhaiResult};
 use crate::runtime::dynamic_to_json;
 use crate::stats::stats;
 use crate::values::{
@@ -28,6 +29,58 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     run_params(engine, reg, ctx);
 }
 
+/// The declaration of `optics`' options (0 < NA < n0) — also the optics flags of `qobm otf`.
+pub fn optics_spec() -> PrimitiveSpec {
+    PrimitiveSpec::new(
+        "optics",
+        "optics(opts: Map) -> Optics",
+        "Optical parameters, validated (0 < NA < n0)",
+    )
+    .option(
+        OptionSpec::new("wavelength_um", OptType::Float, "vacuum wavelength λ0")
+            .default(0.72)
+            .unit("µm")
+            .gt(0.0),
+    )
+    .option(
+        OptionSpec::new("n0", OptType::Float, "background refractive index")
+            .required()
+            .gt(0.0),
+    )
+    .option(
+        OptionSpec::new("na", OptType::Float, "detection numerical aperture")
+            .required()
+            .gt(0.0)
+            .below("n0"),
+    )
+}
+
+/// The optics of options parsed by [`optics_spec`].
+pub fn optics_from(o: &Opts) -> RhaiResult<Optics> {
+    Optics::new(o.f64("wavelength_um")?, o.f64("n0")?, o.f64("na")?).map_err(|e| rust_err(&e))
+}
+
+// Pixel format of `save`.
+opt_enum!(tiff::PixelFormat { "f32" => tiff::PixelFormat::F32, "u16" => tiff::PixelFormat::U16 });
+
+/// BigTIFF container choice of `save`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum BigTiff {
+    Auto,
+    Yes,
+    No,
+}
+opt_enum!(BigTiff { "auto" => BigTiff::Auto, "yes" => BigTiff::Yes, "no" => BigTiff::No });
+
+/// What `preview` draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum PreviewKind {
+    Ortho,
+    Mip,
+    Fourier,
+}
+opt_enum!(PreviewKind { "ortho" => PreviewKind::Ortho, "mip" => PreviewKind::Mip, "fourier" => PreviewKind::Fourier });
+
 fn constructors(engine: &mut Engine, reg: &mut Registry) {
     reg.add(PrimitiveSpec::new(
         "grid",
@@ -40,23 +93,9 @@ fn constructors(engine: &mut Engine, reg: &mut Registry) {
         Grid::new(s, v).map_err(|e| rust_err(&e))
     });
 
-    let spec = reg.add(
-        PrimitiveSpec::new(
-            "optics",
-            "optics(opts: Map) -> Optics",
-            "Optical parameters, validated (0 < NA < n0)",
-        )
-        .option(
-            OptionSpec::new("wavelength_um", OptType::Float, "vacuum wavelength λ0")
-                .default(0.72)
-                .unit("µm"),
-        )
-        .option(OptionSpec::new("n0", OptType::Float, "background refractive index").required())
-        .option(OptionSpec::new("na", OptType::Float, "detection numerical aperture").required()),
-    );
+    let spec = reg.add(optics_spec());
     engine.register_fn("optics", move |m: Map| -> RhaiResult<Optics> {
-        let o = spec.parse(Some(m))?;
-        Optics::new(o.f64("wavelength_um")?, o.f64("n0")?, o.f64("na")?).map_err(|e| rust_err(&e))
+        optics_from(&spec.parse(Some(m))?)
     });
 
     reg.add(PrimitiveSpec::new(
@@ -72,7 +111,7 @@ fn constructors(engine: &mut Engine, reg: &mut Registry) {
             "sphere(grid: Grid, opts: Map) -> Volume",
             "Binary test sphere: dn inside radius_um of the centre, 0 outside (real phantoms: qobm-sim)",
         )
-        .option(OptionSpec::new("radius_um", OptType::Float, "sphere radius").required().unit("µm"))
+        .option(OptionSpec::new("radius_um", OptType::Float, "sphere radius").required().unit("µm").gt(0.0))
         .option(OptionSpec::new("dn", OptType::Float, "value inside (index step n - n0)").default(0.01))
         .option(OptionSpec::new("center_um", OptType::Vec3, "centre [z, y, x]; default: the grid centre").unit("µm")),
     );
@@ -117,8 +156,8 @@ fn random(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
             "noise(grid: Grid, opts?: Map) -> Volume",
             "Gaussian white noise (mean 0), seeded: one RNG stream per z-plane, identical for any thread count",
         )
-        .option(OptionSpec::new("sigma", OptType::Float, "standard deviation").default(1.0))
-        .option(OptionSpec::new("seed", OptType::Int, "RNG seed (recorded in the provenance)").default(0_i64)),
+        .option(OptionSpec::new("sigma", OptType::Float, "standard deviation").default(1.0).min(0.0))
+        .option(OptionSpec::new("seed", OptType::Int, "RNG seed (recorded in the provenance)").default(0_i64).min(0.0)),
     );
     fn noise(spec: &PrimitiveSpec, ctx: &Ctx, g: Grid, m: Option<Map>) -> RhaiResult<Vol> {
         use rand::SeedableRng;
@@ -126,14 +165,7 @@ fn random(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         use rayon::prelude::*;
         let o = spec.parse(m)?;
         let sigma = o.f64("sigma")?;
-        if !(sigma.is_finite() && sigma >= 0.0) {
-            return Err(rust_err(&CoreError::invalid(
-                "sigma",
-                sigma,
-                "must be finite and >= 0",
-            )));
-        }
-        let seed = o.i64("seed")? as u64;
+        let seed = o.usize("seed")? as u64;
         {
             let mut p = ctx.provenance();
             let k = p.seeds.keys().filter(|k| k.starts_with("noise")).count();
@@ -224,27 +256,23 @@ fn files(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
             "Writes an ImageJ hyperstack TIFF with the voxel size (CVolume: 2 channels, real and imaginary)",
         )
         .option(
-            OptionSpec::new("format", OptType::Choice(&["f32", "u16"]), "pixel format (u16 rounds and clamps to 0..65535)")
+            OptionSpec::new("format", OptType::choice::<tiff::PixelFormat>(), "pixel format (u16 rounds and clamps to 0..65535)")
                 .default("f32"),
         )
         .option(
-            OptionSpec::new("bigtiff", OptType::Choice(&["auto", "yes", "no"]), "BigTIFF container (auto: past 4 GiB)")
+            OptionSpec::new("bigtiff", OptType::choice::<BigTiff>(), "BigTIFF container (auto: past 4 GiB)")
                 .default("auto"),
         ),
     );
     fn write_opts(spec: &PrimitiveSpec, m: Option<Map>) -> RhaiResult<tiff::WriteOptions> {
         let o = spec.parse(m)?;
-        let format = match o.str("format")?.as_str() {
-            "u16" => tiff::PixelFormat::U16,
-            _ => tiff::PixelFormat::F32,
-        };
-        let bigtiff = match o.str("bigtiff")?.as_str() {
-            "yes" => Some(true),
-            "no" => Some(false),
-            _ => None,
+        let bigtiff = match o.choice("bigtiff")? {
+            BigTiff::Yes => Some(true),
+            BigTiff::No => Some(false),
+            BigTiff::Auto => None,
         };
         Ok(tiff::WriteOptions {
-            format,
+            format: o.choice("format")?,
             bigtiff,
             ..Default::default()
         })
@@ -302,7 +330,7 @@ fn files(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
             .option(
                 OptionSpec::new(
                     "kind",
-                    OptType::Choice(&["ortho", "mip", "fourier"]),
+                    OptType::choice::<PreviewKind>(),
                     "ortho: xy/xz/yz through the centre; mip: depth-coded max projection; fourier: log|FFT| kx-ky, kx-kz",
                 )
                 .default("ortho"),
@@ -315,13 +343,13 @@ fn files(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         path: &str,
         m: Option<Map>,
     ) -> RhaiResult<()> {
-        let o = spec.parse(m)?;
+        let kind: PreviewKind = spec.parse(m)?.choice("kind")?;
         let p = Path::new(path);
         make_parent(p)?;
-        let r = c.timed("preview", || match o.str("kind").as_deref() {
-            Ok("mip") => preview::depth_mip(v, p),
-            Ok("fourier") => preview::fourier_views(v, p),
-            _ => preview::orthoslices(v, p),
+        let r = c.timed("preview", || match kind {
+            PreviewKind::Mip => preview::depth_mip(v, p),
+            PreviewKind::Fourier => preview::fourier_views(v, p),
+            PreviewKind::Ortho => preview::orthoslices(v, p),
         });
         r.map_err(|e| rust_err(&e))?;
         record_output(c, p);

@@ -5,7 +5,22 @@ use qobm_mc::{mc_source, Fibre, Layer, McMethod, McSourceOptions, Tissue};
 use qobm_optics::Source;
 use rhai::{Engine, Map};
 
+use crate::opt_enum;
 use crate::registry::{OptType, OptionSpec, PrimitiveSpec, Registry, RhaiResult};
+
+/// The tissue presets of `mc_source` (names as `Tissue::preset` takes them) or `custom`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TissueKind {
+    Preset(&'static str),
+    Custom,
+}
+opt_enum!(TissueKind {
+    "grey_matter" => TissueKind::Preset("grey_matter"),
+    "white_matter" => TissueKind::Preset("white_matter"),
+    "intralipid_1pct" => TissueKind::Preset("intralipid_1pct"),
+    "custom" => TissueKind::Custom,
+});
+opt_enum!(McMethod { "adjoint" => McMethod::Adjoint, "forward" => McMethod::Forward });
 use crate::values::rust_err;
 use crate::Ctx;
 
@@ -20,23 +35,23 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
             "mc_source(grid: Grid, optics: Optics, opts?: Map) -> Source",
             "qOBM illumination source S(u) at the focal plane by Monte Carlo (adjoint, exact; cached)",
         )
-        .option(OptionSpec::new("tissue", OptType::Choice(&["grey_matter", "white_matter", "intralipid_1pct", "custom"]), "tissue preset at 720 nm (custom: give n, mua_per_cm, mus_per_cm, g)").default("grey_matter"))
-        .option(OptionSpec::new("n", OptType::Float, "tissue refractive index (overrides the preset)"))
-        .option(OptionSpec::new("mua_per_cm", OptType::Float, "absorption coefficient (overrides the preset)").unit("1/cm"))
-        .option(OptionSpec::new("mus_per_cm", OptType::Float, "scattering coefficient (overrides the preset)").unit("1/cm"))
-        .option(OptionSpec::new("g", OptType::Float, "Henyey–Greenstein anisotropy (overrides the preset)"))
-        .option(OptionSpec::new("tissue_thickness_cm", OptType::Float, "tissue thickness; 0 = semi-infinite").default(0.0).unit("cm"))
-        .option(OptionSpec::new("coverslip_um", OptType::Float, "glass coverslip (n 1.52) on the tissue; 0 = none").default(0.0).unit("µm"))
-        .option(OptionSpec::new("depth_um", OptType::Float, "focal plane depth below the tissue surface").default(d.depth_um).unit("µm"))
-        .option(OptionSpec::new("fov_radius_um", OptType::Float, "field-of-view radius on the objective axis").default(d.fov_radius_um).unit("µm"))
-        .option(OptionSpec::new("fibre_core_mm", OptType::Float, "fibre core diameter").default(f.core_diameter_mm).unit("mm"))
-        .option(OptionSpec::new("fibre_na", OptType::Float, "fibre numerical aperture").default(f.na))
-        .option(OptionSpec::new("fibre_cant_deg", OptType::Float, "fibre tilt from the surface normal").default(f.cant_deg).unit("deg"))
-        .option(OptionSpec::new("fibre_offset_mm", OptType::Float, "fibre face distance from the objective axis").default(f.offset_mm).unit("mm"))
-        .option(OptionSpec::new("target_rel_err", OptType::Float, "stop when S's relative standard error in the pupil is below this").default(d.target_rel_err))
-        .option(OptionSpec::new("max_photons", OptType::Int, "photon budget").default(d.max_photons as i64))
-        .option(OptionSpec::new("seed", OptType::Int, "random seed").default(d.seed as i64))
-        .option(OptionSpec::new("method", OptType::Choice(&["adjoint", "forward"]), "estimator").default("adjoint"))
+        .option(OptionSpec::new("tissue", OptType::choice::<TissueKind>(), "tissue preset at 720 nm (custom: give n, mua_per_cm, mus_per_cm, g)").default("grey_matter"))
+        .option(OptionSpec::new("n", OptType::Float, "tissue refractive index (overrides the preset)").min(1.0))
+        .option(OptionSpec::new("mua_per_cm", OptType::Float, "absorption coefficient (overrides the preset)").unit("1/cm").min(0.0))
+        .option(OptionSpec::new("mus_per_cm", OptType::Float, "scattering coefficient (overrides the preset)").unit("1/cm").min(0.0))
+        .option(OptionSpec::new("g", OptType::Float, "Henyey–Greenstein anisotropy (overrides the preset)").gt(-1.0).lt(1.0))
+        .option(OptionSpec::new("tissue_thickness_cm", OptType::Float, "tissue thickness; 0 = semi-infinite").default(0.0).unit("cm").min(0.0))
+        .option(OptionSpec::new("coverslip_um", OptType::Float, "glass coverslip (n 1.52) on the tissue; 0 = none").default(0.0).unit("µm").min(0.0))
+        .option(OptionSpec::new("depth_um", OptType::Float, "focal plane depth below the tissue surface").default(d.depth_um).unit("µm").min(0.0))
+        .option(OptionSpec::new("fov_radius_um", OptType::Float, "field-of-view radius on the objective axis").default(d.fov_radius_um).unit("µm").gt(0.0))
+        .option(OptionSpec::new("fibre_core_mm", OptType::Float, "fibre core diameter").default(f.core_diameter_mm).unit("mm").gt(0.0))
+        .option(OptionSpec::new("fibre_na", OptType::Float, "fibre numerical aperture").default(f.na).gt(0.0).lt(1.0))
+        .option(OptionSpec::new("fibre_cant_deg", OptType::Float, "fibre tilt from the surface normal").default(f.cant_deg).unit("deg").min(0.0).lt(90.0))
+        .option(OptionSpec::new("fibre_offset_mm", OptType::Float, "fibre face distance from the objective axis").default(f.offset_mm).unit("mm").min(0.0))
+        .option(OptionSpec::new("target_rel_err", OptType::Float, "stop when S's relative standard error in the pupil is below this").default(d.target_rel_err).gt(0.0))
+        .option(OptionSpec::new("max_photons", OptType::Int, "photon budget").default(d.max_photons as i64).min(1.0))
+        .option(OptionSpec::new("seed", OptType::Int, "random seed").default(d.seed as i64).min(0.0))
+        .option(OptionSpec::new("method", OptType::choice::<McMethod>(), "estimator").default("adjoint"))
         .option(OptionSpec::new("cache", OptType::Bool, "use the result cache ($QOBM_CACHE/mc)").default(true)),
     );
     let (s, c) = (spec.clone(), ctx.clone());
@@ -57,17 +72,15 @@ fn run(
     m: Option<Map>,
 ) -> RhaiResult<Source> {
     let o = spec.parse(m)?;
-    let name = o.str("tissue")?;
-    let mut tissue = if name == "custom" {
-        Tissue {
+    let mut tissue = match o.choice("tissue")? {
+        TissueKind::Custom => Tissue {
             name: "custom".into(),
             n: optics.n0(),
             mua_per_cm: 0.0,
             mus_per_cm: 0.0,
             g: 0.0,
-        }
-    } else {
-        Tissue::preset(&name).map_err(|e| rust_err(&e))?
+        },
+        TissueKind::Preset(name) => Tissue::preset(name).map_err(|e| rust_err(&e))?,
     };
     if let Some(v) = o.opt_f64("n") {
         tissue.n = v;
@@ -92,7 +105,7 @@ fn run(
     } else {
         Vec::new()
     };
-    let seed = o.i64("seed")?.max(0) as u64;
+    let seed = o.usize("seed")? as u64;
     let opts = McSourceOptions {
         tissue,
         tissue_thickness_cm: if thick > 0.0 { thick } else { f64::INFINITY },
@@ -107,13 +120,9 @@ fn run(
             height_mm: None,
         },
         target_rel_err: o.f64("target_rel_err")?,
-        max_photons: o.i64("max_photons")?.max(0) as u64,
+        max_photons: o.usize("max_photons")? as u64,
         seed,
-        method: if o.str("method")? == "forward" {
-            McMethod::Forward
-        } else {
-            McMethod::Adjoint
-        },
+        method: o.choice("method")?,
         cache: o.bool("cache")?,
         ..McSourceOptions::default()
     };

@@ -38,30 +38,22 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, _ctx: &Ctx) {
             "bead_metrics(x: Volume, opts: Map) -> Map",
             "a bead's figures (seed Fig. 2): core Δn (within R/2) and its error %, FWHM_x, FWHM_z and FWHM_z/true, halo, projected path ∫Δn dz over the central disc and its error %, xy centre/edge, rel. RMSE against truth; () where undefined",
         )
-        .option(OptionSpec::new("radius_um", OptType::Float, "bead radius").required().unit("µm"))
+        .option(OptionSpec::new("radius_um", OptType::Float, "bead radius").required().unit("µm").gt(0.0))
         .option(OptionSpec::new("dn", OptType::Float, "the bead's true Δn").required())
-        .option(OptionSpec::new("center_um", OptType::Vec3, "bead centre [z, y, x] µm from voxel 0 (default: the grid centre)"))
+        .option(OptionSpec::new("center_um", OptType::Vec3, "bead centre [z, y, x] µm from voxel 0 (default: the grid centre)").unit("µm"))
         .option(OptionSpec::new("truth", OptType::Any("Volume"), "true Δn on the same grid (for rel_rmse)")),
     );
     engine.register_fn("bead_metrics", move |x: Vol, m: Map| -> RhaiResult<Map> {
         let o = spec.parse(Some(m))?;
         let g = *x.grid();
-        let center_um = match o.floats("center_um") {
-            Some(v) => <[f64; 3]>::try_from(v)
-                .map_err(|_| script_err("bead_metrics: center_um needs [z, y, x]"))?,
-            None => qobm_sim::phantom::center_of(&g),
-        };
+        let center_um = o
+            .vec3("center_um")
+            .unwrap_or_else(|| qobm_sim::phantom::center_of(&g));
         let bead = Bead {
             center_um,
             radius_um: o.f64("radius_um")?,
             dn: o.f64("dn")?,
         };
-        if !(bead.radius_um.is_finite() && bead.radius_um > 0.0) {
-            return Err(script_err(format!(
-                "bead_metrics: radius_um = {}: must be finite and > 0",
-                bead.radius_um
-            )));
-        }
         let truth = o.cast::<Vol>("truth")?;
         let m = metrics::bead_metrics(x.view(), &g, &bead, truth.as_ref().map(|t| t.view()))
             .map_err(|e| rust_err(&e))?;

@@ -17,7 +17,10 @@ use qobm_optics::{
 };
 use rhai::{Dynamic, Engine, ImmutableString, Map, FLOAT};
 
-use crate::registry::{OptType, OptionSpec, PrimitiveSpec, Registry, RhaiResult};
+use crate::opt_enum;
+use crate::registry::{
+    OptType, OptionError, OptionSpec, Opts, PrimitiveSpec, Registry, RhaiResult,
+};
 use crate::values::{float_array, rust_err, script_err, shape_array, CVol, Vol};
 use crate::Ctx;
 
@@ -100,13 +103,21 @@ fn sources(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
             "source_lobe(grid: Grid, optics: Optics, opts?: Map) -> Source",
             "Tilted Gaussian lobe exp(−|λ0u − c|²/2σ²), c at centre_na along azimuth_deg",
         )
-        .option(OptionSpec::new("centre_na", OptType::Float, "lobe centre (NA units)").default(0.6))
+        .option(
+            OptionSpec::new("centre_na", OptType::Float, "lobe centre (NA units)")
+                .default(0.6)
+                .min(0.0),
+        )
         .option(
             OptionSpec::new("azimuth_deg", OptType::Float, "lobe direction")
                 .default(0.0)
                 .unit("deg"),
         )
-        .option(OptionSpec::new("width_na", OptType::Float, "Gaussian σ (NA units)").default(0.25)),
+        .option(
+            OptionSpec::new("width_na", OptType::Float, "Gaussian σ (NA units)")
+                .default(0.25)
+                .gt(0.0),
+        ),
     );
     let s = spec.clone();
     engine.register_fn("source_lobe", move |g: Grid, o: Optics, m: Map| {
@@ -209,6 +220,69 @@ fn illum(v: &Dynamic) -> RhaiResult<Illumination> {
     })
 }
 
+opt_enum!(Target { "dn" => Target::Dn, "v" => Target::V });
+opt_enum!(Method { "fast" => Method::Fast, "reference" => Method::Reference });
+
+/// The declaration of `otf3d`'s options — also the OTF flags of `qobm otf`.
+pub fn otf3d_spec() -> PrimitiveSpec {
+    PrimitiveSpec::new(
+        "otf3d",
+        "otf3d(grid: Grid, optics: Optics, source_or_pair, opts?: Map) -> Otf",
+        "Non-paraxial epi-mode 3D OTF (first Born) on the padded grid; cached",
+    )
+    .option(
+        OptionSpec::new(
+            "target",
+            OptType::choice::<Target>(),
+            "maps from Δn or from V (scattering potential)",
+        )
+        .default("dn"),
+    )
+    .option(
+        OptionSpec::new(
+            "method",
+            OptType::choice::<Method>(),
+            "evaluation (reference: the slow loop kept for tests)",
+        )
+        .default("fast"),
+    )
+    .option(
+        OptionSpec::new(
+            "pad_z",
+            OptType::Int,
+            "planes added along z (default: from the PSF extent; 0 = exactly the grid)",
+        )
+        .min(0.0),
+    )
+    .option(
+        OptionSpec::new(
+            "pad_xy",
+            OptType::Int,
+            "pixels added along y and x (default: from the PSF extent; 0 = exactly the grid)",
+        )
+        .min(0.0),
+    )
+    .option(
+        OptionSpec::new(
+            "cache",
+            OptType::Bool,
+            "use the OTF cache ($QOBM_CACHE or the user cache dir)",
+        )
+        .default(true),
+    )
+}
+
+/// The OTF options and whether to use the cache, from options parsed by [`otf3d_spec`].
+pub fn otf_options(p: &Opts) -> Result<(OtfOptions, bool), OptionError> {
+    let opts = OtfOptions {
+        target: p.choice("target")?,
+        method: p.choice("method")?,
+        pad_z: p.opt_usize("pad_z")?,
+        pad_xy: p.opt_usize("pad_xy")?,
+    };
+    Ok((opts, p.bool("cache")?))
+}
+
 fn otfs(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     reg.add(PrimitiveSpec::new(
         "otf2d",
@@ -231,47 +305,7 @@ fn otfs(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
             .map_err(|e| rust_err(&e))
         },
     );
-    let spec = reg.add(
-        PrimitiveSpec::new(
-            "otf3d",
-            "otf3d(grid: Grid, optics: Optics, source_or_pair, opts?: Map) -> Otf",
-            "Non-paraxial epi-mode 3D OTF (first Born) on the padded grid; cached",
-        )
-        .option(
-            OptionSpec::new(
-                "target",
-                OptType::Choice(&["dn", "v"]),
-                "maps from Δn or from V",
-            )
-            .default("dn"),
-        )
-        .option(
-            OptionSpec::new(
-                "method",
-                OptType::Choice(&["fast", "reference"]),
-                "evaluation",
-            )
-            .default("fast"),
-        )
-        .option(OptionSpec::new(
-            "pad_z",
-            OptType::Int,
-            "planes added along z (default: PSF-based)",
-        ))
-        .option(OptionSpec::new(
-            "pad_xy",
-            OptType::Int,
-            "pixels added along y and x (default: PSF-based)",
-        ))
-        .option(
-            OptionSpec::new(
-                "cache",
-                OptType::Bool,
-                "use the OTF cache ($QOBM_CACHE or the user cache dir)",
-            )
-            .default(true),
-        ),
-    );
+    let spec = reg.add(otf3d_spec());
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn("otf3d", move |g: Grid, o: Optics, il: Dynamic, m: Map| {
         run_otf3d(&s, &c, g, o, il, Some(m))
@@ -313,28 +347,8 @@ fn run_otf3d(
 ) -> RhaiResult<OtfRef> {
     let p = spec.parse(m)?;
     let il = illum(&il)?;
-    let nonneg = |k: &str| -> RhaiResult<Option<usize>> {
-        match p.opt_i64(k) {
-            None => Ok(None),
-            Some(v) if v >= 0 => Ok(Some(v as usize)),
-            Some(v) => Err(script_err(format!("otf3d: {k} must be >= 0, got {v}"))),
-        }
-    };
-    let opts = OtfOptions {
-        target: if p.str("target")? == "v" {
-            Target::V
-        } else {
-            Target::Dn
-        },
-        method: if p.str("method")? == "reference" {
-            Method::Reference
-        } else {
-            Method::Fast
-        },
-        pad_z: nonneg("pad_z")?,
-        pad_xy: nonneg("pad_xy")?,
-    };
-    let cache = if p.bool("cache")? {
+    let (opts, use_cache) = otf_options(&p)?;
+    let cache = if use_cache {
         OtfCache::from_env()
     } else {
         None

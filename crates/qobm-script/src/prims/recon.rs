@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use qobm_core::fft::PadMode;
 use qobm_core::Optics;
 use qobm_recon::pipeline::{reconstruct, write_outputs, Method, ReconOptions};
 use qobm_recon::TikhonovPlan;
@@ -9,7 +10,10 @@ use qobm_recon::{Alpha, Quantity, SubtractMode, SubtractOptions, TvOptions};
 use rhai::{Array, Engine, ImmutableString, Map};
 
 use super::optics::OtfRef;
-use crate::registry::{OptType, OptionSpec, PrimitiveSpec, Registry, RhaiResult};
+use crate::opt_enum;
+use crate::registry::{
+    FloatOr, OptType, OptionError, OptionSpec, Opts, PrimitiveSpec, Registry, RhaiResult,
+};
 use crate::values::{rust_err, script_err, CVol, Vol};
 use crate::Ctx;
 
@@ -22,7 +26,7 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
             "(a − b)/(a + b) after the camera offset; a + b <= threshold masked to 0 and counted (meta masked_pixels)",
         )
         .option(OptionSpec::new("offset_adu", OptType::Float, "camera offset subtracted first").default(0.0).unit("ADU"))
-        .option(OptionSpec::new("mode", OptType::Choice(&["normalized", "difference"]), "normalised or raw difference").default("normalized"))
+        .option(OptionSpec::new("mode", OptType::choice::<SubtractMode>(), "normalised or raw difference").default("normalized"))
         .option(OptionSpec::new("threshold", OptType::Float, "mask pixels with a + b at or below this").default(0.0).unit("ADU"))
         .option(OptionSpec::new("flat", OptType::Any("Volume"), "flat field dividing both frames after the offset: [1, ny, nx] (every plane) or the stacks' shape; pixels where it is <= 0 are masked")),
     );
@@ -33,18 +37,7 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     let s = spec;
     engine.register_fn("subtract", move |a: Vol, b: Vol| subtract(&s, &a, &b, None));
 
-    let spec = reg.add(tv_option_specs(
-        PrimitiveSpec::new(
-            "deconvolve",
-            "deconvolve(stacks: [Volume], otfs: [Otf], opts?: Map) -> Volume",
-            "normalised-difference stacks + their pair OTFs → Δn or V (Tikhonov, seed Eq. 17, or TV-ADMM)",
-        )
-        .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv", "stack2d"]), "deconvolution method (stack2d: otfs are otf2d CVolumes, needs slice_um and wavelength_um)").default("tikhonov"))
-        .option(OptionSpec::new("slice_um", OptType::Float, "stack2d: slice thickness Δz of seed Eq. 3 (effective_slice(otfs3d) gives the OTF-calibrated one)").unit("µm"))
-        .option(OptionSpec::new("wavelength_um", OptType::Float, "stack2d: vacuum wavelength (phase → Δn)").unit("µm"))
-        .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
-        .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero")),
-    ));
+    let spec = reg.add(deconvolve_spec());
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn("deconvolve", move |d: Array, t: Array, m: Map| {
         deconvolve(&s, &c, d, t, Some(m))
@@ -60,14 +53,19 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
             "to_ri(x: Volume, opts: Map) -> Volume",
             "absolute index n from Δn (n0 + Δn) or from V (exact inverse of seed Eq. 11)",
         )
-        .option(OptionSpec::new("n0", OptType::Float, "background index").required())
+        .option(
+            OptionSpec::new("n0", OptType::Float, "background index")
+                .required()
+                .gt(0.0),
+        )
         .option(
             OptionSpec::new("wavelength_um", OptType::Float, "vacuum wavelength (for V)")
                 .default(0.72)
-                .unit("µm"),
+                .unit("µm")
+                .gt(0.0),
         )
         .option(
-            OptionSpec::new("quantity", OptType::Choice(&["dn", "v"]), "what x holds")
+            OptionSpec::new("quantity", OptType::choice::<Quantity>(), "what x holds")
                 .default("dn"),
         ),
     );
@@ -93,19 +91,7 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         qobm_recon::effective_slice_um(&views, first.grid.voxel_um()[0]).map_err(|e| rust_err(&e))
     });
 
-    let spec = reg.add(tv_option_specs(
-        PrimitiveSpec::new(
-            "reconstruct",
-            "reconstruct(acq_dir: String, out_dir: String, opts?: Map) -> Volume",
-            "acquisition folder → Δn (returned) + dn.tif, ri.tif, previews, entropy.csv, Δn line profiles, provenance.json in out_dir",
-        )
-        .option(OptionSpec::new("method", OptType::Choice(&["tikhonov", "tv", "stack2d"]), "deconvolution method").default("tikhonov"))
-        .option(OptionSpec::new("alpha", OptType::Str, "\"auto\" (GCV), \"discrepancy\" or a number in |T|² units").default("auto"))
-        .option(OptionSpec::new("pad", OptType::Choice(&["zero", "reflect"]), "padding of the stacks to the OTF grid").default("zero"))
-        .option(OptionSpec::new("pad_z", OptType::Int, "planes added along z against wrap-around (0: the periodic model, measured best)").default(0))
-        .option(OptionSpec::new("flat", OptType::Any("Volume"), "flat field dividing every LED frame after the camera offset ([1, ny, nx] or the stacks' shape)"))
-        .option(OptionSpec::new("profile_at_um", OptType::Vec3, "point [z, y, x] µm the Δn line profiles pass through (default: the largest |Δn|)")),
-    ));
+    let spec = reg.add(reconstruct_spec());
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn(
         "reconstruct",
@@ -120,10 +106,9 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
 
 fn subtract(spec: &PrimitiveSpec, a: &Vol, b: &Vol, m: Option<Map>) -> RhaiResult<Vol> {
     let o = spec.parse(m)?;
-    let mode: SubtractMode = o.str("mode")?.parse().map_err(|e| rust_err(&e))?;
     let opts = SubtractOptions {
         offset_adu: o.f64("offset_adu")? as f32,
-        mode,
+        mode: o.choice("mode")?,
         flat: o.cast::<Vol>("flat")?,
         threshold: o.f64("threshold")? as f32,
     };
@@ -136,12 +121,7 @@ fn to_ri(spec: &PrimitiveSpec, x: &Vol, m: Map) -> RhaiResult<Vol> {
     // NA does not enter to_ri; any valid value below n0 will do.
     let optics = Optics::new(o.f64("wavelength_um")?, n0, (0.1f64).min(n0 * 0.5))
         .map_err(|e| rust_err(&e))?;
-    let q = if o.str("quantity")? == "v" {
-        Quantity::V
-    } else {
-        Quantity::Dn
-    };
-    qobm_recon::to_ri(x, q, &optics).map_err(|e| rust_err(&e))
+    qobm_recon::to_ri(x, o.choice("quantity")?, &optics).map_err(|e| rust_err(&e))
 }
 
 /// The elements of a script array as `T`; an element of another type is an error
@@ -162,58 +142,118 @@ fn cast_all<T: Clone + Send + Sync + 'static>(
         .collect()
 }
 
-/// The TV options shared by `deconvolve` and `reconstruct`.
-fn tv_option_specs(spec: PrimitiveSpec) -> PrimitiveSpec {
-    let d = TvOptions::default();
-    spec.option(
-        OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(d.max_iter as i64),
-    )
-    .option(
-        OptionSpec::new(
-            "tv_lambda",
-            OptType::Float,
-            "TV weight λ (data term normalised by max Σ|T|²)",
-        )
-        .default(d.lambda),
-    )
-    .option(
-        OptionSpec::new(
-            "tv_ridge",
-            OptType::Float,
-            "TV ridge weight of ½ r‖x‖² (pins the mean the data cannot see)",
-        )
-        .default(d.ridge),
-    )
-    .option(
-        OptionSpec::new(
-            "tv_z_weight",
-            OptType::Float,
-            "TV multiplier of the z-gradient weight (< 1: less axial spread)",
-        )
-        .default(d.z_weight),
-    )
-    .option(
-        OptionSpec::new(
-            "tv_mean_ridge",
-            OptType::Float,
-            "TV ridge weight on the plane means (which difference data cannot see)",
-        )
-        .default(d.mean_ridge),
-    )
-    .option(
-        OptionSpec::new(
-            "tv_relax",
-            OptType::Float,
-            "TV ADMM over-relaxation in (0, 2) (1 = plain ADMM)",
-        )
-        .default(d.relax),
-    )
+/// The names of the `alpha` option's automatic rules.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AlphaRule {
+    /// Generalised cross-validation over the OTF support (`"auto"` or `"gcv"`).
+    Gcv,
+    /// Morozov's discrepancy principle, τ = 1.
+    Discrepancy,
 }
 
-/// The TV options read from a call's option map (values checked by `qobm_recon::tv`).
-fn tv_options(o: &crate::registry::Opts, max_iter: usize) -> RhaiResult<TvOptions> {
+opt_enum!(AlphaRule { "auto" => AlphaRule::Gcv, "gcv" => AlphaRule::Gcv, "discrepancy" => AlphaRule::Discrepancy });
+opt_enum!(Method { "tikhonov" => Method::Tikhonov, "tv" => Method::Tv, "stack2d" => Method::Stack2d });
+opt_enum!(PadMode { "zero" => PadMode::Zero, "reflect" => PadMode::Reflect });
+opt_enum!(SubtractMode { "normalized" => SubtractMode::Normalized, "difference" => SubtractMode::Difference });
+opt_enum!(Quantity { "dn" => Quantity::Dn, "v" => Quantity::V });
+
+/// The solver options shared by `deconvolve` and `reconstruct` (and `qobm reconstruct`):
+/// method, α, padding and the TV options, with their defaults and ranges.
+fn solver_option_specs(spec: PrimitiveSpec, method_doc: &'static str) -> PrimitiveSpec {
+    let d = TvOptions::default();
+    spec.option(OptionSpec::new("method", OptType::choice::<Method>(), method_doc).default("tikhonov"))
+        .option(
+            OptionSpec::new(
+                "alpha",
+                OptType::float_or::<AlphaRule>(),
+                "Tikhonov α: a number in |T|² units (0 = least squares), \"auto\"/\"gcv\" (GCV over the OTF support) or \"discrepancy\" (Morozov)",
+            )
+            .default("auto")
+            .min(0.0),
+        )
+        .option(
+            OptionSpec::new("alpha_rel", OptType::Float, "Tikhonov α as a fraction of max Σ|T|²")
+                .min(0.0)
+                .conflicts_with("alpha"),
+        )
+        .option(
+            OptionSpec::new("pad", OptType::choice::<PadMode>(), "padding of the stacks to the OTF grid (reflect: mirror along z into added planes)")
+                .default("zero"),
+        )
+        .option(OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(d.max_iter as i64).min(1.0))
+        .option(
+            OptionSpec::new("tv_lambda", OptType::Float, "TV weight λ (data term normalised by max Σ|T|²)")
+                .default(d.lambda)
+                .min(0.0),
+        )
+        .option(
+            OptionSpec::new("tv_ridge", OptType::Float, "TV ridge weight of ½ r‖x‖² (pins the mean the data cannot see)")
+                .default(d.ridge)
+                .min(0.0),
+        )
+        .option(
+            OptionSpec::new("tv_z_weight", OptType::Float, "TV multiplier of the z-gradient weight (< 1: less axial spread)")
+                .default(d.z_weight)
+                .min(0.0),
+        )
+        .option(
+            OptionSpec::new("tv_mean_ridge", OptType::Float, "TV ridge weight on the plane means (which difference data cannot see)")
+                .default(d.mean_ridge)
+                .min(0.0),
+        )
+        .option(
+            OptionSpec::new("tv_relax", OptType::Float, "TV ADMM over-relaxation (1 = plain ADMM)")
+                .default(d.relax)
+                .gt(0.0)
+                .lt(2.0),
+        )
+}
+
+/// The declaration of `deconvolve`'s options.
+pub fn deconvolve_spec() -> PrimitiveSpec {
+    solver_option_specs(
+        PrimitiveSpec::new(
+            "deconvolve",
+            "deconvolve(stacks: [Volume], otfs: [Otf], opts?: Map) -> Volume",
+            "normalised-difference stacks + their pair OTFs → Δn or V (Tikhonov, seed Eq. 17, or TV-ADMM)",
+        ),
+        "deconvolution method (stack2d: otfs are otf2d CVolumes, needs slice_um and wavelength_um)",
+    )
+    .option(OptionSpec::new("slice_um", OptType::Float, "stack2d: slice thickness Δz of seed Eq. 3 (effective_slice(otfs3d) gives the OTF-calibrated one)").unit("µm").gt(0.0))
+    .option(OptionSpec::new("wavelength_um", OptType::Float, "stack2d: vacuum wavelength (phase → Δn)").unit("µm").gt(0.0))
+}
+
+/// The declaration of `reconstruct`'s options — also the flags of `qobm reconstruct`.
+pub fn reconstruct_spec() -> PrimitiveSpec {
+    solver_option_specs(
+        PrimitiveSpec::new(
+            "reconstruct",
+            "reconstruct(acq_dir: String, out_dir: String, opts?: Map) -> Volume",
+            "acquisition folder → Δn (returned) + dn.tif, ri.tif, previews, entropy.csv, Δn line profiles, provenance.json in out_dir",
+        ),
+        "tikhonov (seed Eq. 17), tv (TV-ADMM, Δn ≥ 0) or stack2d (per-plane 2D baseline)",
+    )
+    .option(OptionSpec::new("pad_z", OptType::Int, "planes added along z against wrap-around (0: the periodic model, measured best)").default(0).min(0.0))
+    .option(OptionSpec::new("flat", OptType::Any("Volume"), "flat field dividing every LED frame after the camera offset ([1, ny, nx] or the stacks' shape)"))
+    .option(OptionSpec::new("profile_at_um", OptType::Vec3, "point [z, y, x] µm from voxel 0 the Δn line profiles pass through (default: the largest |Δn|)").unit("µm"))
+}
+
+/// The α rule of a parsed `alpha` / `alpha_rel` pair (they exclude each other).
+pub fn alpha_option(o: &Opts) -> Result<Alpha, OptionError> {
+    if let Some(r) = o.opt_f64("alpha_rel") {
+        return Ok(Alpha::Relative(r));
+    }
+    Ok(match o.float_or::<AlphaRule>("alpha")? {
+        FloatOr::Float(a) => Alpha::Fixed(a),
+        FloatOr::Choice(AlphaRule::Gcv) => Alpha::Gcv,
+        FloatOr::Choice(AlphaRule::Discrepancy) => Alpha::Discrepancy { tau: 1.0 },
+    })
+}
+
+/// The TV options of a parsed option map (voxel size and warm start set by the caller).
+fn tv_options(o: &Opts) -> Result<TvOptions, OptionError> {
     Ok(TvOptions {
-        max_iter,
+        max_iter: o.usize("tv_iter")?,
         lambda: o.f64("tv_lambda")?,
         ridge: o.f64("tv_ridge")?,
         z_weight: o.f64("tv_z_weight")?,
@@ -223,32 +263,18 @@ fn tv_options(o: &crate::registry::Opts, max_iter: usize) -> RhaiResult<TvOption
     })
 }
 
-/// The `alpha`, `pad` and `tv_iter` options shared by `deconvolve` and `reconstruct`.
-fn solver_options(
-    who: &str,
-    o: &crate::registry::Opts,
-) -> RhaiResult<(Alpha, qobm_core::fft::PadMode, usize)> {
-    let alpha = match o.str("alpha")?.as_str() {
-        "auto" | "gcv" => Alpha::Gcv,
-        "discrepancy" => Alpha::Discrepancy { tau: 1.0 },
-        s => Alpha::Fixed(s.parse::<f64>().map_err(|_| {
-            script_err(format!(
-                "{who}: alpha = {s:?}: expected auto, discrepancy or a number"
-            ))
-        })?),
-    };
-    let pad = if o.str("pad")? == "reflect" {
-        qobm_core::fft::PadMode::Reflect
-    } else {
-        qobm_core::fft::PadMode::Zero
-    };
-    let iters = o.i64("tv_iter")?;
-    if iters < 1 {
-        return Err(script_err(format!(
-            "{who}: tv_iter = {iters}: must be >= 1"
-        )));
-    }
-    Ok((alpha, pad, iters as usize))
+/// The pipeline options of options parsed by [`reconstruct_spec`] (the `reconstruct`
+/// primitive and `qobm reconstruct` both call this).
+pub fn recon_options(o: &Opts) -> RhaiResult<ReconOptions> {
+    Ok(ReconOptions {
+        method: o.choice("method")?,
+        alpha: alpha_option(o)?,
+        pad: o.choice("pad")?,
+        tv: tv_options(o)?,
+        otf_pad_z: Some(o.usize("pad_z")?),
+        flat: o.cast::<Vol>("flat")?,
+        ..Default::default()
+    })
 }
 
 fn deconvolve(
@@ -259,9 +285,11 @@ fn deconvolve(
     m: Option<Map>,
 ) -> RhaiResult<Vol> {
     let o = spec.parse(m)?;
-    let (alpha, pad, iters) = solver_options("deconvolve", &o)?;
+    let alpha = alpha_option(&o)?;
+    let pad: PadMode = o.choice("pad")?;
+    let method: Method = o.choice("method")?;
     let stacks: Vec<Vol> = cast_all(stacks, "deconvolve", "stacks", "a Volume")?;
-    if o.str("method")? == "stack2d" {
+    if method == Method::Stack2d {
         return deconvolve_stack2d(&o, ctx, &stacks, otfs, alpha);
     }
     let otfs: Vec<OtfRef> = cast_all(otfs, "deconvolve", "otfs", "an Otf")?;
@@ -280,7 +308,7 @@ fn deconvolve(
              #{{ pad_z: 0 }}) puts the OTF on the stacks' own z grid",
             t.pad[0],
             grid.shape()[0],
-            if pad == qobm_core::fft::PadMode::Reflect {
+            if pad == PadMode::Reflect {
                 "mirrored"
             } else {
                 "zero"
@@ -291,11 +319,11 @@ fn deconvolve(
     let plan = TikhonovPlan::new(&views, grid.shape(), pad).map_err(|e| rust_err(&e))?;
     let data: Vec<_> = stacks.iter().map(|v| v.view()).collect();
     let job = ctx.job();
-    let x = if o.str("method")? == "tv" {
+    let x = if method == Method::Tv {
         let opts = TvOptions {
             voxel_um: grid.voxel_um(),
             warm_alpha: alpha,
-            ..tv_options(&o, iters)?
+            ..tv_options(&o)?
         };
         qobm_recon::tv(&plan, &data, &opts, &job)
             .map_err(|e| rust_err(&e))?
@@ -309,7 +337,7 @@ fn deconvolve(
 /// `deconvolve(..., #{ method: "stack2d" })`: every plane with the 2D OTFs (`otf2d`
 /// CVolumes, one plane each), phase → Δn with `slice_um` (seed Eq. 3).
 fn deconvolve_stack2d(
-    o: &crate::registry::Opts,
+    o: &Opts,
     ctx: &Ctx,
     stacks: &[Vol],
     otfs: Array,
@@ -334,11 +362,6 @@ fn deconvolve_stack2d(
             .ok_or_else(|| script_err(format!("deconvolve (stack2d): option {k} is required")))
     };
     let (slice, wl) = (need("slice_um")?, need("wavelength_um")?);
-    if !(wl.is_finite() && wl > 0.0) {
-        return Err(script_err(format!(
-            "deconvolve (stack2d): wavelength_um = {wl}: must be finite and > 0"
-        )));
-    }
     let views: Vec<_> = t2
         .iter()
         .map(|t| t.view().index_axis_move(ndarray::Axis(0), 0))
@@ -352,35 +375,17 @@ fn deconvolve_stack2d(
 
 fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) -> RhaiResult<Vol> {
     let o = spec.parse(m)?;
-    let method: Method = o.str("method")?.parse().map_err(|e| rust_err(&e))?;
-    let (alpha, pad, iters) = solver_options("reconstruct", &o)?;
-    let pad_z = usize::try_from(o.i64("pad_z")?).map_err(|_| {
-        script_err(format!(
-            "reconstruct: pad_z = {}: must be >= 0",
-            o.i64("pad_z").unwrap_or(0)
-        ))
-    })?;
-    let opts = ReconOptions {
-        method,
-        alpha,
-        pad,
-        tv: tv_options(&o, iters)?,
-        otf_pad_z: Some(pad_z),
-        flat: o.cast::<Vol>("flat")?,
-        ..Default::default()
-    };
+    let opts = recon_options(&o)?;
     let acq_dir = Path::new(acq);
     let rec = reconstruct(acq_dir, &opts, &ctx.job()).map_err(|e| rust_err(&e))?;
-    let params = serde_json::json!({
-        "method": o.str("method")?, "alpha": o.str("alpha")?, "pad": o.str("pad")?, "pad_z": pad_z, "tv_iter": iters,
-        "tv_lambda": opts.tv.lambda, "tv_ridge": opts.tv.ridge, "tv_z_weight": opts.tv.z_weight,
-        "tv_mean_ridge": opts.tv.mean_ridge, "tv_relax": opts.tv.relax,
-    });
-    let at = o
-        .floats("profile_at_um")
-        .and_then(|v| <[f64; 3]>::try_from(v).ok());
-    let files =
-        write_outputs(&rec, acq_dir, Path::new(out), params, at).map_err(|e| rust_err(&e))?;
+    let files = write_outputs(
+        &rec,
+        acq_dir,
+        Path::new(out),
+        o.to_json(),
+        o.vec3("profile_at_um"),
+    )
+    .map_err(|e| rust_err(&e))?;
     for f in files {
         if let Err(e) = ctx.provenance().output_file(&f) {
             tracing::warn!("provenance: cannot hash {}: {e}", f.display());
