@@ -55,3 +55,21 @@ fn one_primitive_by_name_and_unknown_name() {
         stderr(&o)
     );
 }
+
+#[test]
+fn markdown_listing_is_docs_primitives_md() {
+    let o = qobm(&["primitives", "--markdown"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let md = stdout(&o);
+    assert_eq!(
+        md,
+        qobm_script::Runtime::new().registry().render_markdown(),
+        "--markdown must print the registry's declarations"
+    );
+    assert!(md.contains("| `tv_iter` | `int` | 20 |  | >= 1 |"), "{md}");
+    let doc = std::fs::read_to_string(repo_root().join("docs/PRIMITIVES.md")).unwrap_or_default();
+    assert!(
+        doc == md,
+        "docs/PRIMITIVES.md is stale; regenerate it with:\n    cargo run -p qobm-cli -- primitives --markdown > docs/PRIMITIVES.md"
+    );
+}

@@ -20,6 +20,7 @@
 //! its cause chain), usage errors → 2 (clap).
 
 pub mod bench_tikhonov;
+pub mod spec_args;
 
 macro_rules! subcommands {
     ($($(#[$doc:meta])* $variant:ident => $module:ident,)*) => {

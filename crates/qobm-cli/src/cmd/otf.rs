@@ -7,7 +7,32 @@ use anyhow::{bail, Context};
 use qobm_core::fft::fftshift;
 use qobm_core::tiff::{self, WriteOptions};
 use qobm_core::{Grid, Optics, Volume};
-use qobm_optics::{otf3d_cached, pair, Illumination, Method, OtfCache, OtfOptions, Source, Target};
+use qobm_optics::{otf3d_cached, pair, Illumination, OtfCache, Source};
+use qobm_script::prims::{core::optics_from, core::optics_spec, optics::otf3d_spec, optics::otf_options};
+
+use super::spec_args::{SpecArgs, SpecSource};
+
+/// The `optics` primitive's declaration (`--wavelength-um`, `--n0`, `--na`).
+#[derive(Debug)]
+pub struct OpticsSpec;
+
+impl SpecSource for OpticsSpec {
+    fn spec() -> qobm_script::PrimitiveSpec {
+        optics_spec()
+    }
+    const ALIASES: &'static [(&'static str, &'static str)] = &[("wavelength_um", "wavelength")];
+}
+
+/// The `otf3d` primitive's declaration (`--target`, `--method`, `--pad-z`, `--pad-xy`,
+/// `--no-cache`).
+#[derive(Debug)]
+pub struct Otf3dSpec;
+
+impl SpecSource for Otf3dSpec {
+    fn spec() -> qobm_script::PrimitiveSpec {
+        otf3d_spec()
+    }
+}
 
 /// Arguments of `qobm otf`.
 #[derive(clap::Args, Debug)]
@@ -18,15 +43,9 @@ pub struct Args {
     /// Voxel size DZ,DY,DX in µm (DZ = focal step inside the sample).
     #[arg(long, value_parser = parse3::<f64>)]
     pub voxel: [f64; 3],
-    /// Vacuum wavelength λ0 in µm.
-    #[arg(long, default_value_t = 0.72)]
-    pub wavelength: f64,
-    /// Background refractive index n0.
-    #[arg(long)]
-    pub n0: f64,
-    /// Detection numerical aperture.
-    #[arg(long)]
-    pub na: f64,
+    /// The optics, as the `optics` primitive declares them.
+    #[command(flatten)]
+    pub optics: SpecArgs<OpticsSpec>,
     /// Source: disc:NA_ILL | annulus:NA_IN,NA_OUT | half:NA_ILL,AZ_DEG | ramp:NA_ILL,AZ_DEG |
     /// lobe:CENTRE_NA,AZ_DEG,WIDTH_NA | file:PATH (source.tif, fftshift order).
     #[arg(long)]
@@ -35,21 +54,9 @@ pub struct Args {
     /// (I1 − I2)/(I1 + I2). Without it: one LED, the OTF of I/I0 − 1.
     #[arg(long)]
     pub pair: Option<f64>,
-    /// What the OTF maps from: dn (Δn) or v (scattering potential).
-    #[arg(long, default_value = "dn", value_parser = ["dn", "v"])]
-    pub target: String,
-    /// Evaluation method.
-    #[arg(long, default_value = "fast", value_parser = ["fast", "reference"])]
-    pub method: String,
-    /// Planes added along z (default: from the PSF extent; 0 = exactly the grid).
-    #[arg(long)]
-    pub pad_z: Option<usize>,
-    /// Pixels added along y and x (default: from the PSF extent; 0 = exactly the grid).
-    #[arg(long)]
-    pub pad_xy: Option<usize>,
-    /// Do not read or write the OTF cache.
-    #[arg(long)]
-    pub no_cache: bool,
+    /// The OTF options, as the `otf3d` primitive declares them.
+    #[command(flatten)]
+    pub otf: SpecArgs<Otf3dSpec>,
     /// Output TIFF: channels (real, imaginary), DC at the centre, axes [q_z, q_y, q_x].
     #[arg(long)]
     pub out: PathBuf,
@@ -116,30 +123,17 @@ fn source(spec: &str, g: &Grid, o: &Optics) -> anyhow::Result<Source> {
 /// Computes the OTF and writes it.
 pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     let grid = Grid::new(args.grid, args.voxel)?;
-    let optics = Optics::new(args.wavelength, args.n0, args.na)?;
+    let optics = optics_from(&args.optics).map_err(|e| anyhow::anyhow!("{e}"))?;
     let s = source(&args.source, &grid, &optics)?;
     let illum = match args.pair {
         Some(az) => pair(&s, az),
         None => Illumination::Single(s),
     };
-    let opts = OtfOptions {
-        target: if args.target == "v" {
-            Target::V
-        } else {
-            Target::Dn
-        },
-        method: if args.method == "reference" {
-            Method::Reference
-        } else {
-            Method::Fast
-        },
-        pad_z: args.pad_z,
-        pad_xy: args.pad_xy,
-    };
-    let cache = if args.no_cache {
-        None
-    } else {
+    let (opts, use_cache) = otf_options(&args.otf)?;
+    let cache = if use_cache {
         OtfCache::from_env()
+    } else {
+        None
     };
     let otf = otf3d_cached(&grid, &optics, &illum, &opts, cache.as_ref(), &g.job)?;
     let [nz, ny, nx] = otf.pad;
@@ -175,9 +169,9 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         format!("{},{},{}", args.voxel[0], args.voxel[1], args.voxel[2]),
     );
     put("padded_grid", format!("{nz},{ny},{nx}"));
-    put("wavelength_um", args.wavelength.to_string());
-    put("n0", args.n0.to_string());
-    put("na", args.na.to_string());
+    put("wavelength_um", optics.wavelength_um().to_string());
+    put("n0", optics.n0().to_string());
+    put("na", optics.na().to_string());
     put("source", args.source.replace('=', ":"));
     put(
         "pair_azimuth_deg",
@@ -185,20 +179,12 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
             .map(|a| a.to_string())
             .unwrap_or_else(|| "none".into()),
     );
-    put("target", args.target.clone());
-    put("method", args.method.clone());
-    put(
-        "pad_z",
-        args.pad_z
-            .map(|p| p.to_string())
-            .unwrap_or_else(|| "default".into()),
-    );
-    put(
-        "pad_xy",
-        args.pad_xy
-            .map(|p| p.to_string())
-            .unwrap_or_else(|| "default".into()),
-    );
+    put("target", args.otf.str("target")?);
+    put("method", args.otf.str("method")?);
+    for k in ["pad_z", "pad_xy"] {
+        let v = args.otf.opt_i64(k);
+        put(k, v.map_or_else(|| "default".into(), |p| p.to_string()));
+    }
     put("i0", otf.i0.to_string());
     let wopts = WriteOptions {
         extra,
