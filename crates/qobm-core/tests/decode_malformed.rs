@@ -325,15 +325,15 @@ fn unsupported_sample_formats_and_layouts() {
         kind(&t.file("rgb.tif", &f)),
         TiffError::UnsupportedSamplesPerPixel { page: 0, spp: 3 }
     );
-    // PackBits compression.
+    // JPEG compression (7): not read.
     let mut p = page(8, 6, 16, 1, 8, 96);
-    set(&mut p, 259, Val::Short(32773));
+    set(&mut p, 259, Val::Short(7));
     let f = build(&[p], &data, &[]);
     assert_eq!(
-        kind(&t.file("pb.tif", &f)),
+        kind(&t.file("jpeg.tif", &f)),
         TiffError::UnsupportedCompression {
             page: 0,
-            compression: 32773
+            compression: 7
         }
     );
     // Missing ImageWidth.

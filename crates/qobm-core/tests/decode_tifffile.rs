@@ -1,6 +1,7 @@
 //! Files written by an independent writer (Python `tifffile`, checked-in fixtures made by
 //! `tests/fixtures/make_fixtures.py`) read back with the right shape, type, values and
-//! voxel size.
+//! voxel size — uncompressed and Deflate / LZW / PackBits compressed, in strips and tiles,
+//! whole and by plane and region.
 
 use std::path::PathBuf;
 
@@ -120,21 +121,124 @@ fn other_sample_types_are_converted() {
     }
 }
 
+/// Fixture 3's pattern, as the compressed fixtures hold it.
+fn check_compressed(name: &str, sample: SampleType, f: impl Fn(f64) -> f64) {
+    let s = tiff::read(&fixture(name)).unwrap();
+    assert_eq!(s.sample, sample, "{name}");
+    let v = &s.channels[0];
+    assert_eq!(v.shape(), [3, 40, 36], "{name}");
+    for ((z, y, x), &val) in v.view().indexed_iter() {
+        assert_eq!(val as f64, f(pattern(0, z, y, x)), "{name} at {z},{y},{x}");
+    }
+}
+
 #[test]
-fn zlib_compressed_is_a_typed_unsupported_compression_error() {
-    match tiff::read(&fixture("zlib_u16.tif")) {
+fn deflate_lzw_and_packbits_compressed_files() {
+    use qobm_core::tiff::Compression;
+    check_compressed("zlib_u16.tif", SampleType::U16, |p| p);
+    check_compressed("lzw_pred_u16.tif", SampleType::U16, |p| p);
+    check_compressed("packbits_be_u16.tif", SampleType::U16, |p| p);
+    check_compressed("zlib_tiled_f32.tif", SampleType::F32, |p| p * 0.5 - 7.0);
+    let compression = |n: &str| {
+        tiff::StackReader::open(&fixture(n))
+            .unwrap()
+            .header()
+            .compression
+    };
+    assert_eq!(compression("zlib_u16.tif"), Compression::Deflate);
+    assert_eq!(compression("lzw_pred_u16.tif"), Compression::Lzw);
+    assert_eq!(compression("packbits_be_u16.tif"), Compression::PackBits);
+    assert_eq!(compression("plain_be_tiled_u16.tif"), Compression::None);
+}
+
+#[test]
+fn regions_match_the_whole_plane_in_every_layout() {
+    // Uncompressed strips and tiles, compressed strips (3 strip sizes) and tiles; regions
+    // inside one chunk, across chunk borders, single rows/columns and the whole plane.
+    let regions = [
+        (0..40, 0..36),
+        (3..4, 0..36),
+        (5..23, 7..8),
+        (14..33, 10..35),
+        (39..40, 35..36),
+        (0..1, 0..1),
+        (16..32, 16..32),
+    ];
+    for name in [
+        "plain_be_tiled_u16.tif",
+        "zlib_u16.tif",
+        "lzw_pred_u16.tif",
+        "packbits_be_u16.tif",
+        "zlib_tiled_f32.tif",
+    ] {
+        let whole = tiff::read_volume(&fixture(name)).unwrap();
+        let mut r = tiff::StackReader::open(&fixture(name)).unwrap();
+        assert_eq!(r.header().shape, [3, 40, 36]);
+        for z in [2, 0, 1] {
+            let plane = r.read_plane_f32(z).unwrap();
+            let want: Vec<f32> = whole
+                .view()
+                .index_axis(ndarray::Axis(0), z)
+                .iter()
+                .copied()
+                .collect();
+            assert_eq!(plane, want, "{name} plane {z}");
+            for (rows, cols) in regions.clone() {
+                let got = r.read_region_f32(z, rows.clone(), cols.clone()).unwrap();
+                let mut want = Vec::new();
+                for y in rows.clone() {
+                    for x in cols.clone() {
+                        want.push(whole.view()[[z, y, x]]);
+                    }
+                }
+                assert_eq!(got, want, "{name} z {z} rows {rows:?} cols {cols:?}");
+            }
+        }
+    }
+}
+
+#[test]
+fn sixteen_bit_planes_stay_sixteen_bit() {
+    let mut r = tiff::StackReader::open(&fixture("ij_zcyx_u16.tif")).unwrap();
+    let h = r.header().clone();
+    assert_eq!((h.channels, h.shape), (2, [4, 10, 14]));
+    // Channel 1, plane 3, exactly as stored.
+    let p: Vec<u16> = r.read_plane(1, 3).unwrap();
+    for (i, &v) in p.iter().enumerate() {
+        assert_eq!(v as f64, pattern(1, 3, i / 14, i % 14));
+    }
+    let v = r.read_volume_u16(0).unwrap();
+    assert_eq!(v.view()[[2, 9, 13]] as f64, pattern(0, 2, 9, 13));
+    assert!((v.grid().voxel_um()[0] - 0.3).abs() < 1e-9);
+    // u16 from a float file is a typed error, not a silent rounding.
+    let mut f = tiff::StackReader::open(&fixture("zlib_tiled_f32.tif")).unwrap();
+    match f.read_plane_u16(0) {
         Err(CoreError::Tiff {
             kind:
-                TiffError::UnsupportedCompression {
-                    page: 0,
-                    compression: 8,
+                TiffError::SampleType {
+                    file: SampleType::F32,
+                    requested: "uint16",
                 },
-            path,
-        }) => {
-            assert!(path.ends_with("zlib_u16.tif"));
-        }
-        other => panic!("expected unsupported compression 8, got {other:?}"),
+            ..
+        }) => {}
+        other => panic!("expected a sample-type error, got {other:?}"),
     }
+    // Out-of-range requests are typed errors too.
+    assert!(matches!(
+        r.read_plane_f32(4),
+        Err(CoreError::InvalidParameter { field: "z", .. })
+    ));
+    assert!(matches!(
+        r.read_region_f32(0, 5..11, 0..3),
+        Err(CoreError::InvalidParameter { field: "rows", .. })
+    ));
+    assert!(matches!(
+        r.read_region_into::<f32>(2, 0, 0..1, 0..1, &mut [0.0]),
+        Err(CoreError::InvalidParameter {
+            field: "channel",
+            ..
+        })
+    ));
 }
 
 #[test]

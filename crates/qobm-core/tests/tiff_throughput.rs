@@ -1,6 +1,6 @@
-//! TIFF write/read throughput on a 128 x 512 x 1024 float32 volume (268 MB). Ignored in
-//! the normal suite; run with
-//! `cargo test -p qobm-core --release --test tiff_throughput -- --ignored --nocapture --exact tiff_throughput`.
+//! TIFF write/read throughput on a 64 x 512 x 512 volume (67 MB as f32), stored as float32
+//! and as uint16. Ignored in the normal suite; run with
+//! `cargo test -p qobm-core --test tiff_throughput -- --ignored --nocapture --exact tiff_throughput`.
 
 use std::time::Instant;
 
@@ -8,9 +8,9 @@ use qobm_core::tiff::{self, PixelFormat, WriteOptions};
 use qobm_core::{Grid, Volume};
 
 #[test]
-#[ignore = "benchmark: writes 268 MB"]
+#[ignore = "benchmark: writes 67 MB"]
 fn tiff_throughput() {
-    let (nz, ny, nx) = (128, 512, 1024);
+    let (nz, ny, nx) = (64, 512, 512);
     let g = Grid::new([nz, ny, nx], [0.5, 0.1, 0.1]).unwrap();
     let a = ndarray::Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
         ((z * 7 + y * 3 + x) % 1000) as f32 * 0.5

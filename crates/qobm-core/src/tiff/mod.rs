@@ -1,20 +1,32 @@
-//! Fiji-compatible TIFF stacks: a reader and a writer written against the TIFF 6.0 and
-//! BigTIFF specifications, with ImageJ hyperstack metadata.
+//! Fiji-compatible TIFF stacks on the [`tiff`](https://docs.rs/tiff) crate, with qobm's
+//! ImageJ hyperstack layer and plane / region reads.
 //!
-//! * [`read`] accepts little- and big-endian files, classic TIFF and BigTIFF, uncompressed
-//!   strips and tiles, 8/16/32-bit unsigned and signed integers and 32/64-bit floats
-//!   (one sample per pixel), multi-page stacks and ImageJ hyperstacks (channels split
-//!   into [`Stack::channels`], slices along z). ImageJ's layout for files past 4 GiB
-//!   (one IFD, `images=N` pages stored contiguously after it) is understood too.
+//! * [`StackReader`] opens a file once: every IFD is walked and checked, the header
+//!   ([`StackHeader`]: shape, sample type, voxel size in µm, ImageJ metadata) is known
+//!   without decoding any pixel. It then gives one plane, or a rectangle of rows and
+//!   columns of one plane, decoding only the strips or tiles that the rectangle touches
+//!   (uncompressed data: only the byte ranges it needs), as `f32` or — for 8/16-bit files —
+//!   as `u16`.
+//! * [`read`] / [`read_volume`] read a whole stack as `f32` volumes. Accepted: little- and
+//!   big-endian, classic TIFF and BigTIFF, strips and tiles, uncompressed, LZW, Deflate
+//!   (Adobe and old-style) and PackBits (with the horizontal predictor where the crate
+//!   supports it), 8/16/32-bit unsigned and signed integers and 32/64-bit floats, one
+//!   sample per pixel, multi-page stacks and ImageJ hyperstacks (channels split into
+//!   [`Stack::channels`], slices along z). ImageJ's layout for files past 4 GiB (one IFD,
+//!   `images=N` planes stored contiguously after it) is read by qobm itself, as the crate
+//!   does not follow it.
 //! * Every header value is checked against the file length **before** any allocation
-//!   that depends on it: a lying, truncated or corrupt file gives a [`TiffError`]
-//!   (wrapped in [`CoreError::Tiff`] with the path), never a panic or a huge allocation.
+//!   that depends on it (the crate's [`Limits`](::tiff::decoder::Limits) bound tag arrays;
+//!   qobm checks strip/tile extents, and for compressed data the largest size the codec
+//!   can expand the stored bytes to): a lying, truncated or corrupt file gives a
+//!   [`TiffError`] (wrapped in [`CoreError::Tiff`] with the path), never a panic or a huge
+//!   allocation.
 //! * [`write`] writes 32-bit float or 16-bit stacks with the ImageJ hyperstack
 //!   description (`images`, `channels`, `slices`, `unit=micron`, `spacing`, ...) and
 //!   X/YResolution = pixels per µm, so Fiji shows the true voxel size; multi-channel
-//!   stacks become ImageJ channels (page order C fastest, then Z). The file is written
-//!   under a temporary name in the same directory and renamed, so no reader sees half
-//!   a file. BigTIFF is chosen automatically when the file would pass 4 GiB.
+//!   stacks become ImageJ channels (page order C fastest, then Z). The file is handed
+//!   over through [`crate::atomic::write_with`], so no reader sees half a file. BigTIFF
+//!   is chosen automatically when the file would pass 4 GiB.
 //!
 //! Voxel sizes: `dx = 1 / XResolution` and `dy = 1 / YResolution` in the ImageJ `unit`
 //! (converted to µm), `dz = spacing`; 1.0 µm wherever the file says nothing.
@@ -31,6 +43,12 @@
 //! assert_eq!(back.shape(), [3, 4, 5]);
 //! assert!((back.grid().voxel_um()[0] - 0.5).abs() < 1e-9);
 //! assert_eq!(back.view()[[2, 3, 4]], 59.0);
+//!
+//! // One plane, or rows 1..3 x columns 2..5 of plane 2, without decoding the rest.
+//! let mut r = tiff::StackReader::open(&path).unwrap();
+//! assert_eq!(r.header().shape, [3, 4, 5]);
+//! assert_eq!(r.read_plane_f32(1).unwrap()[0], 20.0);
+//! assert_eq!(r.read_region_f32(2, 1..3, 2..5).unwrap(), [47.0, 48.0, 49.0, 52.0, 53.0, 54.0]);
 //! std::fs::remove_dir_all(&dir).unwrap();
 //! ```
 
@@ -43,9 +61,17 @@ mod imagej;
 mod read;
 mod write;
 
-pub(crate) use write::temp_name;
-
 pub use imagej::ImageJMeta;
+pub use read::{Compression, PlaneSample, StackHeader, StackReader};
+
+/// A temporary file name for `name` unique to this process and call (see
+/// [`crate::atomic::temp_path`], which it calls).
+pub(crate) fn temp_name(name: &str) -> String {
+    crate::atomic::temp_path(Path::new(name))
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| format!(".{name}.tmp"))
+}
 
 /// The pixel type stored in a TIFF file (what the file held before conversion to `f32`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -173,8 +199,11 @@ pub enum TiffError {
         /// File length.
         file_len: u64,
     },
-    /// A compression scheme other than 1 (none).
-    #[error("page {page}: unsupported compression {compression} (only uncompressed TIFF is read)")]
+    /// A compression scheme qobm does not read (read: 1 none, 5 LZW, 8 and 32946 Deflate,
+    /// 32773 PackBits).
+    #[error(
+        "page {page}: unsupported compression {compression} (read: none, LZW, Deflate, PackBits)"
+    )]
     UnsupportedCompression {
         /// Page.
         page: usize,
@@ -246,6 +275,24 @@ pub enum TiffError {
     /// The ImageJ description disagrees with the file.
     #[error("ImageJ description: {0}")]
     ImageJ(String),
+    /// The `tiff` crate rejected the page (corrupt compressed data, an inconsistent or
+    /// unsupported tag combination, a tag array past the decoder's limits, ...).
+    #[error("page {page}: {reason}")]
+    Decode {
+        /// Page (IFD index).
+        page: usize,
+        /// The decoder's message.
+        reason: String,
+    },
+    /// The samples were requested in a type that cannot hold the file's values exactly
+    /// (e.g. `u16` from a float32 file).
+    #[error("the file holds {file} samples, which cannot be read as {requested}")]
+    SampleType {
+        /// The file's sample type.
+        file: SampleType,
+        /// The requested type (`"uint16"`, ...).
+        requested: &'static str,
+    },
 }
 
 /// Pixel format of a written TIFF.
@@ -277,7 +324,7 @@ pub struct WriteOptions {
 ///
 /// Allocates the decoded `f32` channels only after every header value is validated.
 pub fn read(path: &Path) -> Result<Stack> {
-    read::read(path)
+    StackReader::open(path)?.read_stack()
 }
 
 /// Reads a single-channel stack as one volume; an error if the file has several channels.
