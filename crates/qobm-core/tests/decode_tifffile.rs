@@ -270,3 +270,45 @@ fn imagej_frames_fold_into_z_after_slices() {
         }
     }
 }
+
+#[test]
+fn a_region_read_decodes_only_the_tiles_it_touches() {
+    // Corrupt the Deflate stream of the last tile of page 0 (rows 32..40, columns 32..36):
+    // regions away from it still read (so that tile is never decoded), the whole plane
+    // fails with a typed error naming the page, and the other pages are untouched.
+    let src = fixture("zlib_tiled_f32.tif");
+    let mut bytes = std::fs::read(&src).unwrap();
+    let mut dec = ::tiff::decoder::Decoder::new(std::fs::File::open(&src).unwrap()).unwrap();
+    let offsets = dec.get_tag_u64_vec(::tiff::tags::Tag::TileOffsets).unwrap();
+    let counts = dec
+        .get_tag_u64_vec(::tiff::tags::Tag::TileByteCounts)
+        .unwrap();
+    assert_eq!(offsets.len(), 9, "3 x 3 tiles of 16 x 16");
+    let (off, n) = (offsets[8] as usize, counts[8] as usize);
+    for b in &mut bytes[off..off + n] {
+        *b ^= 0x5a;
+    }
+    let dir = std::env::temp_dir().join(format!("qobm-tile-skip-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("t.tif");
+    std::fs::write(&p, &bytes).unwrap();
+    let mut r = tiff::StackReader::open(&p).unwrap();
+    let got = r.read_region_f32(0, 3..30, 0..36).unwrap();
+    for (i, &v) in got.iter().enumerate() {
+        let (y, x) = (3 + i / 36, i % 36);
+        assert_eq!(v as f64, pattern(0, 0, y, x) * 0.5 - 7.0);
+    }
+    assert!(r.read_region_f32(0, 0..40, 0..31).is_ok());
+    match r.read_plane_f32(0) {
+        Err(CoreError::Tiff {
+            kind: TiffError::Decode { page: 0, .. },
+            ..
+        }) => {}
+        other => panic!("expected a decode error on page 0, got {other:?}"),
+    }
+    assert_eq!(
+        r.read_plane_f32(2).unwrap()[0] as f64,
+        pattern(0, 2, 0, 0) * 0.5 - 7.0
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

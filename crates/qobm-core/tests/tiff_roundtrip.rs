@@ -1,6 +1,7 @@
 //! Writer round trips (float32, uint16, two channels, BigTIFF), the exact ImageJ
-//! description, atomic replacement, and — when Python `tifffile` is available in
-//! `tests/fixtures/.venv` — an independent reader's view of qobm's files.
+//! description, atomic replacement, and an independent reader's view of qobm's files
+//! (Python `tifffile` from `tests/fixtures/.venv`, which `.ci/run` creates; required when
+//! `CI` is set, skipped with a message on a developer machine without it).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -246,14 +247,26 @@ fn write_replaces_atomically_and_leaves_no_temp_file() {
     ));
 }
 
-/// Python from the fixtures venv, if it exists and has tifffile.
+/// Python with `tifffile` and `numpy`: `$QOBM_TIFFFILE_PYTHON` if set, else the fixtures
+/// venv (`tests/fixtures/.venv`, which `.ci/run` creates). Under CI (`CI` set) a missing
+/// interpreter fails the test instead of skipping it.
 fn tifffile_python() -> Option<PathBuf> {
-    let py = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/.venv/bin/python");
+    let py = std::env::var_os("QOBM_TIFFFILE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| {
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/.venv/bin/python")
+        });
     let ok = std::process::Command::new(&py)
         .args(["-c", "import tifffile, numpy"])
         .output()
         .map(|o| o.status.success())
         .unwrap_or(false);
+    if !ok && std::env::var_os("CI").is_some() {
+        panic!(
+            "CI is set but {} cannot import tifffile and numpy: .ci/run must create the venv",
+            py.display()
+        );
+    }
     ok.then_some(py)
 }
 
@@ -284,7 +297,7 @@ with tifffile.TiffFile(sys.argv[1]) as t:
 fn tifffile_reads_qobm_files() {
     let Some(py) = tifffile_python() else {
         println!(
-            "SKIPPED: no tests/fixtures/.venv with tifffile (see tests/fixtures/make_fixtures.py)"
+            "SKIPPED (not under CI): no tests/fixtures/.venv with tifffile (see tests/fixtures/make_fixtures.py)"
         );
         return;
     };

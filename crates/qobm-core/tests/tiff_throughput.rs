@@ -7,6 +7,19 @@ use std::time::Instant;
 use qobm_core::tiff::{self, PixelFormat, WriteOptions};
 use qobm_core::{Grid, Volume};
 
+/// A value as the file stores it.
+trait RoundTo {
+    fn round_to(self, f: PixelFormat) -> f32;
+}
+impl RoundTo for f32 {
+    fn round_to(self, f: PixelFormat) -> f32 {
+        match f {
+            PixelFormat::U16 => self.round(),
+            _ => self,
+        }
+    }
+}
+
 #[test]
 #[ignore = "benchmark: writes 67 MB"]
 fn tiff_throughput() {
@@ -41,6 +54,28 @@ fn tiff_throughput() {
              write {best_w:.3} s ({:.0} MB/s of f32), read {best_r:.3} s ({:.0} MB/s of f32), best of 3",
             mb / best_w,
             mb / best_r
+        );
+        // One reader: every plane, then a 64 x 64 region of every plane.
+        let mut r = tiff::StackReader::open(&p).unwrap();
+        let (mut plane_s, mut region_s) = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..3 {
+            let t0 = Instant::now();
+            for z in 0..nz {
+                assert_eq!(r.read_plane_f32(z).unwrap().len(), ny * nx);
+            }
+            plane_s = plane_s.min(t0.elapsed().as_secs_f64() / nz as f64);
+            let t0 = Instant::now();
+            for z in 0..nz {
+                let reg = r.read_region_f32(z, 200..264, 300..364).unwrap();
+                assert_eq!(reg[0], v.view()[[z, 200, 300]].round_to(format));
+            }
+            region_s = region_s.min(t0.elapsed().as_secs_f64() / nz as f64);
+        }
+        println!(
+            "{format:?}: StackReader plane {:.3} ms, 64 x 64 region {:.4} ms ({:.0}x faster), best of 3",
+            plane_s * 1e3,
+            region_s * 1e3,
+            plane_s / region_s
         );
     }
     std::fs::remove_dir_all(&dir).unwrap();

@@ -302,6 +302,18 @@ impl Ctx<'_> {
                     file_len: self.len,
                 }
             }
+            // Decompressors report corrupt streams as InvalidData or InvalidInput.
+            CrateError::IoError(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::InvalidData | std::io::ErrorKind::InvalidInput
+                ) =>
+            {
+                TiffError::Decode {
+                    page,
+                    reason: e.to_string(),
+                }
+            }
             CrateError::IoError(e) => return self.io(e),
             CrateError::UnsupportedError(TiffUnsupportedError::UnknownInterpretation) => {
                 TiffError::UnsupportedPhotometric {
