@@ -1054,7 +1054,7 @@ impl StackReader {
                                 len: self.header.file_bytes,
                             };
                             let what = format!("page {page} tile {}", ty * across + tx);
-                            read_at(self.dec.inner(), &ctx, off, &mut self.buf, &what)?;
+                            read_at(self.dec.inner().get_mut(), &ctx, off, &mut self.buf, &what)?;
                             let o = (y - rows.start) * ncol + (x0 - cols.start);
                             T::convert(&self.buf, &mut out[o..o + (x1 - x0)], sample, le);
                         }
@@ -1125,7 +1125,9 @@ impl StackReader {
             path: &self.path,
             len: self.header.file_bytes,
         };
-        let f = self.dec.inner();
+        // Raw reads go to the file itself: a 256-byte row must not refill a 64 kB buffer.
+        // The decoder seeks (which drops its buffer) before each of its own reads.
+        let f = self.dec.inner().get_mut();
         if ncol * bps == row_bytes {
             let off = base + ((rows.start - first_row) * row_bytes) as u64;
             self.buf.resize(rows.len() * row_bytes, 0);
