@@ -1,16 +1,29 @@
-//! TIFF write/read throughput on a 128 x 512 x 1024 float32 volume (268 MB). Ignored in
-//! the normal suite; run with
-//! `cargo test -p qobm-core --release --test tiff_throughput -- --ignored --nocapture --exact tiff_throughput`.
+//! TIFF write/read throughput on a 64 x 512 x 512 volume (67 MB as f32), stored as float32
+//! and as uint16. Ignored in the normal suite; run with
+//! `cargo test -p qobm-core --test tiff_throughput -- --ignored --nocapture --exact tiff_throughput`.
 
 use std::time::Instant;
 
 use qobm_core::tiff::{self, PixelFormat, WriteOptions};
 use qobm_core::{Grid, Volume};
 
+/// A value as the file stores it.
+trait RoundTo {
+    fn round_to(self, f: PixelFormat) -> f32;
+}
+impl RoundTo for f32 {
+    fn round_to(self, f: PixelFormat) -> f32 {
+        match f {
+            PixelFormat::U16 => self.round(),
+            _ => self,
+        }
+    }
+}
+
 #[test]
-#[ignore = "benchmark: writes 268 MB"]
+#[ignore = "benchmark: writes 67 MB"]
 fn tiff_throughput() {
-    let (nz, ny, nx) = (128, 512, 1024);
+    let (nz, ny, nx) = (64, 512, 512);
     let g = Grid::new([nz, ny, nx], [0.5, 0.1, 0.1]).unwrap();
     let a = ndarray::Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
         ((z * 7 + y * 3 + x) % 1000) as f32 * 0.5
@@ -41,6 +54,28 @@ fn tiff_throughput() {
              write {best_w:.3} s ({:.0} MB/s of f32), read {best_r:.3} s ({:.0} MB/s of f32), best of 3",
             mb / best_w,
             mb / best_r
+        );
+        // One reader: every plane, then a 64 x 64 region of every plane.
+        let mut r = tiff::StackReader::open(&p).unwrap();
+        let (mut plane_s, mut region_s) = (f64::INFINITY, f64::INFINITY);
+        for _ in 0..3 {
+            let t0 = Instant::now();
+            for z in 0..nz {
+                assert_eq!(r.read_plane_f32(z).unwrap().len(), ny * nx);
+            }
+            plane_s = plane_s.min(t0.elapsed().as_secs_f64() / nz as f64);
+            let t0 = Instant::now();
+            for z in 0..nz {
+                let reg = r.read_region_f32(z, 200..264, 300..364).unwrap();
+                assert_eq!(reg[0], v.view()[[z, 200, 300]].round_to(format));
+            }
+            region_s = region_s.min(t0.elapsed().as_secs_f64() / nz as f64);
+        }
+        println!(
+            "{format:?}: StackReader plane {:.3} ms, 64 x 64 region {:.4} ms ({:.0}x faster), best of 3",
+            plane_s * 1e3,
+            region_s * 1e3,
+            plane_s / region_s
         );
     }
     std::fs::remove_dir_all(&dir).unwrap();
