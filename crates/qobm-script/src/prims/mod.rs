@@ -48,6 +48,7 @@ use rhai::Engine;
 
 use crate::{Ctx, Registry};
 
+pub mod acq;
 pub mod core;
 pub mod mc;
 pub mod metrics;
@@ -66,6 +67,7 @@ pub const MODULES: &[(&str, RegisterFn)] = &[
     ("mc", mc::register),
     ("recon", recon::register),
     ("metrics", metrics::register),
+    ("acq", acq::register),
 ];
 
 /// Registers every module's primitives into `engine` and `reg`.
