@@ -42,6 +42,7 @@ pub mod registry;
 mod runtime;
 pub mod stats;
 pub mod values;
+pub mod watch;
 
 pub use ctx::Ctx;
 pub use provenance::Provenance;
