@@ -61,4 +61,6 @@ subcommands! {
     Demo => demo,
     /// Benchmarks (`bench recon`: reconstruction speed against error)
     Bench => bench,
+    /// Process every acquisition that lands in a folder, exactly once (journal, crash-safe)
+    Watch => watch,
 }
