@@ -64,4 +64,6 @@ subcommands! {
     Bench => bench,
     /// Emulate a serial device (arduino-led, mcm3001, xy) on a pseudo-terminal; prints its port
     Emulate => emulate,
+    /// Process every acquisition that lands in a folder, exactly once (journal, crash-safe)
+    Watch => watch,
 }
