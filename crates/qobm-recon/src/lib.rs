@@ -6,9 +6,15 @@
 //! * [`subtract`] — (a − b)/(a + b) after the camera offset, guarded where a + b ≈ 0;
 //! * [`TikhonovPlan`] — direct inversion (seed Eq. 17) over any number of stacks, α fixed
 //!   or automatic ([`Alpha::Gcv`], the default, or [`Alpha::Discrepancy`]);
-//! * [`tv`] — TV-regularised, sign-constrained ADMM, warm-started from Tikhonov;
-//! * [`stack2d`] — per-plane 2D deconvolution, phase → Δn with the slice thickness
-//!   (seed Eq. 3), the baseline that shows the "hollow bead";
+//! * [`tv`] — TV-regularised, sign-constrained ADMM, warm-started from Tikhonov; the plane
+//!   means, which difference data do not see, are fixed by an explicit rule
+//!   ([`PlaneMeans`]), logged and returned with the result;
+//! * [`stack2d`] — per-plane 2D deconvolution with the 2D phase TF (seed Eq. 9), phase → Δn
+//!   with the slice thickness (seed Eq. 3): the 2D baseline. α has the seed authors'
+//!   normalisation (see [`stack2d`]). On simulated beads its xy cross-section through the
+//!   centre is peaked (centre above edge), not hollow, at the GCV α and at the seed authors'
+//!   fixed α; a hollow cross-section appears only at α that suppress most of the low lateral
+//!   frequencies, with most of the bead's Δn lost (BENCHMARKS.md, "Reconstruction");
 //! * [`to_ri`] — n from Δn or from V (exact inverse of seed Eq. 11);
 //! * [`metrics`] — RMSE, bead core Δn, FWHM, halo, projected optical path, entropy.
 //!
@@ -45,7 +51,7 @@ pub use ri::{born_warnings, dn_from_v, to_ri, v_from_n, Quantity, BORN_PHASE_LIM
 pub use stack2d::{effective_slice_um, stack2d};
 pub use subtract::{subtract, SubtractMode, SubtractOptions};
 pub use tikhonov::{Alpha, AlphaChoice, Spectra, TikhonovPlan, FLOOR_REL, SUPPORT_REL};
-pub use tv::{tv, Constraint, TvOptions, TvResult};
+pub use tv::{tv, Constraint, PlaneMeans, TvOptions, TvResult};
 
 /// Result alias for this crate.
 pub type Result<T, E = ReconError> = std::result::Result<T, E>;

@@ -63,6 +63,12 @@ pub fn effective_slice_um(otf3d: &[ArrayView3<C32>], dz_um: f64) -> Result<f64> 
 ///
 /// This equals a 3D Tikhonov solve whose OTF does not depend on q_z, which is how it is
 /// computed (the same α rules apply, α in units of |T_2D|²). Returns Δn and the α used.
+///
+/// α's normalisation: with `otf2d` from `qobm_optics::otf2d` of an opposed pair, T_2D is the
+/// background-normalised 2D phase TF — (I1 − I2)/(I1 + I2) per radian of φ — and α adds to
+/// Σ_k |T_k|² over the K pairs, as in the seed authors' own 2D processing, so
+/// `Alpha::Fixed(5e-3)` is their α (2e-2 for their paper phantoms). The choice is
+/// independent of `dz_slice_um`, which only scales the result.
 pub fn stack2d(
     data: &[ArrayView3<f32>],
     otf2d: &[ArrayView2<C32>],

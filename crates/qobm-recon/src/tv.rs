@@ -37,6 +37,54 @@ pub enum Constraint {
     None,
 }
 
+/// How [`tv`] fixes the plane means — the q⊥ = 0 line of the spectrum, one value per plane,
+/// which an opposed-pair difference stack does not see (its OTF is 0 there) and which the
+/// sign constraint otherwise lifts by the clipped noise (a positive floor in empty planes).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
+pub enum PlaneMeans {
+    /// Only the ridge [`TvOptions::mean_ridge`] pulls each plane mean toward 0, at a rate
+    /// ≈ m/(m + ρ) per iteration; nothing fixes them exactly.
+    Ridge,
+    /// A background region of known Δn: x = `dn` on the lateral padding outside the measured
+    /// field and on a rim `rim_um` wide inside its lateral edges, in every plane (a constraint
+    /// of the ADMM's x-copy, together with the sign constraint). This fixes each plane's
+    /// offset through the region's values; it assumes the field's edge holds only medium.
+    /// With no lateral padding and `rim_um` 0 the region is the field's outermost row and
+    /// column.
+    Background {
+        /// Width of the rim inside the field's lateral edges (µm, ≥ 0).
+        rim_um: f64,
+        /// Known Δn (units of x) of the background region.
+        dn: f64,
+    },
+    /// Every plane of the padded grid has mean 0 (tissue reconstructed relative to its mean
+    /// per plane, exact): needs [`Constraint::None`], since a sign-constrained x of mean 0 is 0.
+    ZeroMean,
+}
+
+impl Default for PlaneMeans {
+    fn default() -> Self {
+        PlaneMeans::Background {
+            rim_um: 0.0,
+            dn: 0.0,
+        }
+    }
+}
+
+impl std::fmt::Display for PlaneMeans {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PlaneMeans::Ridge => write!(f, "ridge toward 0 (mean_ridge)"),
+            PlaneMeans::Background { rim_um, dn } => write!(
+                f,
+                "background region of known dn = {dn} (lateral padding + {rim_um} um rim)"
+            ),
+            PlaneMeans::ZeroMean => write!(f, "zero mean per plane"),
+        }
+    }
+}
+
 /// Options of [`tv`].
 #[derive(Debug, Clone)]
 pub struct TvOptions {
@@ -101,6 +149,9 @@ pub struct TvOptions {
     /// 0.464 to 0.301 / 0.254 / 0.446 (40 planes) and from 0.436 / 0.359 / 0.526 to 0.405 /
     /// 0.330 / 0.513 (64). The first iteration is not relaxed.
     pub relax: f64,
+    /// How the plane means, which the data do not see, are fixed (see [`PlaneMeans`]);
+    /// logged and returned in [`TvResult::plane_means`].
+    pub plane_means: PlaneMeans,
 }
 
 impl Default for TvOptions {
@@ -118,6 +169,7 @@ impl Default for TvOptions {
             z_weight: 1.0,
             mean_ridge: 1e-3,
             relax: 1.5,
+            plane_means: PlaneMeans::default(),
         }
     }
 }
@@ -141,6 +193,8 @@ pub struct TvResult {
     pub rel_change: Vec<f64>,
     /// The ρ used.
     pub rho: f64,
+    /// How the plane means were fixed (as in the options), for provenance.
+    pub plane_means: PlaneMeans,
 }
 
 /// TV-ADMM deconvolution (see the module docs), warm-started from Tikhonov with
@@ -180,6 +234,29 @@ pub fn tv(
             "must be finite and > 0",
         ));
     }
+    match opts.plane_means {
+        PlaneMeans::Background { rim_um, dn } => {
+            if !(rim_um.is_finite() && rim_um >= 0.0) {
+                return Err(ReconError::invalid(
+                    "plane_means.rim_um",
+                    rim_um,
+                    "must be finite and >= 0 µm",
+                ));
+            }
+            if !dn.is_finite() {
+                return Err(ReconError::invalid("plane_means.dn", dn, "must be finite"));
+            }
+        }
+        PlaneMeans::ZeroMean if opts.constraint != Constraint::None => {
+            return Err(ReconError::invalid(
+                "plane_means",
+                "zero mean",
+                "needs constraint None (a sign-constrained volume of mean 0 is 0)",
+            ));
+        }
+        _ => {}
+    }
+    tracing::info!(plane_means = %opts.plane_means, "tv: how the plane means (unseen by the data) are fixed");
     job.start("tv", opts.max_iter as u64 + 1);
     let sp = plan.spectra(data, job)?;
     let choice = plan.choose_alpha(&sp, opts.warm_alpha)?;
@@ -197,6 +274,7 @@ pub fn tv(
         objective: r.1,
         rel_change: r.2,
         rho: r.4,
+        plane_means: opts.plane_means,
     })
 }
 
@@ -250,6 +328,17 @@ fn admm(
     let wf = w.map(|v| v as f32);
     let tau = (lam / rho1) as f32;
     let relax = opts.relax as f32;
+    // The x-copy z₂'s constraint set: the sign constraint, and x = bg_dn on the background
+    // region of `PlaneMeans::Background` (one lateral mask shared by every plane).
+    let (bg, bg_dn) = background_mask(plan, opts);
+    let zero_mean = opts.plane_means == PlaneMeans::ZeroMean;
+    let pj = |j: usize, v: f32| -> f32 {
+        if bg.get(j).copied().unwrap_or(false) {
+            bg_dn
+        } else {
+            project(v, opts.constraint)
+        }
+    };
     let mut state = vec![0f32; 4 * n];
     // Step 1 works on one block of consecutive planes per thread, each with two plane buffers
     // of z − u allocated once here.
@@ -277,7 +366,12 @@ fn admm(
                     let m = if iy == 0 && ix == 0 { mean_ridge } else { 0.0 };
                     let den =
                         ss[i] as f64 / smax + ridge + m + rho1 * (lz[iz] + ly[iy] + lx[ix]) + rho2;
-                    p[iy * ph + ix] = (1.0 / den) as f32;
+                    // zero mean per plane: the q⊥ = 0 line of x is 0 after every x-step
+                    p[iy * ph + ix] = if zero_mean && iy == 0 && ix == 0 {
+                        0.0
+                    } else {
+                        (1.0 / den) as f32
+                    };
                 }
             }
         });
@@ -297,15 +391,13 @@ fn admm(
                 if first {
                     for_grad_plane(x0, zp, sh, wf, |j, g, _| {
                         q[4 * j..4 * j + 3].copy_from_slice(&g);
-                        q[4 * j + 3] = project(x0[zp * plane + j], opts.constraint);
+                        q[4 * j + 3] = pj(j, x0[zp * plane + j]);
                     });
                 } else {
                     let vs = &st[4 * zp * plane..4 * (zp + 1) * plane];
-                    for (qv, v) in q.chunks_exact_mut(4).zip(vs.chunks_exact(4)) {
-                        let (zz, z2) = (
-                            shrink([v[0], v[1], v[2]], tau, opts.isotropic),
-                            project(v[3], opts.constraint),
-                        );
+                    for (j, (qv, v)) in q.chunks_exact_mut(4).zip(vs.chunks_exact(4)).enumerate() {
+                        let (zz, z2) =
+                            (shrink([v[0], v[1], v[2]], tau, opts.isotropic), pj(j, v[3]));
                         for a in 0..3 {
                             let u = v[a] - zz[a];
                             qv[a] = zz[a] - u;
@@ -387,7 +479,7 @@ fn admm(
                         v[3] = xs[i];
                     } else {
                         let zz = shrink([v[0], v[1], v[2]], tau, opts.isotropic);
-                        let z2 = project(v[3], opts.constraint);
+                        let z2 = pj(j, v[3]);
                         let u = [v[0] - zz[0], v[1] - zz[1], v[2] - zz[2], v[3] - z2];
                         if relax == 1.0 {
                             for a in 0..3 {
@@ -447,9 +539,11 @@ fn admm(
         }
     }
     // Return the feasible iterate z₂ = Π(x + u₂) projected once more onto the constraint.
-    let xs = std_slice(&mut x);
-    xs.par_iter_mut()
-        .for_each(|v| *v = project(*v, opts.constraint));
+    std_slice(&mut x).par_chunks_mut(plane).for_each(|p| {
+        for (j, v) in p.iter_mut().enumerate() {
+            *v = pj(j, *v);
+        }
+    });
     tracing::info!(
         iterations = objective.len(),
         converged,
@@ -458,6 +552,38 @@ fn admm(
         "tv-admm finished"
     );
     Ok((x, objective, rel, converged, rho))
+}
+
+/// The lateral background mask (`[py·px]`, row-major; empty unless
+/// [`PlaneMeans::Background`]) and its Δn: the lateral padding beyond the data's field plus a
+/// rim of `rim_um` inside the field's edges, or the field's outermost row and column when
+/// both are empty.
+fn background_mask(plan: &TikhonovPlan, opts: &TvOptions) -> (Vec<bool>, f32) {
+    let PlaneMeans::Background { rim_um, dn } = opts.plane_means else {
+        return (Vec::new(), 0.0);
+    };
+    let [_, ny, nx] = plan.data_shape();
+    let [_, py, px] = plan.pad_shape();
+    let ry = (rim_um / opts.voxel_um[1]).round() as usize;
+    let rx = (rim_um / opts.voxel_um[2]).round() as usize;
+    let mut m = vec![false; py * px];
+    let mut count = 0usize;
+    for y in 0..py {
+        for x in 0..px {
+            let out = y >= ny || x >= nx || y < ry || x < rx || y + ry >= ny || x + rx >= nx;
+            m[y * px + x] = out;
+            count += out as usize;
+        }
+    }
+    if count == 0 {
+        // no lateral padding and no rim: the outermost row and column of the field
+        for y in 0..py {
+            for x in 0..px {
+                m[y * px + x] = y == 0 || x == 0 || y + 1 == py || x + 1 == px;
+            }
+        }
+    }
+    (m, dn as f32)
 }
 
 #[inline]

@@ -310,3 +310,100 @@ fn bad_profile_series_are_errors_naming_them() {
     assert!(e.contains("profile point"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A DPC-like OTF on `shape`: i·(sin 2πk_x/N_x + ½ sin 2πk_y/N_y), Hermitian and zero on the
+/// whole q⊥ = 0 line (the plane means a difference stack does not see), for every q_z.
+fn dpc_like_otf(shape: [usize; 3]) -> Array3<C32> {
+    let tau = 2.0 * std::f32::consts::PI;
+    Array3::from_shape_fn((shape[0], shape[1], shape[2]), |(_, y, x)| {
+        let v = (tau * x as f32 / shape[2] as f32).sin()
+            + 0.5 * (tau * y as f32 / shape[1] as f32).sin();
+        C32::new(0.0, v)
+    })
+}
+
+/// Noise-only data through a sign-constrained TV: with nothing fixing the plane means the
+/// clipped noise lifts every plane (a positive floor); a background region of known Δn 0
+/// (the lateral padding) holds the floor near 0; zero mean per plane (no sign constraint)
+/// gives plane means of 0, and asking for it with a sign constraint is an error naming
+/// the option.
+#[test]
+fn tv_plane_mean_rules_fix_the_floor_the_data_cannot_see() {
+    use qobm_recon::{Constraint, PlaneMeans};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let shape = [8, 16, 16];
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(5);
+    let nd = Normal::new(0.0f32, 0.01).unwrap();
+    let d = Array3::from_shape_fn((8, 16, 16), |_| nd.sample(&mut rng));
+    let padded = dpc_like_otf([8, 24, 24]);
+    let plan = TikhonovPlan::new(&[padded.view()], shape, PadMode::Zero).unwrap();
+    let base = TvOptions {
+        max_iter: 40,
+        tol: 0.0,
+        ridge: 0.0,
+        mean_ridge: 0.0,
+        lambda: 1e-4,
+        ..Default::default()
+    };
+    let mean = |x: &Array3<f32>| x.iter().map(|&v| v as f64).sum::<f64>() / x.len() as f64;
+    let run = |o: &TvOptions| tv(&plan, &[d.view()], o, &Job::silent()).unwrap();
+    let free = run(&TvOptions {
+        plane_means: PlaneMeans::Ridge,
+        ..base.clone()
+    });
+    let bg = run(&TvOptions {
+        plane_means: PlaneMeans::Background {
+            rim_um: 0.0,
+            dn: 0.0,
+        },
+        ..base.clone()
+    });
+    let (f_free, f_bg) = (mean(&free.x), mean(&bg.x));
+    eprintln!("floor: free {f_free:.2e}, background {f_bg:.2e}");
+    assert!(
+        f_free > 1e-4,
+        "positivity alone should lift the floor: {f_free}"
+    );
+    assert!(
+        f_bg.abs() < 0.3 * f_free,
+        "background {f_bg} vs free {f_free}"
+    );
+    assert_eq!(
+        bg.plane_means,
+        PlaneMeans::Background {
+            rim_um: 0.0,
+            dn: 0.0
+        }
+    );
+    // zero mean, no sign constraint, no padding: every plane's mean is 0
+    let otf = dpc_like_otf(shape);
+    let p0 = TikhonovPlan::new(&[otf.view()], shape, PadMode::Zero).unwrap();
+    let zm = TvOptions {
+        plane_means: PlaneMeans::ZeroMean,
+        constraint: Constraint::None,
+        ..base.clone()
+    };
+    let r = tv(&p0, &[d.view()], &zm, &Job::silent()).unwrap();
+    let scale = r.x.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    assert!(scale > 0.0);
+    for p in r.x.outer_iter() {
+        let m = p.iter().map(|&v| v as f64).sum::<f64>() / p.len() as f64;
+        assert!(
+            m.abs() < 1e-5 * scale as f64,
+            "plane mean {m} (max |x| {scale})"
+        );
+    }
+    let e = tv(
+        &p0,
+        &[d.view()],
+        &TvOptions {
+            constraint: Constraint::NonNegative,
+            ..zm
+        },
+        &Job::silent(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("plane_means"), "{e}");
+}

@@ -1,13 +1,19 @@
 //! `qobm bench <kind>`: benchmarks. `qobm bench recon` — speed against error of the
 //! reconstruction methods on multi-slice data with camera noise.
 //!
-//! Scenes: 3 µm Δn 0.01 bead, 6 µm Δn 0.005 bead, the seed bead (3 µm polystyrene in
+//! `--suite tuned` (default): the three scenes the TV defaults and the README headline were
+//! tuned on — 3 µm Δn 0.01 bead, 6 µm Δn 0.005 bead, the seed bead (3 µm polystyrene in
 //! Meltmount, Δn = 1.581 − 1.533 = 0.048) on a 40×96×96 grid of 0.4×0.12×0.12 µm.
-//! Camera: 20,000 e⁻ background, read noise 2 e⁻, 1 frame per plane (no averaging).
-//! OTFs from otf3d with the same lobe source the simulation used. Times are wall-clock
-//! in this process; "FFT-eq" divides by one complex 3D FFT of the padded size.
+//! `--suite held-out`: scenes used for no tuning and source-model mismatch
+//! (`bench_heldout.rs`). Camera: 20,000 e⁻ background, read noise 2 e⁻, 1 frame per plane
+//! (no averaging). OTFs from otf3d with the default lobe source; times are wall-clock in
+//! this process; "FFT-eq" divides by one complex 3D FFT of the padded size.
 
-use std::io::Write;
+#[path = "bench_heldout.rs"]
+mod heldout;
+#[path = "bench_scenes.rs"]
+mod scenes;
+
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -19,7 +25,8 @@ use qobm_optics::{otf2d, pair};
 use qobm_recon::metrics::{bead_metrics, Bead, BeadMetrics};
 use qobm_recon::pipeline::default_source;
 use qobm_recon::{
-    effective_slice_um, stack2d, subtract, tv, Alpha, SubtractOptions, TikhonovPlan, TvOptions,
+    effective_slice_um, stack2d, subtract, tv, Alpha, PlaneMeans, SubtractOptions, TikhonovPlan,
+    TvOptions,
 };
 use qobm_sim::camera::{expose, Camera};
 use qobm_sim::multislice::{bin_source_points, multislice, MultisliceOptions};
@@ -44,6 +51,13 @@ pub enum Kind {
         /// acceptance scenes have 40, deeper stacks show how the methods depend on depth.
         #[arg(long, default_value_t = 40)]
         planes: usize,
+        /// Which scenes: the tuned ones, the held-out ones (with source mismatch), or both.
+        #[arg(long, value_enum, default_value_t = Suite::Tuned)]
+        suite: Suite,
+        /// Held-out suite at small sizes (24 or 32 planes of 48×48, lengths halved,
+        /// a short Monte Carlo run) for tests; ignored by the tuned suite.
+        #[arg(long)]
+        quick: bool,
     },
     /// Cost (FFT-equivalents) and peak memory (bytes per voxel) of one Tikhonov solve
     Tikhonov(super::bench_tikhonov::Args),
@@ -58,10 +72,34 @@ pub enum Kind {
     },
 }
 
+/// The scene sets of `qobm bench recon`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Suite {
+    /// The three scenes the defaults were tuned on.
+    Tuned,
+    /// Scenes and source models used for no tuning.
+    HeldOut,
+    /// Both.
+    All,
+}
+
 /// Runs the chosen benchmark.
 pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
     match args.kind {
-        Kind::Recon { out, planes } => bench_recon(&out, planes, &g.job),
+        Kind::Recon {
+            out,
+            planes,
+            suite,
+            quick,
+        } => {
+            if suite != Suite::HeldOut {
+                bench_recon(&out, planes, &g.job)?;
+            }
+            if suite != Suite::Tuned {
+                heldout::run(&out, quick, &g.job)?;
+            }
+            Ok(())
+        }
         Kind::Tikhonov(a) => super::bench_tikhonov::run(a, &g.job),
         Kind::Otf { quick, repeats } => {
             let sizes: Vec<[usize; 3]> = if quick {
@@ -75,6 +113,34 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// The row label of a TV run: iterations, the options and the plane-mean rule, the
+/// settings that differ from the defaults spelled out.
+pub(super) fn tv_label(o: &TvOptions, default: bool) -> String {
+    let d = TvOptions::default();
+    let pm = match o.plane_means {
+        PlaneMeans::Ridge => "planes: ridge".to_string(),
+        PlaneMeans::Background { rim_um, dn } if rim_um == 0.0 && dn == 0.0 => {
+            "planes: bg pad".to_string()
+        }
+        PlaneMeans::Background { rim_um, dn } => format!("planes: bg {rim_um} µm rim, Δn {dn}"),
+        _ => "planes: zero mean".to_string(),
+    };
+    format!(
+        "tv {} it (λ {:.0e}, ridge {:.0e}, mean ridge {:.0e}, relax {}, warm GCV, {pm}{}){}",
+        o.max_iter,
+        o.lambda,
+        o.ridge,
+        o.mean_ridge,
+        o.relax,
+        if o.z_weight == d.z_weight {
+            String::new()
+        } else {
+            format!(", z weight {}", o.z_weight)
+        },
+        if default { " default" } else { "" }
+    )
 }
 
 /// Median wall time of `n` runs of `f` (s).
@@ -95,6 +161,131 @@ struct Row {
     m: Option<BeadMetrics>,
 }
 
+/// The bench camera: 20,000 e⁻ background, read noise 2 e⁻, 1 frame per plane.
+pub(super) fn camera() -> Camera {
+    Camera {
+        photons_bg: 20_000.0,
+        read_noise_e: 2.0,
+        frames: 1,
+        seed: 3,
+        ..Default::default()
+    }
+}
+
+/// What every reconstruction of one grid shares: the pair OTFs of the default lobe source
+/// in a Tikhonov plan, the 2D OTFs, stack2d's calibrated slice, one timed 3D FFT.
+pub(super) struct Rig {
+    pub grid: Grid,
+    pub optics: Optics,
+    pub plan: TikhonovPlan,
+    pub t2: Vec<Array2<C32>>,
+    pub dz_slice: f64,
+    pub t_fft: f64,
+    pub t_otf: f64,
+    pub pad: [usize; 3],
+}
+
+impl Rig {
+    /// Builds the plan and 2D OTFs on `grid` for the default lobe source.
+    pub(super) fn new(grid: Grid, optics: Optics, job: &Job) -> anyhow::Result<Rig> {
+        let src = default_source(&grid, &optics)?;
+        let t = Instant::now();
+        let otfs = super::bench_tikhonov::pair_otfs(&grid, &optics, job)?;
+        let t_otf = t.elapsed().as_secs_f64();
+        let pad = otfs[0].pad;
+        let t2: Vec<Array2<C32>> = [0.0, 90.0]
+            .iter()
+            .map(|&a| otf2d(&grid, &optics, &pair(&src, a)))
+            .collect::<Result<_, _>>()?;
+        // One 3D FFT of the padded size (complex, in place), best of 3.
+        let mut buf = Array3::<C32>::from_elem((pad[0], pad[1], pad[2]), C32::new(1.0, 0.5));
+        let mut t_fft = f64::INFINITY;
+        for _ in 0..3 {
+            let t = Instant::now();
+            fft::fft3(&mut buf, Direction::Forward);
+            t_fft = t_fft.min(t.elapsed().as_secs_f64());
+        }
+        drop(buf);
+        let ov: Vec<_> = otfs.iter().map(|o| o.data.view()).collect();
+        let plan = TikhonovPlan::new(&ov, grid.shape(), PadMode::Zero)?;
+        // stack2d's slice thickness, calibrated from the 3D OTF (seed Eq. 3's Δz).
+        let dz_slice = effective_slice_um(&ov, grid.voxel_um()[0])?;
+        eprintln!(
+            "grid {:?} padded {:?}; otf3d x2 {t_otf:.1} s; one 3D FFT {t_fft:.3} s; stack2d slice {dz_slice:.2} µm",
+            grid.shape(),
+            pad
+        );
+        Ok(Rig {
+            grid,
+            optics,
+            plan,
+            t2,
+            dz_slice,
+            t_fft,
+            t_otf,
+            pad,
+        })
+    }
+
+    /// stack2d of `views` with α by `rule`.
+    pub(super) fn stack2d(
+        &self,
+        views: &[ArrayView3<f32>],
+        rule: Alpha,
+        job: &Job,
+    ) -> anyhow::Result<(Array3<f32>, qobm_recon::AlphaChoice)> {
+        Ok(stack2d(
+            views,
+            &[self.t2[0].view(), self.t2[1].view()],
+            rule,
+            self.optics.k0(),
+            self.dz_slice,
+            job,
+        )?)
+    }
+}
+
+/// Multi-slice stacks of `truth` under four LEDs (`src` rotated by 0/90/180/270°) with the
+/// bench camera, as the two opposed-pair differences (0°−180°, 90°−270°), and the seconds
+/// the two subtractions took.
+pub(super) fn simulate(
+    truth: ArrayView3<f32>,
+    grid: &Grid,
+    optics: &Optics,
+    src: &qobm_optics::Source,
+    job: &Job,
+) -> anyhow::Result<([Array3<f32>; 2], f64)> {
+    let cam = camera();
+    let weights: Vec<_> = [0.0, 90.0, 180.0, 270.0]
+        .iter()
+        .map(|&a| src.rotated(a))
+        .collect();
+    let wv: Vec<_> = weights.iter().map(|s| s.weights()).collect();
+    let points = bin_source_points(&wv, grid, optics, 1)?;
+    let ms = multislice(
+        truth,
+        grid,
+        optics,
+        &points,
+        &MultisliceOptions::default(),
+        job,
+    )?;
+    let mut frames: Vec<Volume<f32>> = Vec::new();
+    for (l, st) in ms.stacks.iter().enumerate() {
+        let (a, _) = expose(st.view(), ms.i0[l], &cam, l as u32)?;
+        frames.push(Volume::new(*grid, a)?);
+    }
+    let so = SubtractOptions {
+        offset_adu: cam.offset_adu as f32,
+        ..Default::default()
+    };
+    let t = Instant::now();
+    let d0 = subtract(&frames[0], &frames[2], &so)?;
+    let d1 = subtract(&frames[1], &frames[3], &so)?;
+    let secs = t.elapsed().as_secs_f64();
+    Ok(([d0.into_array(), d1.into_array()], secs))
+}
+
 fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::Result<()> {
     let job = job.clone();
     let optics = Optics::new(0.72, 1.533, 0.7)?;
@@ -105,46 +296,8 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
     let v = grid.voxel_um();
     let c = qobm_sim::phantom::center_of(&grid);
     let src = default_source(&grid, &optics)?;
-    let az = [0.0, 90.0, 180.0, 270.0];
-    let weights: Vec<_> = az.iter().map(|&a| src.rotated(a)).collect();
-    let wv: Vec<_> = weights.iter().map(|s| s.weights()).collect();
-    let points = bin_source_points(&wv, &grid, &optics, 1)?;
-    let cam = Camera {
-        photons_bg: 20_000.0,
-        read_noise_e: 2.0,
-        frames: 1,
-        seed: 3,
-        ..Default::default()
-    };
-    // OTFs (two pairs) as the reconstruction pipeline builds them, and 2D OTFs.
-    let t = Instant::now();
-    let otfs = super::bench_tikhonov::pair_otfs(&grid, &optics, &job)?;
-    let t_otf = t.elapsed().as_secs_f64();
-    let pad = otfs[0].pad;
-    let t2: Vec<Array2<C32>> = [0.0, 90.0]
-        .iter()
-        .map(|&a| otf2d(&grid, &optics, &pair(&src, a)))
-        .collect::<Result<_, _>>()?;
-    // One 3D FFT of the padded size (complex, in place), best of 3.
-    let mut buf = Array3::<C32>::from_elem((pad[0], pad[1], pad[2]), C32::new(1.0, 0.5));
-    let mut t_fft = f64::INFINITY;
-    for _ in 0..3 {
-        let t = Instant::now();
-        fft::fft3(&mut buf, Direction::Forward);
-        t_fft = t_fft.min(t.elapsed().as_secs_f64());
-    }
-    drop(buf);
-    let ov: Vec<_> = otfs.iter().map(|o| o.data.view()).collect();
-    let plan = TikhonovPlan::new(&ov, grid.shape(), PadMode::Zero)?;
-    // stack2d's slice thickness, calibrated from the 3D OTF (seed Eq. 3's Δz).
-    let dz_slice = effective_slice_um(&ov, v[0])?;
-    drop(ov);
-    drop(otfs);
-    eprintln!(
-        "grid {:?} padded {:?}; otf3d x2 {t_otf:.1} s; one 3D FFT {t_fft:.3} s; stack2d slice {dz_slice:.2} µm",
-        grid.shape(),
-        pad
-    );
+    let rig = Rig::new(grid, optics, &job)?;
+    let (plan, t_fft, t_otf, pad, dz_slice) = (&rig.plan, rig.t_fft, rig.t_otf, rig.pad, rig.dz_slice);
     let scenes = [
         ("3um_dn0.01", 1.5, 0.01),
         ("6um_dn0.005", 3.0, 0.005),
@@ -160,35 +313,12 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             dn,
         };
         let t = Instant::now();
-        let ms = multislice(
-            truth.view(),
-            &grid,
-            &optics,
-            &points,
-            &MultisliceOptions::default(),
-            &job,
-        )?;
-        eprintln!(
-            "{name}: multislice {:.1} s ({} source points)",
-            t.elapsed().as_secs_f64(),
-            ms.points
-        );
-        let mut frames: Vec<Volume<f32>> = Vec::new();
-        for (l, st) in ms.stacks.iter().enumerate() {
-            let (a, _) = expose(st.view(), ms.i0[l], &cam, l as u32)?;
-            frames.push(Volume::new(grid, a)?);
-        }
-        let so = SubtractOptions {
-            offset_adu: cam.offset_adu as f32,
-            ..Default::default()
-        };
-        let t = Instant::now();
-        let d0 = subtract(&frames[0], &frames[2], &so)?;
-        let d1 = subtract(&frames[1], &frames[3], &so)?;
+        let ([d0, d1], t_sub) = simulate(truth.view(), &grid, &optics, &src, &job)?;
+        eprintln!("{name}: multislice {:.1} s", t.elapsed().as_secs_f64());
         rows.push(Row {
             scene: name.into(),
             method: "raw DPC (subtract)".into(),
-            secs: t.elapsed().as_secs_f64(),
+            secs: t_sub,
             m: None,
         });
         let views: [ArrayView3<f32>; 2] = [d0.view(), d1.view()];
@@ -201,10 +331,14 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             qobm_recon::metrics::line_profiles(truth.view(), &grid, c)?,
         )];
         let met = |x: &Array3<f32>| bead_metrics(x.view(), &grid, &bead, Some(truth.view())).ok();
-        // stack2d: GCV and larger α (the seed's hollow bead is a loss of low frequencies;
-        // here it appears only once α suppresses most of the low-frequency content)
+        // stack2d: GCV, the seed authors' own fixed α (5e-3 on their background-normalised
+        // 2D TF; 2e-2 for their paper phantoms — otf2d is that TF: (I1 − I2)/(I1 + I2) per rad
+        // of phase, and α adds to Σ_k |T_k|² over the same two pairs) and larger relative α
+        // (the seed's hollow bead is a loss of low frequencies)
         for (lab, rule) in [
             ("GCV", Alpha::Gcv),
+            ("seed α=5e-3", Alpha::Fixed(5e-3)),
+            ("seed α=2e-2", Alpha::Fixed(2e-2)),
             ("a_rel=1e-2", Alpha::Relative(1e-2)),
             ("a_rel=1e-1", Alpha::Relative(1e-1)),
             ("a_rel=0.3", Alpha::Relative(0.3)),
@@ -212,18 +346,15 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             ("a_rel=3", Alpha::Relative(3.0)),
         ] {
             let t = Instant::now();
-            let (x, _) = stack2d(
-                &views,
-                &[t2[0].view(), t2[1].view()],
-                rule,
-                optics.k0(),
-                dz_slice,
-                &job,
-            )?;
+            let (x, ch) = rig.stack2d(&views, rule, &job)?;
             let secs = t.elapsed().as_secs_f64();
             if matches!(rule, Alpha::Gcv) {
                 profiles.push(("stack2d", lp(&x)?));
             }
+            let lab = match rule {
+                Alpha::Fixed(_) => format!("{lab}, a_rel={:.1e}", ch.alpha_rel),
+                _ => lab.to_string(),
+            };
             rows.push(Row {
                 scene: name.into(),
                 method: format!("stack2d ({lab}, Δz {dz_slice:.2} µm)"),
@@ -280,19 +411,36 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             });
         }
         let d = TvOptions::default();
+        // iterations, z weight, and the plane-mean rules: the default, the previous default
+        // (ridge only), and the background region without the ridge
+        let variants = [
+            (PlaneMeans::Ridge, 1e-3),
+            (PlaneMeans::default(), 0.0),
+        ];
         let tv_runs = [10, d.max_iter, 30, 60, 150]
-            .map(|it| (it, d.z_weight))
+            .map(|it| (it, d.z_weight, d.plane_means, d.mean_ridge))
             .into_iter()
-            .chain([0.5, 0.25].map(|w| (d.max_iter, w)));
-        for (it, z_weight) in tv_runs {
+            .chain([0.5, 0.25].map(|w| (d.max_iter, w, d.plane_means, d.mean_ridge)))
+            .chain(
+                variants
+                    .into_iter()
+                    .filter(|&(p, m)| (p, m) != (d.plane_means, d.mean_ridge))
+                    .map(|(p, m)| (d.max_iter, d.z_weight, p, m)),
+            );
+        for (it, z_weight, plane_means, mean_ridge) in tv_runs {
             let o = TvOptions {
                 voxel_um: v,
                 max_iter: it,
                 tol: 0.0,
                 z_weight,
+                plane_means,
+                mean_ridge,
                 ..Default::default()
             };
-            let default = it == d.max_iter && z_weight == d.z_weight;
+            let default = it == d.max_iter
+                && z_weight == d.z_weight
+                && plane_means == d.plane_means
+                && mean_ridge == d.mean_ridge;
             let t = Instant::now();
             let r = tv(&plan, &views, &o, &job)?;
             let mut s = t.elapsed().as_secs_f64();
@@ -316,19 +464,7 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             }
             rows.push(Row {
                 scene: name.into(),
-                method: format!(
-                    "tv {it} it (λ {:.0e}, ridge {:.0e}, mean ridge {:.0e}, relax {}, warm GCV{}){}",
-                    o.lambda,
-                    o.ridge,
-                    o.mean_ridge,
-                    o.relax,
-                    if z_weight == d.z_weight {
-                        String::new()
-                    } else {
-                        format!(", z weight {z_weight}")
-                    },
-                    if default { " default" } else { "" }
-                ),
+                method: tv_label(&o, default),
                 secs: s,
                 m: met(&r.x),
             });
@@ -388,7 +524,7 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
     print!("{out}");
     let dir = out_dir;
     std::fs::create_dir_all(dir)?;
-    std::fs::File::create(dir.join("table.md"))?.write_all(out.as_bytes())?;
+    qobm_core::atomic::write_bytes(&dir.join("table.md"), out.as_bytes())?;
     // Error against time (scene 1): PNG via the core line plot (x = seconds, y = rel. RMSE).
     let s1: Vec<&Row> = rows
         .iter()
