@@ -140,7 +140,8 @@ pub struct TvOptions {
     /// TV's projected-path error from +6.1 / +7.7 / +11.3 % to +0.7 / −0.5 / +3.0 % on 40
     /// planes, from +8.4 / +12.5 / +26.5 % to +3.4 / +3.8 / +10.6 % on 64, lowers the RMSE in
     /// all six cases and moves core Δn by ≤ 3.5 points; 1e-2 also pulls down the beads' own
-    /// plane means (6 µm core −25 %).
+    /// plane means (6 µm core −25 %). It applies under every [`PlaneMeans`] rule; with
+    /// [`PlaneMeans::Ridge`] it is the only thing acting on the plane means.
     pub mean_ridge: f64,
     /// Over-relaxation α of the z- and u-updates (∇x and x replaced by α·(∇x, x) +
     /// (1 − α)·z of the previous iteration; Eckstein–Bertsekas), in (0, 2); 1 is plain ADMM.
