@@ -57,7 +57,14 @@ fn held_out_suite_has_every_row_with_bounded_figures() {
         assert!(!r.is_empty(), "no rows for {sc} in\n{s}");
         let tik: Vec<_> = r.iter().filter(|c| c[2].starts_with("tikhonov")).collect();
         let tvd: Vec<_> = r.iter().filter(|c| c[2].ends_with("default")).collect();
-        assert!(!tik.is_empty() && !tvd.is_empty(), "{sc}: methods missing");
+        let tvb: Vec<_> = r
+            .iter()
+            .filter(|c| c[2].contains("planes: bg pad"))
+            .collect();
+        assert!(
+            !tik.is_empty() && !tvd.is_empty() && !tvb.is_empty(),
+            "{sc}: methods missing"
+        );
         for c in &r {
             for i in [3, 4, 5, 6, 9, 10] {
                 assert!(
@@ -84,11 +91,22 @@ fn held_out_suite_has_every_row_with_bounded_figures() {
             }
             continue;
         }
-        for c in tvd {
+        // TV with the default (ridge) and with the background region: bounded core and
+        // path, no lifted floor; the background region also keeps the Δn mass near the
+        // truth's (positivity alone holds ≈ 4× at this size)
+        for (c, mass_max) in tvd
+            .iter()
+            .map(|c| (c, 3.0))
+            .chain(tvb.iter().map(|c| (c, 1.6)))
+        {
             let (core, path, mass, floor) = (num(c[5]), num(c[6]), num(c[9]), num(c[10]));
             assert!(core > -70.0 && core < 100.0, "{sc}: TV core {core} %");
             assert!(path.abs() < 35.0, "{sc}: TV path {path} %");
-            assert!(mass > 0.5 && mass < 1.6, "{sc}: TV mass ratio {mass}");
+            assert!(
+                mass > 0.5 && mass < mass_max,
+                "{sc} {:?}: TV mass ratio {mass}",
+                c[2]
+            );
             assert!(floor.abs() < 2e-4, "{sc}: TV floor {floor}");
         }
     }

@@ -64,11 +64,9 @@ pub enum PlaneMeans {
 }
 
 impl Default for PlaneMeans {
+    /// [`PlaneMeans::Ridge`], the behaviour before the rule was explicit.
     fn default() -> Self {
-        PlaneMeans::Background {
-            rim_um: 0.0,
-            dn: 0.0,
-        }
+        PlaneMeans::Ridge
     }
 }
 

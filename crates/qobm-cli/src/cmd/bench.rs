@@ -411,12 +411,13 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             });
         }
         let d = TvOptions::default();
-        // iterations, z weight, and the plane-mean rules: the default, the previous default
-        // (ridge only), and the background region without the ridge
-        let variants = [
-            (PlaneMeans::Ridge, 1e-3),
-            (PlaneMeans::default(), 0.0),
-        ];
+        // iterations, z weight, and the plane-mean rules: ridge only, the background region
+        // (lateral padding) with and without the ridge (the default is skipped)
+        let bg = PlaneMeans::Background {
+            rim_um: 0.0,
+            dn: 0.0,
+        };
+        let variants = [(PlaneMeans::Ridge, 1e-3), (bg, 1e-3), (bg, 0.0)];
         let tv_runs = [10, d.max_iter, 30, 60, 150]
             .map(|it| (it, d.z_weight, d.plane_means, d.mean_ridge))
             .into_iter()

@@ -60,19 +60,21 @@ fn reconstruct(rig: &Rig, d: &[Array3<f32>; 2], all: bool, job: &Job) -> anyhow:
         ..Default::default()
     };
     let mut tvs = vec![(d0.clone(), true)];
-    if all {
+    // the background region (lateral padding), the ridge only, and no plane-mean rule
+    let bg = PlaneMeans::Background {
+        rim_um: 0.0,
+        dn: 0.0,
+    };
+    let variants: &[(PlaneMeans, f64)] = if all {
+        &[(bg, 1e-3), (PlaneMeans::Ridge, 1e-3), (PlaneMeans::Ridge, 0.0)]
+    } else {
+        &[(bg, 1e-3)]
+    };
+    for &(plane_means, mean_ridge) in variants {
         tvs.push((
             TvOptions {
-                plane_means: PlaneMeans::Ridge,
-                mean_ridge: 1e-3,
-                ..d0.clone()
-            },
-            false,
-        ));
-        tvs.push((
-            TvOptions {
-                plane_means: PlaneMeans::Ridge,
-                mean_ridge: 0.0,
+                plane_means,
+                mean_ridge,
                 ..d0.clone()
             },
             false,
