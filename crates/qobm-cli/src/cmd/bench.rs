@@ -443,7 +443,7 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
                 && plane_means == d.plane_means
                 && mean_ridge == d.mean_ridge;
             let t = Instant::now();
-            let r = tv(&plan, &views, &o, &job)?;
+            let r = tv(plan, &views, &o, &job)?;
             let mut s = t.elapsed().as_secs_f64();
             if default {
                 profiles.push(("tv", lp(&r.x)?));
@@ -453,7 +453,7 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
                 let (mut tt, mut ratios) = (Vec::new(), Vec::new());
                 for _ in 0..5 {
                     let a = median_secs(1, || Ok(plan.solve(&views, Alpha::Gcv, &job).map(|_| ())?))?;
-                    let b = median_secs(1, || Ok(tv(&plan, &views, &o, &job).map(|_| ())?))?;
+                    let b = median_secs(1, || Ok(tv(plan, &views, &o, &job).map(|_| ())?))?;
                     tt.push(b);
                     ratios.push(b / a);
                 }

@@ -173,12 +173,10 @@ fn cell_rows(s: &Scene, recs: &[Rec], table: &mut String, csv: &mut String) -> a
                 m.core_err_pct
             );
         }
-        let nucleus = s
-            .objects
-            .iter()
-            .find(|(l, _)| l == "nucleus")
-            .map(|(_, b)| bead_metrics(r.x.view(), &s.grid, b, Some(s.truth.view())))
-            .transpose()?;
+        let nucleus = match s.objects.iter().find(|(l, _)| l == "nucleus") {
+            Some((_, b)) => Some(bead_metrics(r.x.view(), &s.grid, b, Some(s.truth.view()))?),
+            None => None,
+        };
         let [c0, c1, c2] = spread(core);
         let [e0, e1, e2] = spread(ex);
         let [p0, p1, p2] = spread(col);
@@ -218,7 +216,7 @@ pub(super) fn run(out_dir: &Path, quick: bool, job: &Job) -> anyhow::Result<()> 
     let t_all = Instant::now();
     let rig = Rig::new(base, optics, job)?;
     let src = default_source(&base, &optics)?;
-    let bead_scenes = vec![
+    let bead_scenes = [
         scenes::beads("2um_dn0.02", base, &[([0.0; 3], 1.0 * k, 0.02)]),
         scenes::beads("4.5um_dn0.008", base, &[([0.0; 3], 2.25 * k, 0.008)]),
         scenes::beads(
