@@ -75,6 +75,53 @@ impl Grid {
     pub fn extent_um(&self) -> [f64; 3] {
         [0, 1, 2].map(|i| self.shape[i] as f64 * self.voxel_um[i])
     }
+
+    /// Position in µm of voxel `index` along `axis` (0 = z, 1 = y, 2 = x), measured from
+    /// voxel 0's centre: `index · d` (DESIGN.md, "Voxel coordinates"). Panics if `axis > 2`.
+    pub fn coord_um(&self, axis: usize, index: usize) -> f64 {
+        index as f64 * self.voxel_um[axis]
+    }
+
+    /// Position `[z, y, x]` in µm of voxel `[k, j, i]`: `(k·dz, j·dy, i·dx)`, its centre.
+    ///
+    /// ```
+    /// let g = qobm_core::Grid::new([4, 8, 8], [0.5, 0.1, 0.1]).unwrap();
+    /// assert_eq!(g.voxel_um_at([2, 4, 1]), [1.0, 0.4, 0.1]);
+    /// ```
+    pub fn voxel_um_at(&self, index: [usize; 3]) -> [f64; 3] {
+        [0, 1, 2].map(|a| self.coord_um(a, index[a]))
+    }
+
+    /// The positions of every voxel along `axis`, in µm (`0, d, 2d, …`). Allocates.
+    pub fn coords_um(&self, axis: usize) -> Vec<f64> {
+        (0..self.shape[axis])
+            .map(|i| self.coord_um(axis, i))
+            .collect()
+    }
+
+    /// The grid centre `[z, y, x]` in µm: voxel `n/2` (integer division) on each axis, where
+    /// fftshift puts zero.
+    ///
+    /// ```
+    /// let g = qobm_core::Grid::new([5, 8, 8], [0.5, 0.1, 0.1]).unwrap();
+    /// assert_eq!(g.centre_um(), [1.0, 0.4, 0.4]);
+    /// ```
+    pub fn centre_um(&self) -> [f64; 3] {
+        [0, 1, 2].map(|a| self.coord_um(a, self.shape[a] / 2))
+    }
+
+    /// The voxel whose centre is nearest `p_um` (`[z, y, x]` µm), clamped into the grid
+    /// (a non-finite coordinate maps to voxel 0).
+    pub fn nearest_voxel(&self, p_um: [f64; 3]) -> [usize; 3] {
+        [0, 1, 2].map(|a| {
+            let i = (p_um[a] / self.voxel_um[a]).round();
+            if i.is_finite() {
+                (i.max(0.0) as usize).min(self.shape[a] - 1)
+            } else {
+                0
+            }
+        })
+    }
 }
 
 /// FFT sample frequencies (like numpy's `fftfreq`): `k / (n d)` for k in FFT order.

@@ -112,14 +112,11 @@ fn shell_fold<A>(
     init: A,
     f: impl Fn(A, f32) -> A,
 ) -> A {
-    let h = grid.voxel_um();
     let c = bead.center_um;
     let mut acc = init;
     for ((z, y, xi), &v) in x.indexed_iter() {
-        let r = ((z as f64 * h[0] - c[0]).powi(2)
-            + (y as f64 * h[1] - c[1]).powi(2)
-            + (xi as f64 * h[2] - c[2]).powi(2))
-        .sqrt();
+        let p = grid.voxel_um_at([z, y, xi]);
+        let r = ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt();
         if r > lo && r <= hi {
             acc = f(acc, v);
         }
@@ -160,9 +157,7 @@ pub fn fwhm(profile: &[f32], step_um: f64) -> f64 {
 
 /// The voxel nearest the bead centre, clamped into the grid.
 pub fn centre_voxel(grid: &Grid, bead: &Bead) -> [usize; 3] {
-    let h = grid.voxel_um();
-    let s = grid.shape();
-    [0, 1, 2].map(|a| ((bead.center_um[a] / h[a]).round().max(0.0) as usize).min(s[a] - 1))
+    grid.nearest_voxel(bead.center_um)
 }
 
 /// The lines through the centre voxel along x and along z.
@@ -195,7 +190,6 @@ pub fn line_profiles(x: ArrayView3<f32>, grid: &Grid, at_um: [f64; 3]) -> Result
     check_shape(&x, grid)?;
     let h = grid.voxel_um();
     let s = grid.shape();
-    let mut voxel = [0usize; 3];
     for a in 0..3 {
         let i = at_um[a] / h[a];
         if !(i.is_finite() && i > -0.5 && i < s[a] as f64 - 0.5) {
@@ -208,18 +202,18 @@ pub fn line_profiles(x: ArrayView3<f32>, grid: &Grid, at_um: [f64; 3]) -> Result
                 ),
             ));
         }
-        voxel[a] = (i.round().max(0.0) as usize).min(s[a] - 1);
     }
+    let voxel = grid.nearest_voxel(at_um);
     let [cz, cy, cx] = voxel;
     Ok(LineProfiles {
         voxel,
-        x_um: (0..s[2]).map(|i| i as f64 * h[2]).collect(),
+        x_um: grid.coords_um(2),
         along_x: x
             .slice(ndarray::s![cz, cy, ..])
             .iter()
             .map(|v| *v as f64)
             .collect(),
-        z_um: (0..s[0]).map(|i| i as f64 * h[0]).collect(),
+        z_um: grid.coords_um(0),
         along_z: x
             .slice(ndarray::s![.., cy, cx])
             .iter()
@@ -315,7 +309,8 @@ pub fn projected_opl(x: ArrayView3<f32>, grid: &Grid, bead: &Bead) -> f64 {
     let (mut s, mut n) = (0f64, 0usize);
     for y in 0..ny {
         for xi in 0..nx {
-            let r = ((y as f64 * h[1] - c[1]).powi(2) + (xi as f64 * h[2] - c[2]).powi(2)).sqrt();
+            let p = grid.voxel_um_at([0, y, xi]);
+            let r = ((p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt();
             if r <= a {
                 s += (0..nz).map(|z| x[[z, y, xi]] as f64).sum::<f64>() * h[0];
                 n += 1;
@@ -341,12 +336,12 @@ pub fn projected_opl_sphere(bead: &Bead) -> f64 {
 /// mean in R/2 < r⊥ ≤ R (NaN when either region has no voxel or the edge mean is 0).
 pub fn centre_edge_xy(x: ArrayView3<f32>, grid: &Grid, bead: &Bead) -> f64 {
     let [cz, _, _] = centre_voxel(grid, bead);
-    let h = grid.voxel_um();
     let c = bead.center_um;
     let r = bead.radius_um;
     let (mut a, mut na, mut b, mut nb) = (0f64, 0usize, 0f64, 0usize);
     for ((y, xi), &v) in x.index_axis(ndarray::Axis(0), cz).indexed_iter() {
-        let rr = ((y as f64 * h[1] - c[1]).powi(2) + (xi as f64 * h[2] - c[2]).powi(2)).sqrt();
+        let p = grid.voxel_um_at([cz, y, xi]);
+        let rr = ((p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt();
         if rr <= r / 4.0 {
             a += v as f64;
             na += 1;

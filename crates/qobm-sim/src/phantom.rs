@@ -28,11 +28,9 @@ use rayon::prelude::*;
 /// Supersampling factor per axis for boundary voxels (odd, so the centre is a sample).
 pub const SUPERSAMPLE: usize = 5;
 
-/// The voxel `n/2` along every axis, in µm: `[z, y, x]`.
+/// The voxel `n/2` along every axis, in µm: `[z, y, x]` ([`Grid::centre_um`]).
 pub fn center_of(grid: &Grid) -> [f64; 3] {
-    let s = grid.shape();
-    let d = grid.voxel_um();
-    [0, 1, 2].map(|i| (s[i] / 2) as f64 * d[i])
+    grid.centre_um()
 }
 
 /// A solid shape with a conservative distance bound.
@@ -186,7 +184,7 @@ pub fn add_shape(vol: &mut Array3<f32>, grid: &Grid, shape: &Shape, dn: f64) {
             }
             for j in ry.clone() {
                 for i in rx.clone() {
-                    let f = frac([k as f64 * d[0], j as f64 * d[1], i as f64 * d[2]]);
+                    let f = frac(grid.voxel_um_at([k, j, i]));
                     if f > 0.0 {
                         plane[[j, i]] += (dn * f) as f32;
                     }
@@ -218,16 +216,19 @@ pub fn beads(
 ) -> Volume<f32> {
     let s = grid.shape();
     let ext = grid.extent_um();
+    let d = grid.voxel_um();
+    let mid = grid.centre_um();
     let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
     let mut centres: Vec<[f64; 3]> = Vec::new();
     let m = radius_um + margin_um;
     'outer: for _ in 0..count {
         for _ in 0..1000 {
+            // voxel i covers (i ± 1/2)·d, so the faces sit at −d/2 and extent − d/2
             let c = [0, 1, 2].map(|i| {
                 if ext[i] > 2.0 * m {
-                    rng.gen_range(m..ext[i] - m)
+                    rng.gen_range(m - 0.5 * d[i]..ext[i] - 0.5 * d[i] - m)
                 } else {
-                    ext[i] / 2.0
+                    mid[i]
                 }
             });
             if centres

@@ -87,22 +87,17 @@ fn constructors(engine: &mut Engine, reg: &mut Registry) {
             )));
         }
         let dn = o.f64("dn")? as f32;
-        let ext = g.extent_um();
         let c = match o.floats("center_um") {
             Some(c) => [c[0], c[1], c[2]],
-            None => [0, 1, 2].map(|i| ext[i] / 2.0),
+            None => g.centre_um(),
         };
-        let d = g.voxel_um();
         let s = g.shape();
         let mut a = Array3::<f32>::zeros((s[0], s[1], s[2]));
         a.indexed_iter_mut().for_each(|((z, y, x), v)| {
-            // voxel centres at (i + 0.5) d
-            let p = [
-                (z as f64 + 0.5) * d[0] - c[0],
-                (y as f64 + 0.5) * d[1] - c[1],
-                (x as f64 + 0.5) * d[2] - c[2],
-            ];
-            if p[0] * p[0] + p[1] * p[1] + p[2] * p[2] <= r * r {
+            // DESIGN.md's voxel coordinates: voxel [k, j, i] at (k·dz, j·dy, i·dx)
+            let p = g.voxel_um_at([z, y, x]);
+            let d2: f64 = (0..3).map(|a| (p[a] - c[a]).powi(2)).sum();
+            if d2 <= r * r {
                 *v = dn;
             }
         });
