@@ -198,14 +198,6 @@ pub(crate) fn store(
     let text = serde_json::to_string(&entry)
         .map_err(|e| McError::invalid("cache entry", key, e.to_string()))?;
     let path = dir.join(format!("{key}.json"));
-    let tmp = dir.join(format!(".{key}.{}.tmp", std::process::id()));
-    std::fs::write(&tmp, text).map_err(|source| McError::Io {
-        path: tmp.clone(),
-        source,
-    })?;
-    std::fs::rename(&tmp, &path).map_err(|source| McError::Io {
-        path: path.clone(),
-        source,
-    })?;
+    qobm_core::atomic::write_bytes(&path, text.as_bytes())?;
     Ok(path)
 }

@@ -17,13 +17,11 @@
 //! directory and are renamed into place, so a reader never sees half an entry. Cache
 //! failures (unwritable directory, ...) are logged and never fail the computation.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
 
 use ndarray::Array3;
 use qobm_core::progress::Job;
-use qobm_core::{Grid, Optics, C32};
+use qobm_core::{CoreError, Grid, Optics, C32};
 use sha2::{Digest, Sha256};
 
 use crate::otf::{padded_shape, Method, Otf, OtfOptions, Target};
@@ -161,24 +159,12 @@ impl OtfCache {
         }
     }
 
-    fn write_atomic(&self, path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-        static COUNTER: AtomicU64 = AtomicU64::new(0);
-        std::fs::create_dir_all(&self.dir)?;
-        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
-        let name = path.file_name().and_then(|s| s.to_str()).unwrap_or("entry");
-        let tmp = self
-            .dir
-            .join(format!(".{name}.tmp.{}.{n}", std::process::id()));
-        let res = (|| {
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(bytes)?;
-            f.sync_all()?;
-            std::fs::rename(&tmp, path)
-        })();
-        if res.is_err() {
-            let _ = std::fs::remove_file(&tmp);
-        }
-        res
+    fn write_atomic(&self, path: &Path, bytes: &[u8]) -> std::result::Result<(), CoreError> {
+        std::fs::create_dir_all(&self.dir).map_err(|source| CoreError::Io {
+            path: self.dir.clone(),
+            source,
+        })?;
+        qobm_core::atomic::write_bytes(path, bytes)
     }
 }
 
