@@ -33,7 +33,6 @@
 //! std::fs::remove_dir_all(&dir).unwrap();
 //! ```
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use toml::{Table, Value};
@@ -74,6 +73,10 @@ pub struct Acquisition {
     pub leds: Vec<Led>,
     /// `[source] file`, relative to the folder: S for azimuth 0 (fftshift order).
     pub source_file: Option<String>,
+    /// `[source] model`: the tissue and fibre a Monte Carlo source is computed from
+    /// (`{ tissue = ..., fibre = ... }`, read by `qobm_mc::McSourceOptions::from_model`),
+    /// kept as written. At most one of `source_file` and `source_model` is set.
+    pub source_model: Option<Table>,
     /// `[camera] offset_adu`, subtracted by [`Acquisition::load_led`] before anything else.
     pub camera_offset_adu: Option<f64>,
     /// The free `[extra]` table (e.g. the simulation model and why it was chosen).
@@ -259,13 +262,31 @@ impl Acquisition {
                 format!("field `leds` has {} entries; 2 or 4 expected", leds.len()),
             ));
         }
-        let source_file = match raw.get("source") {
-            None => None,
-            Some(Value::Table(t)) => {
-                let f = string(t, "file", "source.file", &path)?;
-                check_rel(&f, "source.file", &path)?;
-                Some(f)
-            }
+        let (source_file, source_model) = match raw.get("source") {
+            None => (None, None),
+            Some(Value::Table(t)) => match (t.get("file"), t.get("model")) {
+                (Some(_), Some(_)) => {
+                    return Err(bad(
+                        &path,
+                        "`[source]` has both `file` and `model`: give one",
+                    ))
+                }
+                (None, Some(Value::Table(m))) => (None, Some(m.clone())),
+                (None, Some(v)) => {
+                    return Err(bad(
+                        &path,
+                        format!(
+                            "field `source.model` must be a table {{ tissue = ..., fibre = ... }}, found {}",
+                            v.type_str()
+                        ),
+                    ))
+                }
+                (_, None) => {
+                    let f = string(t, "file", "source.file", &path)?;
+                    check_rel(&f, "source.file", &path)?;
+                    (Some(f), None)
+                }
+            },
             Some(v) => {
                 return Err(bad(
                     &path,
@@ -311,6 +332,7 @@ impl Acquisition {
             voxel_um: [dz, dy, dx],
             leds,
             source_file,
+            source_model,
             camera_offset_adu,
             extra,
             raw,
@@ -408,6 +430,7 @@ impl Acquisition {
             self.voxel_um,
             &self.leds,
             self.source_file.as_deref(),
+            self.source_model.as_ref(),
             self.camera_offset_adu,
             &self.extra,
         )
@@ -420,6 +443,7 @@ fn manifest_text(
     voxel_um: [f64; 3],
     leds: &[Led],
     source: Option<&str>,
+    model: Option<&Table>,
     offset: Option<f64>,
     extra: &Table,
 ) -> String {
@@ -460,6 +484,10 @@ fn manifest_text(
         let mut t = Table::new();
         t.insert("file".into(), f.into());
         sect("source", Value::Table(t));
+    } else if let Some(m) = model {
+        let mut t = Table::new();
+        t.insert("model".into(), Value::Table(m.clone()));
+        sect("source", Value::Table(t));
     }
     if let Some(off) = offset {
         let mut t = Table::new();
@@ -472,28 +500,6 @@ fn manifest_text(
     s
 }
 
-/// Writes `text` to `path` atomically: a temporary file in the same folder, fsync, rename,
-/// fsync of the folder.
-fn write_atomic(path: &Path, text: &str) -> Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    let io = |p: &Path| {
-        let p = p.to_path_buf();
-        move |source| CoreError::Io { path: p, source }
-    };
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(io(&tmp))?;
-        f.write_all(text.as_bytes()).map_err(io(&tmp))?;
-        f.sync_all().map_err(io(&tmp))?;
-    }
-    std::fs::rename(&tmp, path).map_err(io(path))?;
-    if let Ok(d) = std::fs::File::open(dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
-}
-
 /// Writes an acquisition folder: stacks first, `acquisition.toml` with `complete = true`
 /// last and atomically (see the [module docs](self)).
 #[derive(Debug)]
@@ -504,6 +510,7 @@ pub struct AcquisitionWriter {
     leds: Vec<Led>,
     shape: Option<[usize; 3]>,
     source_file: Option<String>,
+    source_model: Option<Table>,
     camera_offset_adu: Option<f64>,
     extra: Table,
 }
@@ -524,6 +531,7 @@ impl AcquisitionWriter {
             leds: Vec::new(),
             shape: None,
             source_file: None,
+            source_model: None,
             camera_offset_adu: None,
             extra: Table::new(),
         };
@@ -612,6 +620,7 @@ impl AcquisitionWriter {
         let path = self.dir.join("source.tif");
         tiff::write_f32(&path, shifted)?;
         self.source_file = Some("source.tif".into());
+        self.source_model = None;
         Ok(path)
     }
 
@@ -620,7 +629,15 @@ impl AcquisitionWriter {
     pub fn set_source_file(&mut self, name: &str) -> Result<()> {
         check_rel(name, "source.file", &self.dir.join(MANIFEST))?;
         self.source_file = Some(name.to_string());
+        self.source_model = None;
         Ok(())
+    }
+
+    /// Records `[source] model` (the tissue and fibre of a Monte Carlo source, see
+    /// [`Acquisition::source_model`]) instead of a source file.
+    pub fn set_source_model(&mut self, model: Table) {
+        self.source_file = None;
+        self.source_model = Some(model);
     }
 
     /// Records `[camera] offset_adu`.
@@ -648,10 +665,11 @@ impl AcquisitionWriter {
             self.voxel_um,
             &self.leds,
             self.source_file.as_deref(),
+            self.source_model.as_ref(),
             self.camera_offset_adu,
             &self.extra,
         );
-        write_atomic(&self.dir.join(MANIFEST), &text)
+        crate::atomic::write_bytes(&self.dir.join(MANIFEST), text.as_bytes())
     }
 
     /// Checks that 2 or 4 LEDs were written and every file exists, then writes the manifest

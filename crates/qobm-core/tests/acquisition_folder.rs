@@ -227,3 +227,44 @@ fn load_led_subtracts_the_camera_offset() {
     assert!(a.source_path().unwrap().is_file());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn source_is_a_file_or_a_monte_carlo_model_never_both() {
+    let x = std::path::Path::new("/x");
+    let model = GOOD.replace(
+        "[source]\nfile = \"source.tif\"",
+        "[source]\nmodel = { tissue = \"grey_matter\", fibre = { offset_mm = 3.0 } }",
+    );
+    assert_ne!(model, GOOD);
+    let a = Acquisition::parse(&model, x).unwrap();
+    assert!(a.source_file.is_none() && a.source_path().is_none());
+    let m = a.source_model.as_ref().unwrap();
+    assert_eq!(m["tissue"].as_str(), Some("grey_matter"));
+    assert_eq!(m["fibre"]["offset_mm"].as_float(), Some(3.0));
+    // The writer's text keeps it.
+    let b = Acquisition::parse(&a.to_toml(), x).unwrap();
+    assert_eq!(b.source_model, a.source_model);
+    // Both, or a model that is not a table: an error naming the field.
+    let both = GOOD.replace(
+        "file = \"source.tif\"",
+        "file = \"source.tif\"\nmodel = { tissue = \"grey_matter\" }",
+    );
+    let e = Acquisition::parse(&both, x).unwrap_err().to_string();
+    assert!(e.contains("file") && e.contains("model"), "{e}");
+    let scalar = GOOD.replace("file = \"source.tif\"", "model = \"grey_matter\"");
+    let e = Acquisition::parse(&scalar, x).unwrap_err().to_string();
+    assert!(e.contains("source.model"), "{e}");
+    // An acquisition written with a model reads back with it.
+    let dir = tmpdir("model");
+    let g = Grid::new([2, 4, 4], [0.5, 0.1, 0.1]).unwrap();
+    let mut w = AcquisitionWriter::create(&dir, Optics::new(0.72, 1.4, 0.7).unwrap(), g.voxel_um())
+        .unwrap();
+    for (n, az) in [("a", 0.0), ("b", 180.0)] {
+        w.write_led(n, az, &stack(g, 1.0), PixelFormat::F32)
+            .unwrap();
+    }
+    w.set_source_model(m.clone());
+    let back = w.finish().unwrap();
+    assert_eq!(back.source_model.as_ref(), Some(m));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

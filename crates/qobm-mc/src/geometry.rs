@@ -99,6 +99,7 @@ impl Tissue {
 /// fibre on the −x side, light reaching the focal region travels toward +x, so S(u) has its
 /// centroid along +u_x: azimuth 0 in DESIGN.md's convention.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct Fibre {
     /// Core diameter in mm.
     pub core_diameter_mm: f64,

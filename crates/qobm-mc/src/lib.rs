@@ -39,6 +39,7 @@ mod cache;
 mod error;
 mod geometry;
 mod medium;
+pub mod model;
 mod slab;
 pub mod source;
 mod stats;
@@ -48,6 +49,7 @@ pub use cache::{cache_dir, CODE_VERSION};
 pub use error::{McError, Result};
 pub use geometry::{Fibre, Tissue};
 pub use medium::{Layer, Stack};
+pub use model::model_source;
 pub use slab::{run_slab, SlabOptions, SlabResult, SLAB_BATCH};
 pub use source::{
     mc_source, McMethod, McSourceOptions, McSourceResult, McStats, StopReason, Visitation,

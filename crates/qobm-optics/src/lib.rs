@@ -42,4 +42,4 @@ pub use otf::{
     depth_of_field_um, otf2d, otf2d_born, otf3d, padded_shape, Method, Otf, OtfOptions, Target,
 };
 pub use pupil::Pupil;
-pub use source::{pair, Illumination, Source, SourcePoint};
+pub use source::{pair, Illumination, LobeShape, Source, SourcePoint, DEFAULT_LOBE};

@@ -20,6 +20,25 @@ use sha2::{Digest, Sha256};
 
 use crate::{OpticsError, Result};
 
+/// A tilted Gaussian lobe's shape in units of the detection NA (see [`Source::lobe`]):
+/// centre `centre_frac·NA` off-axis, Gaussian σ = `width_frac·NA`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LobeShape {
+    /// Centre off-axis, in units of the detection NA.
+    pub centre_frac: f64,
+    /// Gaussian σ, in units of the detection NA.
+    pub width_frac: f64,
+}
+
+/// The one default lobe of qobm (reconstruction without a source, simulation without
+/// one): centre 0.786·NA, σ 0.357·NA (0.55 and 0.25 at NA 0.7). A stand-in for the real
+/// illumination: when the tissue and fibre are known, a manifest's `[source] model` has the
+/// source computed by Monte Carlo instead (DESIGN.md).
+pub const DEFAULT_LOBE: LobeShape = LobeShape {
+    centre_frac: 0.786,
+    width_frac: 0.357,
+};
+
 /// One nonzero point of a [`Source`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SourcePoint {
@@ -237,6 +256,45 @@ impl Source {
             let dy = l * y - cy;
             (-(dx * dx + dy * dy) / (2.0 * width_na * width_na)).exp()
         })
+    }
+
+    /// A [`LobeShape`] (centre and width in units of the detection NA) toward azimuth 0,
+    /// truncated to the detection pupil |u| ≤ NA/λ0 and normalised to sum 1. The OTF only
+    /// sees S inside the pupil; the forward models see exactly that light too.
+    pub fn lobe_in_pupil(grid: &Grid, optics: &Optics, shape: LobeShape) -> Result<Source> {
+        let na = optics.na();
+        let lobe = Source::lobe(
+            grid,
+            optics,
+            shape.centre_frac * na,
+            0.0,
+            shape.width_frac * na,
+        )?;
+        let (fy, fx) = (grid.freq_y(), grid.freq_x());
+        let c2 = optics.cutoff_freq().powi(2);
+        let mut w = lobe.weights().to_owned();
+        for ((iy, ix), v) in w.indexed_iter_mut() {
+            if fy[iy] * fy[iy] + fx[ix] * fx[ix] > c2 {
+                *v = 0.0;
+            }
+        }
+        Ok(Source::from_weights(grid, w)?.normalized())
+    }
+
+    /// qobm's default source for an acquisition that names none: [`DEFAULT_LOBE`] through
+    /// [`Source::lobe_in_pupil`]. Callers say so loudly (a warning and the provenance).
+    ///
+    /// ```
+    /// use qobm_core::{Grid, Optics};
+    /// use qobm_optics::{Source, DEFAULT_LOBE};
+    /// let g = Grid::new([1, 32, 32], [1.0, 0.1, 0.1]).unwrap();
+    /// let o = Optics::new(0.72, 1.4, 0.7).unwrap();
+    /// let s = Source::default_lobe(&g, &o).unwrap();
+    /// let c = s.centroid(); // [u_y, u_x] in cycles/µm, toward +x (azimuth 0)
+    /// assert!(c[1] > 0.5 * DEFAULT_LOBE.centre_frac * o.cutoff_freq() && c[0].abs() < 1e-9);
+    /// ```
+    pub fn default_lobe(grid: &Grid, optics: &Optics) -> Result<Source> {
+        Source::lobe_in_pupil(grid, optics, DEFAULT_LOBE)
     }
 
     /// Linear ramp over the disc of `na_ill`: weight ½(1 + λ0·u·e/na_ill) with e = (cos φ,

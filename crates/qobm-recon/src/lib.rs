@@ -33,6 +33,7 @@
 mod error;
 pub mod metrics;
 pub mod pipeline;
+pub mod provenance;
 mod ri;
 mod stack2d;
 mod subtract;

@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use ndarray::{Array2, ArrayView3};
-use sha2::{Digest, Sha256};
 
 use crate::metrics::{entropy_per_plane, write_csv};
+use crate::provenance::Provenance;
 use crate::tikhonov::{Alpha, TikhonovPlan};
 use crate::tv::{tv, Constraint, TvOptions};
 use crate::{
@@ -144,16 +144,93 @@ pub fn opposed_pairs(acq: &Acquisition) -> Result<Vec<(usize, usize)>> {
     Ok(pairs)
 }
 
-/// The default source when the acquisition has no `source.tif`: a Gaussian lobe centred at
-/// 0.786·NA with width 0.357·NA (0.55 and 0.25 at NA 0.7), pointing along the LED azimuth.
+/// The default source when the acquisition names none: qobm's one default lobe
+/// ([`qobm_optics::DEFAULT_LOBE`] through [`Source::default_lobe`]) for azimuth 0.
 pub fn default_source(grid: &Grid, optics: &Optics) -> Result<Source> {
-    let na = optics.na();
-    Ok(Source::lobe(grid, optics, 0.786 * na, 0.0, 0.357 * na)?)
+    Ok(Source::default_lobe(grid, optics)?)
 }
 
-/// Reads the acquisition in `dir`, subtracts opposed pairs, builds the OTFs (from
-/// `source.tif` when present) and deconvolves by `opts.method`.
+/// What the provenance says when an acquisition names no source.
+pub const DEFAULT_SOURCE_NOTE: &str = "default lobe (no source in the acquisition)";
+
+/// Computes S(u) for azimuth 0 from the manifest's `[source] model` (the tissue and fibre of
+/// a Monte Carlo source, [`Acquisition::source_model`]) on the given grid, returning the
+/// source and a description for the provenance. qobm-recon does not depend on the Monte
+/// Carlo crate: the layer above passes `qobm_mc::model_source` in through this.
+pub type ModelSource<'a> = &'a (dyn Fn(&Acquisition, &Grid, &Job) -> std::result::Result<(Source, String), ModelSourceError>
+         + Sync);
+
+/// The error a [`ModelSource`] returns: any error (a [`ReconError`] is passed through; any
+/// other is reported under the field `source.model`; a cancelled job stays a cancellation).
+pub type ModelSourceError = Box<dyn std::error::Error + Send + Sync>;
+
+/// The source of an acquisition and its description: `[source] file` (an error if listed
+/// but missing), `[source] model` through `model` (an error naming `source.model` when
+/// none is given), or — with neither — qobm's default lobe ([`default_source`]) with a
+/// loud warning, described as [`DEFAULT_SOURCE_NOTE`].
+pub fn acquisition_source(
+    acq: &Acquisition,
+    grid: &Grid,
+    model: Option<ModelSource<'_>>,
+    job: &Job,
+) -> Result<(Source, String)> {
+    if let Some(p) = acq.source_path() {
+        if !p.is_file() {
+            return Err(ReconError::Acquisition {
+                dir: acq.dir.display().to_string(),
+                reason: format!(
+                    "[source] file = {:?} does not exist",
+                    p.display().to_string()
+                ),
+            });
+        }
+        return Ok((Source::read(&p, grid)?, p.display().to_string()));
+    }
+    if let Some(m) = &acq.source_model {
+        return match model {
+            Some(f) => f(acq, grid, job).map_err(|e| match e.downcast::<ReconError>() {
+                Ok(r) => *r,
+                Err(_) if job.check().is_err() => ReconError::Core(qobm_core::CoreError::Cancelled),
+                Err(e) => ReconError::invalid(
+                    "source.model",
+                    m.to_string().trim().replace('\n', "; "),
+                    e.to_string(),
+                ),
+            }),
+            None => Err(ReconError::invalid(
+                "source.model",
+                m.to_string().trim().replace('\n', "; "),
+                "a Monte Carlo source model needs the Monte Carlo source (qobm-mc), which this \
+                 caller does not provide (pipeline::reconstruct_with + qobm_mc::model_source)",
+            )),
+        };
+    }
+    tracing::warn!(
+        dir = %acq.dir.display(),
+        "the acquisition names no source (no [source] file or model): using qobm's default \
+         lobe, which is not this sample's illumination; Δn may be biased"
+    );
+    Ok((
+        default_source(grid, &acq.optics)?,
+        DEFAULT_SOURCE_NOTE.to_string(),
+    ))
+}
+
+/// [`reconstruct_with`] without a Monte Carlo model source: a manifest with `[source] model`
+/// is an error naming `source.model`.
 pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconstruction> {
+    reconstruct_with(dir, opts, None, job)
+}
+
+/// Reads the acquisition in `dir`, subtracts opposed pairs, builds the OTFs from its source
+/// ([`acquisition_source`]: `[source] file`, `[source] model` through `model`, else the
+/// default lobe with a warning) and deconvolves by `opts.method`.
+pub fn reconstruct_with(
+    dir: &Path,
+    opts: &ReconOptions,
+    model: Option<ModelSource<'_>>,
+    job: &Job,
+) -> Result<Reconstruction> {
     let t0 = Instant::now();
     let mut timings = Vec::new();
     let mut lap = |name: &str, t: &mut Instant| {
@@ -207,13 +284,12 @@ pub fn reconstruct(dir: &Path, opts: &ReconOptions, job: &Job) -> Result<Reconst
     }
     let grid = *diffs[0].1.grid();
     lap("load+subtract", &mut t);
-    let (source, source_desc) = match acq.source_path() {
-        Some(p) if p.exists() => (Source::read(&p, &grid)?, p.display().to_string()),
-        _ => (
-            default_source(&grid, &optics)?,
-            "default lobe (0.786 NA, width 0.357 NA)".to_string(),
-        ),
-    };
+    let (source, source_desc) = acquisition_source(&acq, &grid, model, job)?;
+    if source_desc == DEFAULT_SOURCE_NOTE {
+        warnings.push(format!(
+            "{DEFAULT_SOURCE_NOTE}: add source.tif or [source] model to the manifest"
+        ));
+    }
     let views: Vec<ArrayView3<f32>> = diffs.iter().map(|(_, d)| d.view()).collect();
     // The Δn OTF of opposed pair k, `pad_z` planes added along z, through the cache.
     let pair_otf = |k: usize, pad_z: Option<usize>| {
@@ -339,7 +415,6 @@ pub fn write_outputs(
         }
     };
     // the profile point first: a bad one fails before anything is written
-    let h = rec.dn.grid().voxel_um();
     let at = match profile_at_um {
         Some(p) => p,
         None => {
@@ -349,11 +424,11 @@ pub fn write_outputs(
                     (best, at) = (v.abs(), [iz, iy, ix]);
                 }
             }
-            [0, 1, 2].map(|a| at[a] as f64 * h[a])
+            rec.dn.grid().voxel_um_at(at)
         }
     };
     let lp = crate::metrics::line_profiles(rec.dn.view(), rec.dn.grid(), at)?;
-    let lp_um = [0, 1, 2].map(|a| lp.voxel[a] as f64 * h[a]);
+    let lp_um = rec.dn.grid().voxel_um_at(lp.voxel);
     std::fs::create_dir_all(out).map_err(io(out))?;
     let mut files = Vec::new();
     let mut w = |name: &str| {
@@ -370,13 +445,19 @@ pub fn write_outputs(
         qobm_core::preview::orthoslices(d, &w("dpc_ortho.png"))?;
     }
     let ent = entropy_per_plane(rec.dn.view(), 256);
-    let dz = rec.dn.grid().voxel_um()[0];
-    let z: Vec<f64> = (0..ent.len()).map(|i| i as f64 * dz).collect();
+    let z = rec.dn.grid().coords_um(0);
     write_csv(&w("entropy.csv"), &["z_um", "entropy_bits"], &[&z, &ent])?;
     qobm_core::preview::line_plot_png(&z, &[&ent], &w("entropy.png"))?;
     let profile_files = crate::metrics::write_profiles(&out.join("profile"), &[("dn", &lp)])?;
-    // Input hashes.
-    let mut inputs = serde_json::Map::new();
+    files.extend(profile_files);
+    // One provenance format (crate::provenance), written last.
+    let mut prov = Provenance::new(env!("CARGO_PKG_VERSION"), "unknown");
+    prov.tool = "qobm reconstruct".into();
+    match params {
+        serde_json::Value::Object(m) => prov.parameters.extend(m),
+        serde_json::Value::Null => {}
+        v => prov.param("parameters", v),
+    }
     if let Ok(rd) = std::fs::read_dir(acq_dir) {
         let mut names: Vec<PathBuf> = rd
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -384,41 +465,39 @@ pub fn write_outputs(
             .collect();
         names.sort();
         for p in names {
-            let bytes = std::fs::read(&p).map_err(io(&p))?;
-            let h = Sha256::digest(&bytes);
-            let hex: String = h.iter().map(|b| format!("{b:02x}")).collect();
-            inputs.insert(
-                p.file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default(),
-                hex.into(),
-            );
+            prov.input_file(&p).map_err(io(&p))?;
         }
     }
-    let prov = serde_json::json!({
-        "tool": "qobm reconstruct",
-        "qobm_version": env!("CARGO_PKG_VERSION"),
-        "acquisition": acq_dir.display().to_string(),
-        "parameters": params,
-        "alpha": rec.alpha.0,
-        "alpha_rel": rec.alpha.1,
-        "tv_iterations": rec.iterations,
-        "source": rec.source,
-        "optics": {"wavelength_um": rec.optics.wavelength_um(), "n0": rec.optics.n0(), "na": rec.optics.na()},
-        "grid": {"shape_zyx": rec.dn.shape(), "voxel_um_zyx": rec.dn.grid().voxel_um()},
-        "inputs_sha256": inputs,
-        "timings_s": rec.timings.iter().map(|(k, v)| serde_json::json!({"step": k, "seconds": v})).collect::<Vec<_>>(),
-        "threads": rayon::current_num_threads(),
-        "warnings": rec.warnings,
-        "profiles": {
+    for f in &files {
+        prov.output_file(f).map_err(io(f))?;
+    }
+    for (step, seconds) in &rec.timings {
+        prov.timing(step.clone(), *seconds);
+    }
+    prov.extra("acquisition", acq_dir.display().to_string().into());
+    prov.extra("alpha", rec.alpha.0.into());
+    prov.extra("alpha_rel", rec.alpha.1.into());
+    prov.extra("tv_iterations", rec.iterations.into());
+    prov.extra("source", rec.source.clone().into());
+    prov.extra(
+        "optics",
+        serde_json::json!({"wavelength_um": rec.optics.wavelength_um(), "n0": rec.optics.n0(), "na": rec.optics.na()}),
+    );
+    prov.extra(
+        "grid",
+        serde_json::json!({"shape_zyx": rec.dn.shape(), "voxel_um_zyx": rec.dn.grid().voxel_um()}),
+    );
+    prov.extra("warnings", serde_json::json!(rec.warnings));
+    prov.extra(
+        "profiles",
+        serde_json::json!({
             "through_voxel_zyx": lp.voxel,
             "through_um_zyx": lp_um,
             "chosen": if profile_at_um.is_some() { "given" } else { "largest |dn|" },
-        },
-    });
-    let pp = w("provenance.json");
-    std::fs::write(&pp, serde_json::to_string_pretty(&prov).unwrap_or_default())
-        .map_err(io(&pp))?;
-    files.extend(profile_files);
+        }),
+    );
+    let pp = out.join("provenance.json");
+    prov.write(&pp)?;
+    files.push(pp);
     Ok(files)
 }

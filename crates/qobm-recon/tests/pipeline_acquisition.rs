@@ -99,7 +99,10 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
     }
     let prov = std::fs::read_to_string(out.join("provenance.json")).unwrap();
     assert!(
-        prov.contains("inputs_sha256") && prov.contains("led_a.tif") && prov.contains("alpha_rel"),
+        prov.contains("\"inputs\"")
+            && prov.contains("led_a.tif")
+            && prov.contains("alpha_rel")
+            && prov.contains("qobm-provenance/1"),
         "{prov}"
     );
     let back = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
@@ -224,4 +227,136 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Where the pipeline's source comes from.
+#[derive(Clone, Copy)]
+enum SourceIn {
+    File,
+    Model,
+    None,
+}
+
+/// A two-LED acquisition of a bead simulated (first Born) with `src`, its manifest naming
+/// the source as `how`. Returns the folder.
+fn folder_with_source(tag: &str, src: &qobm_optics::Source, how: SourceIn) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("qobm-recon-src-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let optics = Optics::new(0.72, 1.533, 0.7).unwrap();
+    let grid = Grid::new([8, 24, 24], [0.4, 0.12, 0.12]).unwrap();
+    let truth = common::bead(&grid, grid.centre_um(), 0.8, 0.01);
+    let oo = OtfOptions {
+        target: Target::Dn,
+        pad_z: Some(0),
+        ..Default::default()
+    };
+    let otf = otf3d(&grid, &optics, &pair(src, 0.0), &oo, &Job::silent()).unwrap();
+    let d = otf.apply(truth.view()).unwrap();
+    let mut w = AcquisitionWriter::create(&dir, optics, grid.voxel_um()).unwrap();
+    for (name, az, sign) in [("a", 0.0, 1.0f32), ("b", 180.0, -1.0)] {
+        let s = d.mapv(|v| 1000.0 * (1.0 + sign * v));
+        w.write_led(name, az, &Volume::new(grid, s).unwrap(), PixelFormat::F32)
+            .unwrap();
+    }
+    match how {
+        SourceIn::File => {
+            src.write(&dir.join("source.tif")).unwrap();
+            w.set_source_file("source.tif").unwrap();
+        }
+        SourceIn::Model => {
+            w.set_source_model("tissue = \"grey_matter\"".parse().unwrap());
+        }
+        SourceIn::None => {}
+    }
+    w.finish().unwrap();
+    dir
+}
+
+#[test]
+fn the_source_comes_from_the_file_the_model_or_a_loud_default() {
+    let optics = Optics::new(0.72, 1.533, 0.7).unwrap();
+    let grid = Grid::new([8, 24, 24], [0.4, 0.12, 0.12]).unwrap();
+    // Not the default lobe, so using the default instead would show.
+    let src = qobm_optics::Source::lobe(&grid, &optics, 0.45, 0.0, 0.2).unwrap();
+    let opts = ReconOptions {
+        cache: None,
+        alpha: Alpha::Relative(1e-3),
+        ..Default::default()
+    };
+    let job = Job::silent();
+
+    let file = folder_with_source("file", &src, SourceIn::File);
+    let by_file = reconstruct(&file, &opts, &job).unwrap();
+    assert!(by_file.source.ends_with("source.tif"), "{}", by_file.source);
+    assert!(!by_file.warnings.iter().any(|w| w.contains("default lobe")));
+
+    // [source] model: an error naming the field without a model source; with one, the
+    // pipeline uses exactly what it returns.
+    let model = folder_with_source("model", &src, SourceIn::Model);
+    let acq = qobm_core::acquisition::Acquisition::read(&model).unwrap();
+    assert_eq!(
+        acq.source_model.as_ref().and_then(|m| m["tissue"].as_str()),
+        Some("grey_matter")
+    );
+    assert!(acq.source_file.is_none());
+    let e = reconstruct(&model, &opts, &job).unwrap_err().to_string();
+    assert!(
+        e.contains("source.model") && e.contains("grey_matter"),
+        "{e}"
+    );
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let resolve = |a: &qobm_core::acquisition::Acquisition, g: &Grid, _: &Job| {
+        calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        assert!(a.source_model.is_some());
+        // the same S as the file's (stored as f32), so the two runs must agree bit for bit
+        let s = qobm_optics::Source::read(&file.join("source.tif"), g)?;
+        Ok::<_, qobm_recon::pipeline::ModelSourceError>((s, "test model".into()))
+    };
+    let by_model =
+        qobm_recon::pipeline::reconstruct_with(&model, &opts, Some(&resolve), &job).unwrap();
+    assert_eq!(calls.load(std::sync::atomic::Ordering::Relaxed), 1);
+    assert_eq!(by_model.source, "test model");
+    assert_eq!(by_model.dn.view(), by_file.dn.view());
+    let failing = |_: &qobm_core::acquisition::Acquisition, _: &Grid, _: &Job| {
+        Err::<(qobm_optics::Source, String), _>("photon budget too small".into())
+    };
+    let e = qobm_recon::pipeline::reconstruct_with(&model, &opts, Some(&failing), &job)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("source.model") && e.contains("photon budget"),
+        "{e}"
+    );
+
+    // Neither: the default lobe, said in the warnings and in the provenance.
+    let none = folder_with_source("none", &src, SourceIn::None);
+    let by_default = reconstruct(&none, &opts, &job).unwrap();
+    assert_eq!(by_default.source, qobm_recon::pipeline::DEFAULT_SOURCE_NOTE);
+    assert!(
+        by_default
+            .warnings
+            .iter()
+            .any(|w| w.contains("default lobe")),
+        "{:?}",
+        by_default.warnings
+    );
+    assert_ne!(by_default.dn.view(), by_file.dn.view());
+    let out = none.join("out");
+    write_outputs(&by_default, &none, &out, serde_json::json!({}), None).unwrap();
+    let prov: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("provenance.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        prov["source"].as_str(),
+        Some("default lobe (no source in the acquisition)"),
+        "{prov}"
+    );
+
+    // A listed source file that is missing is an error, not a silent default.
+    std::fs::remove_file(file.join("source.tif")).unwrap();
+    let e = reconstruct(&file, &opts, &job).unwrap_err().to_string();
+    assert!(e.contains("source.tif"), "{e}");
+    for d in [file, model, none] {
+        let _ = std::fs::remove_dir_all(d);
+    }
 }

@@ -8,7 +8,7 @@
 //! * [`born`] — first-Born stacks from each LED's single-source 3D OTF (qobm-optics);
 //! * [`camera`] — photons, exact Poisson shot noise, read noise, gain, offset, 16-bit clamp;
 //! * [`simulate`] — named scenes, model choice (`auto`), four LED stacks, and the
-//!   acquisition folder with `truth_dn.tif` beside it.
+//!   acquisition folder with `truth_dn.tif` inside it.
 //!
 //! ```
 //! use qobm_core::{progress::Job, Grid, Optics};

@@ -13,8 +13,9 @@
 //!
 //! **Default source.** Unless a source is passed in (e.g. `qobm_mc`'s Monte Carlo source
 //! through [`SimOptions::source`]), each LED's S(u) is a tilted
-//! Gaussian lobe from qobm-optics ([`Source::lobe`]): centre 0.4·NA off-axis toward the
-//! LED's azimuth, width 0.5·NA, truncated to the detection pupil (only S inside the pupil
+//! Gaussian lobe from qobm-optics, qobm's one default ([`qobm_optics::DEFAULT_LOBE`],
+//! [`Source::lobe_in_pupil`]) pointing along the LED's azimuth, truncated to the detection
+//! pupil (only S inside the pupil
 //! enters the first-Born model; the multi-slice model would add dark-field terms for
 //! weight outside it). The manifest says so.
 //!
@@ -31,12 +32,12 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use ndarray::{Array2, Axis};
+use ndarray::Axis;
 use qobm_core::acquisition::{Acquisition, AcquisitionWriter};
 use qobm_core::progress::Job;
 use qobm_core::tiff::{self, PixelFormat};
 use qobm_core::{Grid, Optics, Volume};
-use qobm_optics::Source;
+use qobm_optics::{LobeShape, Source, DEFAULT_LOBE};
 
 use crate::camera::{expose, Camera, ExposureStats};
 use crate::multislice::{bin_source_points, multislice, MultisliceOptions};
@@ -212,9 +213,9 @@ pub struct SimOptions {
     pub auto_threshold_rad: f64,
     /// S(u) of the LED at azimuth 0 (others are rotations); `None` = the default lobe.
     pub source: Option<Source>,
-    /// Default lobe: centre off-axis in units of NA (0.4 → 0.4·NA).
+    /// Default lobe: centre off-axis in units of NA (default [`DEFAULT_LOBE`]).
     pub lobe_centre_frac: f64,
-    /// Default lobe: Gaussian width in units of NA.
+    /// Default lobe: Gaussian width in units of NA (default [`DEFAULT_LOBE`]).
     pub lobe_width_frac: f64,
     /// LED azimuths (degrees), named a, b, c, ... in order.
     pub azimuths_deg: Vec<f64>,
@@ -237,8 +238,8 @@ impl Default for SimOptions {
             model: Model::Auto,
             auto_threshold_rad: 0.5,
             source: None,
-            lobe_centre_frac: 0.4,
-            lobe_width_frac: 0.5,
+            lobe_centre_frac: DEFAULT_LOBE.centre_frac,
+            lobe_width_frac: DEFAULT_LOBE.width_frac,
             azimuths_deg: vec![0.0, 90.0, 180.0, 270.0],
             stride: 3,
             substeps: 2,
@@ -388,30 +389,23 @@ pub struct SimResult {
     pub extra: BTreeMap<String, String>,
 }
 
-/// The default source: a tilted Gaussian lobe centred at `centre_frac·NA` toward azimuth 0,
-/// width `width_frac·NA`, truncated to the detection pupil |u| ≤ NA/λ0.
+/// A tilted Gaussian lobe centred at `centre_frac·NA` toward azimuth 0, width
+/// `width_frac·NA`, truncated to the detection pupil |u| ≤ NA/λ0
+/// ([`Source::lobe_in_pupil`]; the default shape is [`qobm_optics::DEFAULT_LOBE`]).
 pub fn default_source(
     grid: &Grid,
     optics: &Optics,
     centre_frac: f64,
     width_frac: f64,
 ) -> Result<Source> {
-    let lobe = Source::lobe(
+    Ok(Source::lobe_in_pupil(
         grid,
         optics,
-        centre_frac * optics.na(),
-        0.0,
-        width_frac * optics.na(),
-    )?;
-    let (fy, fx) = (grid.freq_y(), grid.freq_x());
-    let c2 = optics.cutoff_freq().powi(2);
-    let mut w: Array2<f64> = lobe.weights().to_owned();
-    for ((iy, ix), v) in w.indexed_iter_mut() {
-        if fy[iy] * fy[iy] + fx[ix] * fx[ix] > c2 {
-            *v = 0.0;
-        }
-    }
-    Ok(Source::from_weights(grid, w)?.normalized())
+        LobeShape {
+            centre_frac,
+            width_frac,
+        },
+    )?)
 }
 
 /// Runs the forward model for every LED of `opts` (see the module docs).
@@ -558,17 +552,17 @@ pub fn simulate(scene: &Scene, opts: &SimOptions, job: &Job) -> Result<SimResult
     })
 }
 
-/// Where [`write_acquisition`] puts the ground truth: `truth_dn.tif` beside the folder.
+/// The ground truth's file name inside the acquisition folder.
+pub const TRUTH_FILE: &str = "truth_dn.tif";
+
+/// Where [`write_acquisition`] puts the ground truth: `truth_dn.tif` inside the folder, so
+/// sibling acquisitions never share (and overwrite) one truth.
 pub fn truth_path(dir: &Path) -> PathBuf {
-    let parent = dir
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    parent.join("truth_dn.tif")
+    dir.join(TRUTH_FILE)
 }
 
 /// Writes the acquisition folder `dir` (stacks, `source.tif`, then the manifest last and
-/// atomically) and `truth_dn.tif` beside it. Checks `job` between files: a cancelled or
+/// atomically) and `truth_dn.tif` inside it ([`truth_path`]). Checks `job` between files: a cancelled or
 /// failed write leaves `complete = false`.
 pub fn write_acquisition(r: &SimResult, dir: &Path, job: &Job) -> Result<Acquisition> {
     let grid = *r.truth.grid();
@@ -596,7 +590,7 @@ pub fn write_acquisition(r: &SimResult, dir: &Path, job: &Job) -> Result<Acquisi
     for (k, v) in &r.extra {
         ex.insert(k.clone(), v.clone().into());
     }
-    ex.insert("truth".into(), truth_path(dir).display().to_string().into());
+    ex.insert("truth".into(), TRUTH_FILE.into());
     job.check()?;
     let acq = w.finish()?;
     job.finish();

@@ -113,7 +113,7 @@ fn simulate_writes_a_complete_acquisition_folder_with_truth_beside_it() {
     let mean = corner.iter().sum::<f64>() / corner.len() as f64;
     let expect = opts.camera.photons_bg / opts.camera.gain_e_per_adu;
     assert!((mean - expect).abs() < 0.01 * expect, "{mean} vs {expect}");
-    // source.tif is the azimuth-0 source; the truth is beside the folder, not in it.
+    // source.tif is the azimuth-0 source; the truth is inside the folder, not beside it.
     let s = Source::read(&back.source_path().unwrap(), scene.dn.grid()).unwrap();
     let diff: f64 = s
         .normalized()
@@ -123,8 +123,9 @@ fn simulate_writes_a_complete_acquisition_folder_with_truth_beside_it() {
         .map(|(a, b)| (a - b).abs())
         .sum();
     assert!(diff < 1e-5, "{diff}");
-    assert!(truth_path(&dir).is_file() && !dir.join("truth_dn.tif").exists());
-    assert_eq!(truth_path(&dir), root.join("truth_dn.tif"));
+    assert_eq!(truth_path(&dir), dir.join("truth_dn.tif"));
+    assert!(truth_path(&dir).is_file() && !root.join("truth_dn.tif").exists());
+    assert_eq!(back.extra["truth"].as_str(), Some("truth_dn.tif"));
     std::fs::remove_dir_all(&root).unwrap();
 }
 

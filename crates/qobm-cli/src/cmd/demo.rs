@@ -89,7 +89,7 @@ pub fn simulate_bead(
     w.extra_mut()
         .insert("sim_model".into(), "multislice".into());
     w.finish()?;
-    qobm_core::tiff::write_f32(&dir.join("truth_dn.tif"), &truth)?;
+    qobm_core::tiff::write_f32(&qobm_sim::simulate::truth_path(dir), &truth)?;
     Ok(SimScene {
         grid,
         bead: Bead {

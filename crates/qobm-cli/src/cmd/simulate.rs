@@ -1,5 +1,5 @@
 //! `qobm simulate --scene NAME|FILE.tif --out DIR [--model born|multislice|auto]
-//! [--set key=value]...`: a simulated qOBM acquisition folder, `truth_dn.tif` beside it.
+//! [--set key=value]...`: a simulated qOBM acquisition folder, `truth_dn.tif` inside it.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

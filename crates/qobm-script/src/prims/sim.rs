@@ -1,5 +1,5 @@
 //! Simulation primitives (qobm-sim): `simulate`, a qOBM acquisition of a scene written as an
-//! acquisition folder (DESIGN.md), with `truth_dn.tif` beside it.
+//! acquisition folder (DESIGN.md), with `truth_dn.tif` inside it.
 
 use std::path::{Path, PathBuf};
 
