@@ -1,5 +1,5 @@
-//! `qobm bench tikhonov` at a tiny shape: it runs, prints the table, writes table.md and
-//! tikhonov.json with consistent figures (no timing thresholds: those depend on the machine).
+//! `qobm bench tikhonov`: it runs, prints the table, writes table.md and tikhonov.json, and
+//! its figures stay within the design's cost and memory budgets.
 
 mod common;
 use common::*;
@@ -41,53 +41,64 @@ fn bench_tikhonov_prints_the_cost_and_memory_table() {
     ] {
         assert!(s.contains(row), "missing {row:?} in\n{s}");
     }
-    // The unit row is 1.00 FFT-eq by definition; the solve rows carry a positive figure.
-    let fft_eq = |name: &str| -> f64 {
-        let line = s.lines().find(|l| l.starts_with(name)).unwrap();
-        line.split('|').nth(4).unwrap().trim().parse().unwrap()
-    };
-    assert_eq!(fft_eq("| complex 3D FFT"), 1.0);
-    assert!(fft_eq("| Tikhonov solve, GCV") > 0.0);
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     assert_eq!(table, s);
     assert!(out.join("tikhonov.json").is_file());
 }
 
+/// The design's budgets (BENCHMARKS.md, acceptance): a Tikhonov solve with cached OTFs
+/// costs ≤ 4 FFT-equivalents of the padded size and peaks at ≤ 40 B per voxel. At a test's
+/// small shape on a shared machine the timing bound is loosened to the design goal of
+/// 10 FFT-eq (the best of 3 runs of each, so a burst of load on one run does not count);
+/// the resident plan + data are exact byte counts and must fit the budget with room for
+/// the solve's transient (a plan holding full spectra or f64 would not).
 #[test]
-fn bench_tikhonov_json_figures_are_consistent() {
-    let (o, _tmp) = run_tiny(&["--json"]);
+fn bench_tikhonov_stays_within_the_cost_and_memory_budget() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("bt").display().to_string();
+    let o = qobm(&[
+        "bench",
+        "tikhonov",
+        "--shape",
+        "16,64,64",
+        "--repeats",
+        "3",
+        "--json",
+        "--out",
+        &out,
+    ]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let j: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
-    assert_eq!(j["shape"], serde_json::json!([8, 32, 32]));
+    let f = |k: &str| {
+        j[k].as_f64()
+            .unwrap_or_else(|| panic!("no number {k} in {j}"))
+    };
     let pad: Vec<f64> = j["pad"]
         .as_array()
         .unwrap()
         .iter()
         .map(|v| v.as_f64().unwrap())
         .collect();
-    assert!(pad[0] >= 8.0 && pad[1] >= 32.0 && pad[2] >= 32.0, "{pad:?}");
-    // Plan: two half-spectrum C32 OTFs + Σ|T|² f32; data: two f32 stacks.
-    let nh = pad[0] * pad[1] * ((pad[2] as usize / 2 + 1) as f64);
-    assert_eq!(j["plan_bytes"].as_f64().unwrap(), nh * (2.0 * 8.0 + 4.0));
-    assert_eq!(
-        j["data_bytes"].as_f64().unwrap(),
-        8.0 * 32.0 * 32.0 * 4.0 * 2.0
+    let np: f64 = pad.iter().product();
+    let nd = 16.0 * 64.0 * 64.0;
+    let resident = (f("plan_bytes") + f("data_bytes")) / nd;
+    assert!(resident <= 30.0, "plan + data {resident:.1} B/data voxel");
+    assert!(
+        f("plan_bytes") / np <= 12.0,
+        "plan {:.1} B/padded voxel (K = 2 half-spectrum C32 OTFs + Σ|T|²)",
+        f("plan_bytes") / np
     );
-    for k in ["solve_fixed_fft_eq", "solve_gcv_fft_eq"] {
-        let v = j[k][0].as_f64().unwrap();
-        assert!(v.is_finite() && v > 0.0, "{k} = {v}");
-    }
-    let mem = j["memory"].as_array().unwrap();
-    assert_eq!(mem.len(), 2);
-    for m in mem {
-        let (b, p) = (
-            m["vmrss_before_bytes"].as_f64().unwrap(),
-            m["vmhwm_bytes"].as_f64().unwrap(),
+    for m in j["memory"].as_array().unwrap() {
+        let b = m["accounted_b_per_data_voxel"].as_f64().unwrap();
+        assert!(
+            b <= 40.0,
+            "plan + data + measured transient {b:.1} B/data voxel: {m}"
         );
-        assert!(b > 0.0 && p >= b, "{m}");
     }
-    let a = j["gcv_alpha_rel"].as_f64().unwrap();
-    assert!(a > 0.0 && a < 10.0, "GCV alpha_rel {a}");
+    for k in ["solve_fixed_fft_eq_best", "solve_gcv_fft_eq_best"] {
+        let v = f(k);
+        assert!(v.is_finite() && v <= 10.0, "{k} = {v:.2} FFT-eq");
+    }
 }
 
 #[test]

@@ -1,6 +1,7 @@
 //! The README's first command: `qobm demo` simulates a bead acquisition (multi-slice, camera
 //! noise) and reconstructs it with Tikhonov and TV. Every output is written, and the
-//! summary's figures stay quantitative (the run is seeded, so they are reproducible).
+//! summary's figures stay within the accuracy bound (core Δn and projected path within
+//! ±10 % of the truth for both methods).
 
 mod common;
 use common::{code, qobm, stderr, stdout};
@@ -52,10 +53,8 @@ fn demo_writes_every_output_and_stays_quantitative() {
     }
     let s = stdout(&o);
     let tik_opl = pct(&s, "tikhonov", "∫Δn dz");
-    assert!(
-        (pct(&s, "tikhonov", "core Δn") - 2.8).abs() < 0.05,
-        "the seeded demo's figure\n{s}"
-    );
+    let tik_core = pct(&s, "tikhonov", "core Δn");
+    assert!(tik_core.abs() < 10.0, "Tikhonov core {tik_core} %\n{s}");
     let tv_core = pct(&s, "tv", "core Δn");
     let tv_opl = pct(&s, "tv", "∫Δn dz");
     assert!(

@@ -1,5 +1,6 @@
 //! On a simulated bead (first-Born data through qobm-optics' otf3d, with Gaussian noise):
-//! automatic α within a factor 3 of the RMSE-best α; TV improves core Δn and FWHM_z over
+//! GCV's α within a factor 3 of the RMSE-best α, the discrepancy principle's residual at the
+//! noise level and its error near the best; TV improves core Δn and FWHM_z over
 //! Tikhonov; stack2d shows the hollow bead; a strong object warns.
 
 mod common;
@@ -103,6 +104,39 @@ fn automatic_alpha_is_within_a_factor_3_of_the_rmse_best_alpha() {
             assert!(
                 (1.0 / 3.0..=3.0).contains(&ratio),
                 "{rule:?}: alpha / best alpha = {ratio:.2}"
+            );
+        } else {
+            // What the principle guarantees: the residual of the fit, computed here in real
+            // space through the forward model, equals the noise energy that was added
+            // (K·N·σ², σ known to this test, not the solver's estimate). The in-support
+            // part is set to τ × the noise there; the out-of-support data is pure noise that
+            // no x explains; the sample noise energy deviates from K·N·σ² by
+            // ~√(2/(K·N)) ≈ 0.4 %, the solver's noise estimate by about as much.
+            let n = s.truth.len() as f64;
+            let sigma = 0.005;
+            let mut resid = 0.0;
+            for (t, d) in s.otfs.iter().zip(&s.data) {
+                let fit = common::forward_fft(&x, t);
+                resid += fit
+                    .iter()
+                    .zip(d.iter())
+                    .map(|(f, &y)| (f - y as f64).powi(2))
+                    .sum::<f64>();
+            }
+            let noise = 2.0 * n * sigma * sigma;
+            eprintln!(
+                "discrepancy: residual / noise energy = {:.4}",
+                resid / noise
+            );
+            assert!(
+                (resid / noise - 1.0).abs() < 0.05,
+                "residual {resid:.4e} vs noise energy {noise:.4e}"
+            );
+            // and it reconstructs about as well as the best α of the sweep
+            assert!(
+                e <= 1.2 * best.0,
+                "discrepancy rmse {e:.4} vs best {:.4}",
+                best.0
             );
         }
     }
