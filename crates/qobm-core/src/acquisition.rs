@@ -429,8 +429,7 @@ impl Acquisition {
             &self.optics,
             self.voxel_um,
             &self.leds,
-            self.source_file.as_deref(),
-            self.source_model.as_ref(),
+            (self.source_file.as_deref(), self.source_model.as_ref()),
             self.camera_offset_adu,
             &self.extra,
         )
@@ -442,8 +441,7 @@ fn manifest_text(
     optics: &Optics,
     voxel_um: [f64; 3],
     leds: &[Led],
-    source: Option<&str>,
-    model: Option<&Table>,
+    (source, model): (Option<&str>, Option<&Table>),
     offset: Option<f64>,
     extra: &Table,
 ) -> String {
@@ -664,8 +662,7 @@ impl AcquisitionWriter {
             &self.optics,
             self.voxel_um,
             &self.leds,
-            self.source_file.as_deref(),
-            self.source_model.as_ref(),
+            (self.source_file.as_deref(), self.source_model.as_ref()),
             self.camera_offset_adu,
             &self.extra,
         );
