@@ -1,6 +1,6 @@
 //! `qobm simulate --scene NAME|FILE.tif --out DIR [--model born|multislice|auto]
 //! [--photons N] [--seed S] ...`: a simulated qOBM acquisition folder, `truth_dn.tif`
-//! beside it. The flags are the `simulate` primitive's declared options (see
+//! inside it. The flags are the `simulate` primitive's declared options (see
 //! [`super::spec_args`]).
 
 use std::path::{Path, PathBuf};
