@@ -31,6 +31,7 @@ mod error;
 pub mod fft;
 mod grid;
 mod optics;
+pub mod plot;
 pub mod preview;
 pub mod progress;
 pub mod tiff;

@@ -43,8 +43,6 @@ mod imagej;
 mod read;
 mod write;
 
-pub(crate) use write::temp_name;
-
 pub use imagej::ImageJMeta;
 
 /// The pixel type stored in a TIFF file (what the file held before conversion to `f32`).
