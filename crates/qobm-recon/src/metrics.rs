@@ -266,7 +266,8 @@ pub fn write_profile(
     let mut cols = vec![pos_um];
     cols.extend(series.iter().map(|s| s.1));
     write_csv(&csv, &header, &cols)?;
-    qobm_core::preview::line_plot_png_named(pos_um, series, &png)?;
+    let x_label = format!("{axis} (µm)");
+    qobm_core::preview::line_plot_labelled(pos_um, series, (&x_label, "Δn"), &png)?;
     Ok(vec![csv, png])
 }
 

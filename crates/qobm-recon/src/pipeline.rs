@@ -367,13 +367,15 @@ pub fn write_outputs(
     qobm_core::preview::depth_mip(&rec.dn, &w("dn_mip.png"))?;
     qobm_core::preview::fourier_views(&rec.dn, &w("dn_fourier.png"))?;
     if let Some((_, d)) = rec.differences.first() {
-        qobm_core::preview::orthoslices(d, &w("dpc_ortho.png"))?;
+        let dpc = qobm_core::preview::FigureOptions::labelled("(a − b)/(a + b)");
+        qobm_core::preview::orthoslices_figure(d, &w("dpc_ortho.png"), &dpc)?;
     }
     let ent = entropy_per_plane(rec.dn.view(), 256);
     let dz = rec.dn.grid().voxel_um()[0];
     let z: Vec<f64> = (0..ent.len()).map(|i| i as f64 * dz).collect();
     write_csv(&w("entropy.csv"), &["z_um", "entropy_bits"], &[&z, &ent])?;
-    qobm_core::preview::line_plot_png(&z, &[&ent], &w("entropy.png"))?;
+    let axes = ("z (µm)", "entropy (bits)");
+    qobm_core::preview::line_plot_labelled(&z, &[("", &ent)], axes, &w("entropy.png"))?;
     let profile_files = crate::metrics::write_profiles(&out.join("profile"), &[("dn", &lp)])?;
     // Input hashes.
     let mut inputs = serde_json::Map::new();

@@ -389,19 +389,19 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
     let dir = out_dir;
     std::fs::create_dir_all(dir)?;
     std::fs::File::create(dir.join("table.md"))?.write_all(out.as_bytes())?;
-    // Error against time (scene 1): PNG via the core line plot (x = seconds, y = rel. RMSE).
-    let s1: Vec<&Row> = rows
+    // Error against time (scene 1): one point per method, log axes.
+    let plot = rows
         .iter()
-        .filter(|r| r.scene == scenes[0].0 && r.m.is_some())
-        .collect();
-    let mut pts: Vec<(f64, f64)> = s1
-        .iter()
-        .map(|r| (r.secs, r.m.map_or(f64::NAN, |m| m.rel_rmse)))
-        .collect();
-    pts.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let xs: Vec<f64> = pts.iter().map(|p| p.0).collect();
-    let ys: Vec<f64> = pts.iter().map(|p| p.1).collect();
-    qobm_core::preview::line_plot_png(&xs, &[&ys], &dir.join("error_vs_time.png"))?;
+        .filter(|r| r.scene == scenes[0].0)
+        .filter_map(|r| r.m.map(|m| (r, m.rel_rmse)))
+        .fold(
+            qobm_core::plot::LinePlot::new("time (s)", "relative RMSE")
+                .title(format!("error against time, {}", scenes[0].0))
+                .log_x()
+                .log_y(),
+            |p, (r, e)| p.points(r.method.as_str(), &[r.secs], &[e]),
+        );
+    plot.write_png(&dir.join("error_vs_time.png"))?;
     eprintln!("wrote {}", dir.display());
     Ok(())
 }
