@@ -339,7 +339,10 @@ pub fn nice_floor(x: f64) -> f64 {
 /// Ticks at a 1-2-5 step inside `[lo, hi]`, about `n` of them (at least 2 when
 /// `hi > lo`): `(values, step)`.
 pub fn nice_ticks(lo: f64, hi: f64, n: usize) -> (Vec<f64>, f64) {
-    if !(hi > lo) || !lo.is_finite() || !hi.is_finite() {
+    if hi.partial_cmp(&lo) != Some(std::cmp::Ordering::Greater)
+        || !lo.is_finite()
+        || !hi.is_finite()
+    {
         return (vec![lo], 1.0);
     }
     let raw = (hi - lo) / n.max(1) as f64;
@@ -918,7 +921,7 @@ impl LinePlot {
 fn linear_step(a: f64, b: f64, max: usize) -> f64 {
     let (a, b) = (a.min(b), a.max(b));
     let count = |s: f64| ((b / s + 1e-9).floor() - (a / s - 1e-9).ceil() + 1.0).max(0.0) as usize;
-    if !(b > a) {
+    if b.partial_cmp(&a) != Some(std::cmp::Ordering::Greater) {
         return 1.0;
     }
     // 10^k, 5·10^(k-1), 2·10^(k-1), 10^(k-1), … from a step wider than the range.
