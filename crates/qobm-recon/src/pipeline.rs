@@ -442,12 +442,14 @@ pub fn write_outputs(
     qobm_core::preview::depth_mip(&rec.dn, &w("dn_mip.png"))?;
     qobm_core::preview::fourier_views(&rec.dn, &w("dn_fourier.png"))?;
     if let Some((_, d)) = rec.differences.first() {
-        qobm_core::preview::orthoslices(d, &w("dpc_ortho.png"))?;
+        let dpc = qobm_core::preview::FigureOptions::labelled("(a − b)/(a + b)");
+        qobm_core::preview::orthoslices_figure(d, &w("dpc_ortho.png"), &dpc)?;
     }
     let ent = entropy_per_plane(rec.dn.view(), 256);
     let z = rec.dn.grid().coords_um(0);
     write_csv(&w("entropy.csv"), &["z_um", "entropy_bits"], &[&z, &ent])?;
-    qobm_core::preview::line_plot_png(&z, &[&ent], &w("entropy.png"))?;
+    let axes = ("z (µm)", "entropy (bits)");
+    qobm_core::preview::line_plot_labelled(&z, &[("", &ent)], axes, &w("entropy.png"))?;
     let profile_files = crate::metrics::write_profiles(&out.join("profile"), &[("dn", &lp)])?;
     files.extend(profile_files);
     // One provenance format (crate::provenance), written last.
