@@ -41,11 +41,13 @@ use crate::{CoreError, Result, Volume};
 
 mod imagej;
 mod read;
+mod stream;
 mod write;
 
 pub(crate) use write::temp_name;
 
 pub use imagej::ImageJMeta;
+pub use stream::{StackWriter, StreamKind};
 
 /// The pixel type stored in a TIFF file (what the file held before conversion to `f32`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
