@@ -61,4 +61,6 @@ subcommands! {
     Demo => demo,
     /// Benchmarks (`bench recon`: reconstruction speed against error)
     Bench => bench,
+    /// Acquire a through-focus stack on a rig (sim, serial devices, folder camera) by a plan
+    Acquire => acquire,
 }

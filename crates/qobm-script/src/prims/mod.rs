@@ -49,6 +49,7 @@ use rhai::Engine;
 use crate::{Ctx, Registry};
 
 pub mod core;
+pub mod hw;
 pub mod mc;
 pub mod metrics;
 pub mod optics;
@@ -66,6 +67,7 @@ pub const MODULES: &[(&str, RegisterFn)] = &[
     ("mc", mc::register),
     ("recon", recon::register),
     ("metrics", metrics::register),
+    ("hw", hw::register),
 ];
 
 /// Registers every module's primitives into `engine` and `reg`.
