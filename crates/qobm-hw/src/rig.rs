@@ -882,7 +882,7 @@ fn serial_checks(
     port: &Option<String>,
     timeout_ms: u64,
 ) -> Result<()> {
-    if driver == serial && port.as_deref().map_or(true, str::is_empty) {
+    if driver == serial && port.as_deref().is_none_or(str::is_empty) {
         return Err(config(
             file,
             format!("{sect}.port"),
