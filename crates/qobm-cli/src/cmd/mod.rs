@@ -66,4 +66,6 @@ subcommands! {
     Emulate => emulate,
     /// Process every acquisition that lands in a folder, exactly once (journal, crash-safe)
     Watch => watch,
+    /// Acquire a through-focus stack on a rig (sim, serial devices, folder camera) by a plan
+    Acquire => acquire,
 }

@@ -59,19 +59,13 @@ use crate::{CoreError, Result, Volume};
 
 mod imagej;
 mod read;
+mod stream;
 mod write;
 
 pub use imagej::ImageJMeta;
 pub use read::{Compression, PlaneSample, StackHeader, StackReader};
 
-/// A temporary file name for `name` unique to this process and call (see
-/// [`crate::atomic::temp_path`], which it calls).
-pub(crate) fn temp_name(name: &str) -> String {
-    crate::atomic::temp_path(Path::new(name))
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| format!(".{name}.tmp"))
-}
+pub use stream::{StackWriter, StreamKind};
 
 /// The pixel type stored in a TIFF file (what the file held before conversion to `f32`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

@@ -50,6 +50,7 @@ use crate::{Ctx, Registry};
 
 pub mod acq;
 pub mod core;
+pub mod hw;
 pub mod mc;
 pub mod metrics;
 pub mod optics;
@@ -68,6 +69,7 @@ pub const MODULES: &[(&str, RegisterFn)] = &[
     ("recon", recon::register),
     ("metrics", metrics::register),
     ("acq", acq::register),
+    ("hw", hw::register),
 ];
 
 /// Registers every module's primitives into `engine` and `reg`.
