@@ -889,7 +889,7 @@ fn serial_settings(
     let Some(port) = port.clone() else {
         return Err(config(
             file,
-            &format!("{sect}.port"),
+            format!("{sect}.port"),
             "a serial driver needs a port (e.g. /dev/ttyACM0, or --set {sect}.port=...)"
                 .replace("{sect}", sect),
         ));

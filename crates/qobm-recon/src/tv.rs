@@ -64,9 +64,14 @@ pub enum PlaneMeans {
 }
 
 impl Default for PlaneMeans {
-    /// [`PlaneMeans::Ridge`], the behaviour before the rule was explicit.
+    /// [`PlaneMeans::Background`] with Δn = 0 on the lateral padding (or the field's outer
+    /// rows and columns without padding): chosen on the tuned bench scenes, where it lowers
+    /// TV's error on all three against the ridge alone.
     fn default() -> Self {
-        PlaneMeans::Ridge
+        PlaneMeans::Background {
+            rim_um: 0.0,
+            dn: 0.0,
+        }
     }
 }
 

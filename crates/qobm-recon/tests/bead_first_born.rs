@@ -10,7 +10,7 @@ use ndarray::{Array2, Array3, Axis};
 use qobm_core::{fft::PadMode, progress::Job, Grid, Optics, C32};
 use qobm_optics::{otf3d, pair, Otf, OtfOptions, Source};
 use qobm_recon::metrics::{bead_metrics, rel_rmse, Bead};
-use qobm_recon::{born_warnings, stack2d, tv, Alpha, TikhonovPlan, TvOptions};
+use qobm_recon::{born_warnings, stack2d, tv, Alpha, PlaneMeans, TikhonovPlan, TvOptions};
 
 struct Scene {
     grid: Grid,
@@ -193,6 +193,7 @@ fn tv_ridge_keeps_the_background_at_zero() {
             voxel_um: s.grid.voxel_um(),
             ridge,
             mean_ridge: 0.0,
+            plane_means: PlaneMeans::Ridge,
             max_iter: 150,
             tol: 0.0,
             ..Default::default()
@@ -228,6 +229,7 @@ fn tv_mean_ridge_removes_the_clipped_noise_from_the_plane_means() {
             voxel_um: s.grid.voxel_um(),
             ridge: 0.0,
             mean_ridge,
+            plane_means: PlaneMeans::Ridge,
             ..Default::default()
         };
         let r = tv(&p, &views, &opts, &Job::silent()).unwrap();
