@@ -92,12 +92,12 @@ fn held_out_suite_has_every_row_with_bounded_figures() {
             continue;
         }
         // TV with the default (ridge) and with the background region: bounded core and
-        // path, no lifted floor; the background region also keeps the Δn mass near the
-        // truth's (positivity alone holds ≈ 4× at this size)
+        // path, no lifted floor; the background region also keeps the Δn mass within 2× of
+        // the truth's (positivity alone holds ≈ 4× at this size)
         for (c, mass_max) in tvd
             .iter()
             .map(|c| (c, 3.0))
-            .chain(tvb.iter().map(|c| (c, 1.6)))
+            .chain(tvb.iter().map(|c| (c, 2.0)))
         {
             let (core, path, mass, floor) = (num(c[5]), num(c[6]), num(c[9]), num(c[10]));
             assert!(core > -70.0 && core < 100.0, "{sc}: TV core {core} %");

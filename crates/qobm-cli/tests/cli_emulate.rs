@@ -81,7 +81,8 @@ fn mcm3001_emulator_moves_at_the_given_speed_and_sigterm_ends_it() {
         t0.elapsed()
     );
     assert!((z.position_um().unwrap() - 50.0).abs() <= 1.5 * ZFM2020_UM_PER_COUNT);
-    assert_ne!(kill(child, "-TERM"), Some(0)); // killed by the signal
+    // SIGTERM is handled like Ctrl-C (ctrlc's termination feature): a clean exit
+    assert_eq!(kill(child, "-TERM"), Some(0));
 }
 
 #[test]

@@ -40,8 +40,8 @@ fn template(dir: &Path) -> PathBuf {
         t.to_str().unwrap(),
         "--model",
         "born",
-        "--set",
-        "n0=1.4",
+        "--n0",
+        "1.4",
     ]);
     assert!(o.status.success(), "{}", common::stderr(&o));
     t

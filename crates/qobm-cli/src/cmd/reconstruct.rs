@@ -4,7 +4,8 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use qobm_recon::pipeline::{reconstruct, write_outputs};
+use qobm_recon::pipeline::{reconstruct_with, write_outputs};
+use qobm_script::prims::recon::mc_model_source;
 use qobm_script::prims::recon::{recon_options, reconstruct_spec};
 
 use super::spec_args::{SpecArgs, SpecSource};
@@ -46,7 +47,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
                 .with_context(|| format!("--flat {}: reading the flat field", p.display()))?,
         );
     }
-    let rec = reconstruct(&args.acq_dir, &opts, &g.job)
+    let rec = reconstruct_with(&args.acq_dir, &opts, Some(&mc_model_source), &g.job)
         .with_context(|| format!("reconstructing {}", args.acq_dir.display()))?;
     let mut params = args.opts.to_json();
     params["flat"] = args.flat.as_ref().map(|p| p.display().to_string()).into();

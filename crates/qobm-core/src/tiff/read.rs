@@ -721,6 +721,13 @@ impl StackReader {
         let len = f.metadata().map_err(io)?.len();
         let ctx = Ctx { path, len };
         let head = read_head(&mut f, &ctx)?;
+        if head.first_ifd == 0 {
+            // A header whose first-IFD offset is 0: a stack being written with no page yet.
+            return Err(ctx.err(TiffError::Decode {
+                page: 0,
+                reason: "the file holds no image (a header only: no page written yet)".into(),
+            }));
+        }
         let mut seen = HashSet::from([head.first_ifd]);
         let mut next = check_ifd(&mut f, &ctx, &head, 0, head.first_ifd)?;
         if seen.contains(&next) {

@@ -4,7 +4,9 @@ use std::path::Path;
 
 use qobm_core::fft::PadMode;
 use qobm_core::Optics;
-use qobm_recon::pipeline::{reconstruct, write_outputs, Method, ReconOptions};
+use qobm_recon::pipeline::{
+    reconstruct_with, write_outputs, Method, ModelSourceError, ReconOptions,
+};
 use qobm_recon::TikhonovPlan;
 use qobm_recon::{Alpha, Quantity, SubtractMode, SubtractOptions, TvOptions};
 use rhai::{Array, Engine, ImmutableString, Map};
@@ -377,7 +379,8 @@ fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) 
     let o = spec.parse(m)?;
     let opts = recon_options(&o)?;
     let acq_dir = Path::new(acq);
-    let rec = reconstruct(acq_dir, &opts, &ctx.job()).map_err(|e| rust_err(&e))?;
+    let rec = reconstruct_with(acq_dir, &opts, Some(&mc_model_source), &ctx.job())
+        .map_err(|e| rust_err(&e))?;
     let files = write_outputs(
         &rec,
         acq_dir,
@@ -392,4 +395,26 @@ fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) 
         }
     }
     Ok(rec.dn)
+}
+
+/// The Monte Carlo source of an acquisition whose manifest names `[source] model`
+/// (`mc_source` through its cache), with the description provenance records. What the
+/// `reconstruct` primitive and `qobm reconstruct` pass to the pipeline.
+pub fn mc_model_source(
+    a: &qobm_core::acquisition::Acquisition,
+    g: &qobm_core::Grid,
+    j: &qobm_core::progress::Job,
+) -> Result<(qobm_optics::Source, String), ModelSourceError> {
+    let m = a
+        .source_model
+        .as_ref()
+        .ok_or("the manifest has no [source] model")?;
+    let r = qobm_mc::model_source(m, g, &a.optics, j)?;
+    Ok((
+        r.source,
+        format!(
+            "Monte Carlo source ({} photons, rel. err {:.3})",
+            r.stats.photons, r.stats.rel_err
+        ),
+    ))
 }
