@@ -303,16 +303,21 @@ pub fn write_profiles(
 
 /// Mean ∫x dz (µm) over the columns within r_xy ≤ R/2 of the bead axis.
 pub fn projected_opl(x: ArrayView3<f32>, grid: &Grid, bead: &Bead) -> f64 {
+    ring_path(x, grid, bead, -1.0, bead.radius_um / 2.0)
+}
+
+/// Mean ∫x dz (µm) over the columns whose lateral distance r from the bead's axis has
+/// `lo_um` < r ≤ `hi_um` (a disc for `lo_um` < 0); NaN when no column qualifies.
+pub fn ring_path(x: ArrayView3<f32>, grid: &Grid, bead: &Bead, lo_um: f64, hi_um: f64) -> f64 {
     let h = grid.voxel_um();
     let c = bead.center_um;
-    let a = bead.radius_um / 2.0;
     let (nz, ny, nx) = x.dim();
     let (mut s, mut n) = (0f64, 0usize);
     for y in 0..ny {
         for xi in 0..nx {
             let p = grid.voxel_um_at([0, y, xi]);
             let r = ((p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2)).sqrt();
-            if r <= a {
+            if r > lo_um && r <= hi_um {
                 s += (0..nz).map(|z| x[[z, y, xi]] as f64).sum::<f64>() * h[0];
                 n += 1;
             }

@@ -6,7 +6,7 @@
 
 use ndarray::{Array3, ArrayView3};
 use qobm_core::Grid;
-use qobm_recon::metrics::{projected_opl, Bead};
+use qobm_recon::metrics::{projected_opl, ring_path, Bead};
 use qobm_sim::phantom::{add_shape, center_of, Shape};
 use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -151,28 +151,6 @@ pub(super) fn cell(name: &str, grid: Grid, spec: &CellSpec) -> Scene {
     }
 }
 
-/// Mean ∫x dz (µm) over the columns at lateral distance r from the object's axis with
-/// `lo_um` < r ≤ `hi_um`.
-fn ring_path(x: ArrayView3<f32>, grid: &Grid, b: &Bead, lo_um: f64, hi_um: f64) -> f64 {
-    let h = grid.voxel_um();
-    let c = b.center_um;
-    let (nz, ny, nx) = x.dim();
-    let (mut s, mut n) = (0f64, 0usize);
-    for y in 0..ny {
-        for xi in 0..nx {
-            let r = ((y as f64 * h[1] - c[1]).powi(2) + (xi as f64 * h[2] - c[2]).powi(2)).sqrt();
-            if r > lo_um && r <= hi_um {
-                s += (0..nz).map(|z| x[[z, y, xi]] as f64).sum::<f64>() * h[0];
-                n += 1;
-            }
-        }
-    }
-    if n > 0 {
-        s / n as f64
-    } else {
-        f64::NAN
-    }
-}
 
 /// A granule's excess projected path (µm): the mean column ∫x dz within R/2 of its axis
 /// minus the mean over the annulus 1.5R … 2.5R (the body and nucleus around it, and any
