@@ -4,36 +4,15 @@
 #![cfg(unix)]
 
 mod common;
-use common::{code, qobm, repo_root, stderr};
-
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use common::{code, emulate, qobm, repo_root, stderr};
 
 use qobm_core::acquisition::Acquisition;
 
-/// Starts `qobm emulate <device>` and returns it with the port it printed first.
-fn emulate(device: &str) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_qobm"))
-        .args(["emulate", device, "--speed-um-per-s", "20000"])
-        .env("RUST_LOG", "error")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let port = line.trim().to_string();
-    assert!(port.starts_with("/dev/"), "{device}: first line {line:?}");
-    (child, port)
-}
-
 #[test]
 fn acquire_reconstruct_protocol_runs_on_the_emulated_rig() {
-    let (mut leds, leds_port) = emulate("arduino-led");
-    let (mut focus, focus_port) = emulate("mcm3001");
-    let (mut xy, xy_port) = emulate("xy");
+    let (mut leds, leds_port) = emulate(&["arduino-led", "--speed-um-per-s", "20000"]);
+    let (mut focus, focus_port) = emulate(&["mcm3001", "--speed-um-per-s", "20000"]);
+    let (mut xy, xy_port) = emulate(&["xy", "--speed-um-per-s", "20000"]);
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("run");
     let ex = |p: &str| repo_root().join("examples").join(p).display().to_string();

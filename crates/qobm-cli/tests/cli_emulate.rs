@@ -2,33 +2,16 @@
 //! SIGTERM end it.
 #![cfg(unix)]
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+mod common;
+use common::emulate;
+
+use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use qobm_hw::serial::{
     AsiMs2000, Mcm3000, MmArduinoLeds, MotionSettings, SerialSettings, ZFM2020_UM_PER_COUNT,
 };
 use qobm_hw::{HwError, Leds, XyStage, ZStage};
-
-/// Starts `qobm emulate <args>` and returns it with the port it printed.
-fn emulate(args: &[&str]) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_qobm"))
-        .arg("emulate")
-        .args(args)
-        .env("RUST_LOG", "error")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let port = line.trim().to_string();
-    assert!(port.starts_with("/dev/"), "first line: {line:?}");
-    (child, port)
-}
 
 /// Sends `sig` and waits (bounded) for the exit; returns the exit code.
 fn kill(child: Child, sig: &str) -> Option<i32> {
