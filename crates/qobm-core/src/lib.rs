@@ -27,6 +27,7 @@
 
 pub mod acquisition;
 pub mod atomic;
+pub mod blocks;
 mod error;
 pub mod fft;
 mod grid;
