@@ -31,6 +31,7 @@ pub mod blocks;
 mod error;
 pub mod fft;
 mod grid;
+pub mod import;
 mod optics;
 pub mod plot;
 pub mod preview;

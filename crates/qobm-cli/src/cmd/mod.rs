@@ -68,4 +68,6 @@ subcommands! {
     Watch => watch,
     /// Acquire a through-focus stack on a rig (sim, serial devices, folder camera) by a plan
     Acquire => acquire,
+    /// Import a format labs already have (labview-bin, hyperstack) as an acquisition folder
+    Import => import,
 }
