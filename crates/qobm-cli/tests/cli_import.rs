@@ -13,33 +13,10 @@ use labview::{write_acq, Naming};
 use qobm_core::acquisition::Acquisition;
 use qobm_core::tiff::StackReader;
 
-/// A simulated acquisition `dir/orig` (6 × 64 × 64, first Born, camera noise, u16 stacks,
-/// dz 0.5 µm, dx 0.2 µm, n0 1.4, NA 0.7, λ 0.72 µm).
+/// A simulated acquisition `dir/orig` (6 × 64 × 64, u16 stacks, dz 0.5 µm, dx 0.2 µm,
+/// n0 1.4, NA 0.7, λ 0.72 µm).
 fn original(dir: &Path) -> PathBuf {
-    let scene = dir.join("scene.tif");
-    let script = common::script(
-        dir,
-        "scene.rhai",
-        &format!(
-            "save(sphere(grid([6, 64, 64], [0.5, 0.2, 0.2]), #{{ radius_um: 2.0, dn: 0.01 }}), \"{}\");",
-            scene.display()
-        ),
-    );
-    assert!(qobm(&["run", &script]).status.success());
-    let t = dir.join("orig");
-    let o = qobm(&[
-        "simulate",
-        "--scene",
-        scene.to_str().unwrap(),
-        "--out",
-        t.to_str().unwrap(),
-        "--model",
-        "born",
-        "--n0",
-        "1.4",
-    ]);
-    assert!(o.status.success(), "{}", common::stderr(&o));
-    t
+    labview::simulated(dir, "orig", [6, 64, 64], 2.0)
 }
 
 /// Every imported LED stack equals the original LED at the same azimuth, bit for bit.

@@ -1,7 +1,13 @@
 //! `qobm watch` end to end: real file-system events, real child processes, real SIGKILL.
-//! Acquisitions are tiny simulated ones (8 × 32 × 32, 4 LEDs) copied with a varied n0.
+//! Acquisitions are tiny simulated ones (8 × 32 × 32, 4 LEDs) copied with a varied n0; one
+//! arrives as the LabVIEW rig writes it (a folder of `.bin` frames, no manifest) and is
+//! imported by the same watcher (`--import labview-bin`): a lab keeps one watcher, one
+//! journal and one output folder for its rig's raw folders and qobm's own acquisitions,
+//! which always carry a manifest (written first, `complete = false`) and so are never
+//! mistaken for a raw folder.
 
 mod common;
+mod labview;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -19,32 +25,9 @@ fn qobm_bin() -> Command {
     c
 }
 
-/// A simulated acquisition folder `dir/template` (first-Born, camera noise).
+/// A simulated acquisition folder `dir/template` (8 × 32 × 32, first Born, camera noise).
 fn template(dir: &Path) -> PathBuf {
-    let scene = dir.join("scene.tif");
-    let script = common::script(
-        dir,
-        "scene.rhai",
-        &format!(
-            "save(sphere(grid([8, 32, 32], [0.5, 0.2, 0.2]), #{{ radius_um: 1.0, dn: 0.01 }}), \"{}\");",
-            scene.display()
-        ),
-    );
-    assert!(qobm(&["run", &script]).status.success());
-    let t = dir.join("template");
-    let o = qobm(&[
-        "simulate",
-        "--scene",
-        scene.to_str().unwrap(),
-        "--out",
-        t.to_str().unwrap(),
-        "--model",
-        "born",
-        "--n0",
-        "1.4",
-    ]);
-    assert!(o.status.success(), "{}", common::stderr(&o));
-    t
+    labview::simulated(dir, "template", [8, 32, 32], 1.0)
 }
 
 /// Copies the template to `in_dir/name` like an acquiring program: stacks first, then
@@ -150,14 +133,32 @@ fn assert_no_debris(dir: &Path) {
     }
 }
 
-/// Drops 16 acquisitions (3 corrupt, one written slowly) at varied times, SIGKILLs the
+/// Drops 20 acquisitions (3 corrupt, one written slowly, one as LabVIEW frames) at varied times, SIGKILLs the
 /// watcher midway, restarts it, and checks every acquisition is processed exactly once.
 fn scenario(extra: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let (in_dir, out) = (tmp.path().join("in"), tmp.path().join("out"));
     std::fs::create_dir_all(&in_dir).unwrap();
     let t = template(tmp.path());
-    let good: Vec<String> = (0..13).map(|k| format!("acq{k:02}")).collect();
+    // the rig's optics for the importer, as a lab keeps them (matched immersion: the
+    // stage step is the focal step)
+    let lab = tmp.path().join("lab_optics.toml");
+    std::fs::write(
+        &lab,
+        "[optics]\nwavelength_um = 0.72\nn0 = 1.4\nna = 0.7\nn_immersion = 1.4\n[grid]\ndx_um = 0.2\n",
+    )
+    .unwrap();
+    let import_args = [
+        "--import".to_string(),
+        "labview-bin".to_string(),
+        format!("--import-arg=--optics={}", lab.display()),
+        "--import-arg=--width=32".to_string(),
+        "--import-arg=--height=32".to_string(),
+    ];
+    let mut args: Vec<&str> = extra.to_vec();
+    args.extend(import_args.iter().map(String::as_str));
+    let extra = &args[..];
+    let good: Vec<String> = (0..15).map(|k| format!("acq{k:02}")).collect();
     // present before the start (catch-up)
     for (k, n) in good.iter().enumerate().take(3) {
         drop_acq(&t, &in_dir, n, k);
@@ -180,6 +181,16 @@ fn scenario(extra: &[&str]) {
     for n in ["bad_truncated", "bad_missing", "bad_manifest"] {
         std::fs::rename(stage.join(n), in_dir.join(n)).unwrap();
     }
+    // the LabVIEW rig writes its frames one by one into a new folder
+    labview::write_acq(
+        &t,
+        &in_dir.join("lv01"),
+        "lv01",
+        labview::Naming::ClockQ,
+        true,
+        50.0,
+        0.5,
+    );
     for (k, n) in good.iter().enumerate().skip(3).take(4) {
         drop_acq(&t, &in_dir, n, k);
         std::thread::sleep(Duration::from_millis(150));
@@ -210,6 +221,7 @@ fn scenario(extra: &[&str]) {
     }
     let mut all_good = good.clone();
     all_good.push("slow".into());
+    all_good.push("lv01".into());
     let bad = ["bad_truncated", "bad_missing", "bad_manifest"];
     let j = wait_for(&out, &all_good, &bad, Duration::from_secs(120));
     assert!(
@@ -275,6 +287,49 @@ fn scenario(extra: &[&str]) {
         a,
         std::fs::read(by_hand.join("dn.tif")).unwrap(),
         "dn.tif differs from a manual run"
+    );
+
+    // the imported one: what the import said is kept, and the result equals an import and
+    // a run by hand
+    let imported = std::fs::read_to_string(out.join("lv01/imported_acquisition.toml")).unwrap();
+    assert!(imported.contains("labview-bin"), "{imported}");
+    let by_hand_acq = tmp.path().join("lv01_by_hand");
+    let o = qobm(&[
+        "import",
+        "labview-bin",
+        in_dir.join("lv01").to_str().unwrap(),
+        "--out",
+        by_hand_acq.to_str().unwrap(),
+        "--optics",
+        lab.to_str().unwrap(),
+        "--width",
+        "32",
+        "--height",
+        "32",
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    let by_hand_lv = tmp.path().join("lv01_by_hand_out");
+    let o = qobm(&[
+        "run",
+        proto.to_str().unwrap(),
+        "--set",
+        &format!("ACQ={}", by_hand_acq.display()),
+        "--set",
+        &format!("OUT={}", by_hand_lv.display()),
+    ]);
+    assert!(o.status.success(), "{}", common::stderr(&o));
+    assert_eq!(
+        std::fs::read(out.join("lv01/dn.tif")).unwrap(),
+        std::fs::read(by_hand_lv.join("dn.tif")).unwrap(),
+        "lv01: dn.tif differs from an import and a run by hand"
+    );
+    assert!(
+        !std::fs::read_dir(&out).unwrap().any(|e| e
+            .unwrap()
+            .file_name()
+            .to_string_lossy()
+            .starts_with(".tmp-import")),
+        "no staging folder left"
     );
 
     sigterm(&w);

@@ -23,6 +23,15 @@
 //!   never deleted. After a crash, stale `.tmp-*` folders are removed, and a run whose
 //!   folder was renamed but not yet journalled is journalled from its `watch.json`
 //!   instead of being redone.
+//! * **Importers** (`--import FORMAT`, with `--import-arg` flags passed on to `qobm import`,
+//!   e.g. the optics): a folder without `acquisition.toml` is a source in that format (a
+//!   LabVIEW folder of `.bin` frames); it is ready when its files have stopped changing for
+//!   `--settle` seconds, and its version key is the hash of those files. Its run is two
+//!   child processes: `qobm import FORMAT SRC --out OUT_DIR/.tmp-import-<acq>-<pid>` (a
+//!   staging acquisition folder), then the protocol on that folder; both log into `run.log`.
+//!   The staged manifest is kept as `imported_acquisition.toml` beside the outputs; the
+//!   staging folder is removed when the run ends. Folders that do have a manifest are still
+//!   processed as they are, so one watcher serves a rig's raw folders and qobm's own.
 //! * **Stop**: SIGINT/SIGTERM kill the running children, remove their temporary folders
 //!   and exit 0; the journal still says `running` for them (true: they did not finish),
 //!   and the next start processes them again.
@@ -51,6 +60,27 @@ const VERSION_FILE: &str = "watch.json";
 const RUN_LOG: &str = "run.log";
 /// The failure reason, in a failed acquisition's output folder.
 const ERROR_FILE: &str = "error.txt";
+/// An imported source's staged manifest, kept in its output folder.
+const IMPORTED_MANIFEST: &str = "imported_acquisition.toml";
+
+/// The formats `--import` accepts (`qobm import`'s subcommands).
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImportFormat {
+    /// Folders of headerless 16-bit `.bin` frames (the LabVIEW rig).
+    #[value(name = "labview-bin")]
+    LabviewBin,
+    /// Folders holding a hyperstack TIFF, or one TIFF per LED.
+    Hyperstack,
+}
+
+impl ImportFormat {
+    fn name(self) -> &'static str {
+        match self {
+            ImportFormat::LabviewBin => "labview-bin",
+            ImportFormat::Hyperstack => "hyperstack",
+        }
+    }
+}
 
 /// Arguments of `qobm watch`.
 #[derive(clap::Args, Debug)]
@@ -85,6 +115,14 @@ pub struct Args {
     /// A parameter passed on to the protocol (`qobm run --set`). Repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+    /// Folders without acquisition.toml are sources in this format, imported (`qobm
+    /// import`) into a staging acquisition folder before the protocol runs.
+    #[arg(long, value_name = "FORMAT")]
+    pub import: Option<ImportFormat>,
+    /// A flag passed on to `qobm import` (e.g. `--import-arg=--n0 --import-arg=1.4`, or
+    /// `--import-arg=--optics=lab.toml`). Repeatable.
+    #[arg(long = "import-arg", value_name = "ARG", allow_hyphen_values = true, requires = "import")]
+    pub import_args: Vec<String>,
 }
 
 /// One version of one acquisition, queued or running.
@@ -93,12 +131,18 @@ struct Item {
     acq: String,
     inputs: String,
     attempt: u32,
+    /// A source folder to import first (`--import`).
+    import: bool,
 }
 
 struct Running {
     item: Item,
     child: Child,
     tmp: PathBuf,
+    /// The staging acquisition folder of an imported source.
+    staging: Option<PathBuf>,
+    /// True while the child is `qobm import` (the protocol runs next).
+    importing: bool,
 }
 
 /// The watcher's state between loop turns.
@@ -311,7 +355,10 @@ impl Watch {
                 continue;
             }
             let dir = self.in_dir.join(&name);
-            let (look, fp) = ready::look(&dir);
+            let (look, fp) = match self.args.import {
+                Some(_) => ready::look_source(&dir),
+                None => ready::look(&dir),
+            };
             if !look.is_candidate() {
                 continue;
             }
@@ -338,7 +385,8 @@ impl Watch {
                 if let Look::Invalid(why) = &look {
                     tracing::debug!("{name}: invalid manifest ({why}); its run will fail");
                 }
-                let item = Item { acq: name, inputs, attempt };
+                let import = matches!(look, Look::Source(_));
+                let item = Item { acq: name, inputs, attempt, import };
                 self.record(Record::new(&item.acq, State::Queued, &item.inputs, item.attempt))?;
                 self.report.info(format!("{}: queued (attempt {})", item.acq, item.attempt));
                 self.queue.push_back(item);
@@ -358,16 +406,28 @@ impl Watch {
         while self.running.len() < self.args.jobs {
             let Some(item) = self.queue.pop_front() else { return Ok(()) };
             let tmp = self.out.join(format!(".tmp-{}-{}", item.acq, std::process::id()));
-            match self.spawn(&item, &tmp) {
+            let staging = item
+                .import
+                .then(|| self.out.join(format!(".tmp-import-{}-{}", item.acq, std::process::id())));
+            let started = match &staging {
+                Some(st) => self.spawn_import(&item, &tmp, st),
+                None => self.spawn(&self.in_dir.join(&item.acq), &tmp, true),
+            };
+            match started {
                 Ok(child) => {
                     self.record(Record::new(&item.acq, State::Running, &item.inputs, item.attempt))?;
-                    self.report.info(format!("{}: running (attempt {}, pid {})", item.acq, item.attempt, child.id()));
-                    self.running.push(Running { item, child, tmp });
+                    let what = if item.import { "importing" } else { "running" };
+                    self.report.info(format!("{}: {what} (attempt {}, pid {})", item.acq, item.attempt, child.id()));
+                    let importing = staging.is_some();
+                    self.running.push(Running { item, child, tmp, staging, importing });
                 }
                 Err(e) => {
                     // the watcher itself cannot start a run (disk full, no exe): not the
                     // acquisition's fault, so stop rather than mark it failed
                     let _ = std::fs::remove_dir_all(&tmp);
+                    if let Some(st) = &staging {
+                        let _ = std::fs::remove_dir_all(st);
+                    }
                     return Err(e.context(format!("starting the run of {}", item.acq)));
                 }
             }
@@ -375,27 +435,57 @@ impl Watch {
         Ok(())
     }
 
-    fn spawn(&self, item: &Item, tmp: &Path) -> anyhow::Result<Child> {
+    /// Creates the run's folder `tmp` (and its `run.log`) afresh.
+    fn fresh_tmp(tmp: &Path) -> anyhow::Result<()> {
         if tmp.exists() {
             std::fs::remove_dir_all(tmp)?;
         }
         std::fs::create_dir(tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        let log = File::create(tmp.join(RUN_LOG))?;
-        let exe = std::env::current_exe().context("locating the qobm binary")?;
-        let mut cmd = Command::new(exe);
+        File::create(tmp.join(RUN_LOG))?;
+        Ok(())
+    }
+
+    /// Starts `qobm import FORMAT SRC --out STAGING [--import-arg ...]`.
+    fn spawn_import(&self, item: &Item, tmp: &Path, staging: &Path) -> anyhow::Result<Child> {
+        Self::fresh_tmp(tmp)?;
+        if staging.exists() {
+            std::fs::remove_dir_all(staging)?;
+        }
+        let format = self.args.import.map(ImportFormat::name).unwrap_or_default();
+        let mut cmd = self.child(tmp)?;
+        cmd.arg("import").arg(format).arg(self.in_dir.join(&item.acq));
+        cmd.arg("--out").arg(staging).args(&self.args.import_args);
+        Ok(cmd.spawn()?)
+    }
+
+    /// Starts the protocol on the acquisition folder `acq`, output into `tmp` (`fresh`:
+    /// create `tmp` first; else it holds the import's log, which the run appends to).
+    fn spawn(&self, acq: &Path, tmp: &Path, fresh: bool) -> anyhow::Result<Child> {
+        if fresh {
+            Self::fresh_tmp(tmp)?;
+        }
+        let mut cmd = self.child(tmp)?;
         cmd.arg("run").arg(&self.protocol);
         // quoted: a folder named "007" stays the string "007"
-        cmd.arg("--set").arg(format!("ACQ=\"{}\"", self.in_dir.join(&item.acq).display()));
+        cmd.arg("--set").arg(format!("ACQ=\"{}\"", acq.display()));
         cmd.arg("--set").arg(format!("OUT=\"{}\"", tmp.display()));
         for s in &self.args.sets {
             cmd.arg("--set").arg(s);
         }
+        Ok(cmd.spawn()?)
+    }
+
+    /// A `qobm` child logging into `tmp/run.log` (appended), dying with the watcher.
+    fn child(&self, tmp: &Path) -> anyhow::Result<Command> {
+        let log = std::fs::OpenOptions::new().append(true).open(tmp.join(RUN_LOG))?;
+        let exe = std::env::current_exe().context("locating the qobm binary")?;
+        let mut cmd = Command::new(exe);
         cmd.env("RAYON_NUM_THREADS", self.threads.to_string())
             .stdin(Stdio::null())
             .stdout(log.try_clone()?)
             .stderr(log);
         child_dies_with_us(&mut cmd);
-        Ok(cmd.spawn()?)
+        Ok(cmd)
     }
 
     /// Collects finished children.
@@ -404,9 +494,26 @@ impl Watch {
         while i < self.running.len() {
             match self.running[i].child.try_wait()? {
                 None => i += 1,
+                Some(status) if self.running[i].importing && status.success() => {
+                    // imported: the protocol runs on the staged acquisition next
+                    let (staging, tmp) = (self.running[i].staging.clone().unwrap_or_default(), self.running[i].tmp.clone());
+                    let child = self
+                        .spawn(&staging, &tmp, false)
+                        .with_context(|| format!("starting the run of {}", self.running[i].item.acq))?;
+                    let r = &mut self.running[i];
+                    r.child = child;
+                    r.importing = false;
+                    let msg = format!("{}: imported; running (pid {})", r.item.acq, r.child.id());
+                    self.report.info(msg);
+                    i += 1;
+                }
                 Some(status) => {
                     let r = self.running.swap_remove(i);
-                    self.finish(r.item, &r.tmp, status)?;
+                    let done = self.finish(r.item, &r.tmp, status, r.staging.as_deref());
+                    if let Some(st) = &r.staging {
+                        let _ = std::fs::remove_dir_all(st);
+                    }
+                    done?;
                 }
             }
         }
@@ -414,12 +521,17 @@ impl Watch {
     }
 
     /// Checks a finished run and hands its folder over as done or failed.
-    fn finish(&mut self, item: Item, tmp: &Path, status: ExitStatus) -> anyhow::Result<()> {
+    fn finish(&mut self, item: Item, tmp: &Path, status: ExitStatus, staging: Option<&Path>) -> anyhow::Result<()> {
         let outcome = if status.success() {
             check_outputs(tmp)
         } else {
             Err(error_from_log(&tmp.join(RUN_LOG), status))
         };
+        if let (Ok(()), Some(st)) = (&outcome, staging) {
+            // what the import said (optics, focal shift, unmatched files) stays with the result
+            let text = std::fs::read(st.join(qobm_core::acquisition::MANIFEST))?;
+            atomic::write_bytes(&tmp.join(IMPORTED_MANIFEST), &text)?;
+        }
         let state = if outcome.is_ok() { State::Done } else { State::Failed };
         if let Err(msg) = &outcome {
             // only the reason and the log of a failed run: no half result that looks usable
@@ -509,6 +621,9 @@ impl Watch {
             let _ = r.child.kill();
             let _ = r.child.wait();
             let _ = std::fs::remove_dir_all(&r.tmp);
+            if let Some(st) = &r.staging {
+                let _ = std::fs::remove_dir_all(st);
+            }
             self.report.info(format!(
                 "{}: abandoned (journal: running; processed again on the next start)",
                 r.item.acq

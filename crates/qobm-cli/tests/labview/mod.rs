@@ -10,6 +10,35 @@ use std::path::{Path, PathBuf};
 use qobm_core::acquisition::Acquisition;
 use qobm_core::tiff::StackReader;
 
+/// A simulated acquisition folder `dir/name` (a sphere of Δn 0.01 in n0 = 1.4, first
+/// Born, camera noise: u16 stacks; λ 0.72 µm, NA 0.7, voxel `voxel_um`).
+pub fn simulated(dir: &Path, name: &str, shape: [usize; 3], radius_um: f64) -> PathBuf {
+    let scene = dir.join(format!("{name}_scene.tif"));
+    let script = crate::common::script(
+        dir,
+        &format!("{name}_scene.rhai"),
+        &format!(
+            "save(sphere(grid({shape:?}, [0.5, 0.2, 0.2]), #{{ radius_um: {radius_um:?}, dn: 0.01 }}), \"{}\");",
+            scene.display()
+        ),
+    );
+    assert!(crate::common::qobm(&["run", &script]).status.success());
+    let t = dir.join(name);
+    let o = crate::common::qobm(&[
+        "simulate",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--out",
+        t.to_str().unwrap(),
+        "--model",
+        "born",
+        "--n0",
+        "1.4",
+    ]);
+    assert!(o.status.success(), "{}", crate::common::stderr(&o));
+    t
+}
+
 /// Which file-name pattern to write.
 #[derive(Clone, Copy, Debug)]
 pub enum Naming {

@@ -6,6 +6,11 @@
 //! ([`Tracker`]). A manifest that does not parse is ready on the same terms (its run fails
 //! with the parser's message); `complete = false` and a missing manifest never are.
 //!
+//! A **source folder** for an importer (e.g. a LabVIEW folder of `.bin` frames, which has no
+//! manifest) is looked at with [`look_source`]: it is ready when it holds files, none of
+//! them temporary, and their names, sizes and modification times have stopped changing;
+//! its version key is the hash of those files.
+//!
 //! ```
 //! use std::time::{Duration, Instant};
 //! use qobm_script::watch::ready::{look, Look, Tracker};
@@ -48,12 +53,14 @@ pub enum Look {
     Invalid(String),
     /// `complete = true`; the files it names (stacks, then the source file if any).
     Complete(Vec<String>),
+    /// A source folder without a manifest, for an importer: its files, sorted by name.
+    Source(Vec<String>),
 }
 
 impl Look {
     /// True for the looks that may become ready (complete or invalid manifests).
     pub fn is_candidate(&self) -> bool {
-        matches!(self, Look::Complete(_) | Look::Invalid(_))
+        matches!(self, Look::Complete(_) | Look::Invalid(_) | Look::Source(_))
     }
 }
 
@@ -93,6 +100,37 @@ pub fn look(dir: &Path) -> (Look, Fingerprint) {
         }
     };
     (look, Fingerprint(fp))
+}
+
+/// Looks at a folder that is either an acquisition (it has `acquisition.toml`: as [`look`])
+/// or an importer's source: then every file directly in it is named in the look and the
+/// fingerprint ([`Look::Source`]; [`Look::NoManifest`] while it is empty, [`Look::Busy`]
+/// while a temporary file is in it).
+pub fn look_source(dir: &Path) -> (Look, Fingerprint) {
+    if dir.join(MANIFEST).exists() {
+        return look(dir);
+    }
+    let mut files = Vec::new();
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if is_temp_name(&name) {
+                return (Look::Busy(name), Fingerprint(Vec::new()));
+            }
+            if let Ok(m) = e.metadata() {
+                if m.is_file() {
+                    let t = m.modified().unwrap_or(SystemTime::UNIX_EPOCH);
+                    files.push((name, Some((m.len(), t))));
+                }
+            }
+        }
+    }
+    files.sort();
+    if files.is_empty() {
+        return (Look::NoManifest, Fingerprint(files));
+    }
+    let names = files.iter().map(|(n, _)| n.clone()).collect();
+    (Look::Source(names), Fingerprint(files))
 }
 
 /// The acquisition folders directly inside `in_dir`, sorted by name; hidden and temporary
@@ -165,12 +203,15 @@ impl Tracker {
 }
 
 /// SHA-256 (hex) over the manifest and every file the look names, each framed by its name
-/// and length (a missing file hashes as missing), in manifest order: the version key.
+/// and length (a missing file hashes as missing), in manifest order: the version key. For
+/// a [`Look::Source`], over its files alone, in name order.
 pub fn inputs_sha256(dir: &Path, look: &Look) -> Result<String, WatchError> {
     let mut h = Sha256::new();
     let mut names = vec![MANIFEST.to_string()];
-    if let Look::Complete(files) = look {
-        names.extend(files.iter().cloned());
+    match look {
+        Look::Complete(files) => names.extend(files.iter().cloned()),
+        Look::Source(files) => names = files.clone(),
+        _ => {}
     }
     for n in &names {
         hash_file(&mut h, n, &dir.join(n), true)?;
@@ -335,6 +376,33 @@ stack = "b.tif"
         assert_eq!(tree_sha256(d.path(), &["watch.json"]).unwrap(), a);
         std::fs::write(d.path().join("sub/x"), b"2").unwrap();
         assert_ne!(tree_sha256(d.path(), &["watch.json"]).unwrap(), a);
+    }
+
+    #[test]
+    fn a_source_folder_is_its_files_and_hashes_them() {
+        let d = tempfile::tempdir().unwrap();
+        let src = d.path();
+        assert_eq!(look_source(src).0, Look::NoManifest);
+        std::fs::write(src.join("b.bin"), b"22").unwrap();
+        std::fs::write(src.join("a.bin"), b"1").unwrap();
+        let (l, fp1) = look_source(src);
+        assert_eq!(l, Look::Source(vec!["a.bin".into(), "b.bin".into()]));
+        let h1 = inputs_sha256(src, &l).unwrap();
+        // the same framing over the files alone, computed here
+        let mut h = Sha256::new();
+        for (n, b) in [("a.bin", &b"1"[..]), ("b.bin", &b"22"[..])] {
+            h.update([n.as_bytes(), &[0], &(b.len() as u64).to_le_bytes(), b].concat());
+        }
+        assert_eq!(h1, hex(&h.finalize()));
+        // a new frame changes the fingerprint; a temporary one makes the folder busy
+        std::fs::write(src.join("c.bin"), b"3").unwrap();
+        assert_ne!(look_source(src).1, fp1);
+        std::fs::write(src.join(".d.bin.tmp1-0"), b"").unwrap();
+        assert!(matches!(look_source(src).0, Look::Busy(_)));
+        std::fs::remove_file(src.join(".d.bin.tmp1-0")).unwrap();
+        // with a manifest it is an acquisition again
+        manifest(src, false);
+        assert_eq!(look_source(src).0, Look::Incomplete);
     }
 
     #[test]
