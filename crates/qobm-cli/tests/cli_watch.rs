@@ -498,3 +498,54 @@ save(v, `${OUT}/x.tif`);"#,
     assert_eq!(records(&j, "ok", "done").len(), 1, "done is never redone");
     assert_no_debris(&out);
 }
+
+#[test]
+fn raw_sources_that_cannot_be_imported_fail_with_the_reason() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (in_dir, out) = (tmp.path().join("in"), tmp.path().join("out"));
+    let t = template(tmp.path());
+    use labview::{write_acq, Naming};
+    write_acq(&t, &in_dir.join("ok"), "s", Naming::Time, true, 0.0, 0.5);
+    let files = write_acq(&t, &in_dir.join("trunc"), "s", Naming::Time, true, 0.0, 0.5);
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&files[6])
+        .unwrap()
+        .set_len(100)
+        .unwrap();
+    write_acq(&t, &in_dir.join("two"), "s", Naming::Time, true, 0.0, 0.5);
+    write_acq(&t, &in_dir.join("two"), "u", Naming::Time, true, 0.0, 0.5);
+    let o = watch_cmd(&in_dir, &out, "0.1")
+        .args(["--once", "--import", "labview-bin"])
+        .args(["--import-arg=--width=32", "--import-arg=--height=32"])
+        .args(["--import-arg=--n0=1.4", "--import-arg=--na=0.7"])
+        .args([
+            "--import-arg=--wavelength-um=0.72",
+            "--import-arg=--dx-um=0.2",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", common::stderr(&o));
+    let j = journal(&out);
+    assert_eq!(records(&j, "ok", "done").len(), 1, "{j:?}");
+    let trunc = files[6].file_name().unwrap().to_str().unwrap();
+    for (a, why) in [("trunc", trunc), ("two", "IDs: s, u")] {
+        let f = records(&j, a, "failed");
+        assert_eq!(f.len(), 1, "{a}: {j:?}");
+        let e = f[0]["error"].as_str().unwrap();
+        assert!(e.contains(why), "{a}: {e}");
+    }
+    assert!(out.join("ok/imported_acquisition.toml").is_file());
+    assert_no_debris(&out);
+    let staging = std::fs::read_dir(&out)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .starts_with(".tmp")
+        })
+        .count();
+    assert_eq!(staging, 0, "no staging or temporary folder left");
+}

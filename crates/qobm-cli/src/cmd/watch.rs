@@ -497,6 +497,18 @@ impl Watch {
                 Some(status) if self.running[i].importing && status.success() => {
                     // imported: the protocol runs on the staged acquisition next
                     let (staging, tmp) = (self.running[i].staging.clone().unwrap_or_default(), self.running[i].tmp.clone());
+                    if !staging.join(qobm_core::acquisition::MANIFEST).is_file() {
+                        // several IDs: the import wrote one folder per ID inside staging
+                        let r = self.running.swap_remove(i);
+                        let msg = format!(
+                            "the source folder holds several acquisitions (IDs: {}); the watcher imports one per folder: give each its own folder",
+                            subfolders(&staging).join(", ")
+                        );
+                        let done = self.finish(r.item, &r.tmp, status, Some(&staging), Some(msg));
+                        let _ = std::fs::remove_dir_all(&staging);
+                        done?;
+                        continue;
+                    }
                     let child = self
                         .spawn(&staging, &tmp, false)
                         .with_context(|| format!("starting the run of {}", self.running[i].item.acq))?;
@@ -509,7 +521,7 @@ impl Watch {
                 }
                 Some(status) => {
                     let r = self.running.swap_remove(i);
-                    let done = self.finish(r.item, &r.tmp, status, r.staging.as_deref());
+                    let done = self.finish(r.item, &r.tmp, status, r.staging.as_deref(), None);
                     if let Some(st) = &r.staging {
                         let _ = std::fs::remove_dir_all(st);
                     }
@@ -521,11 +533,19 @@ impl Watch {
     }
 
     /// Checks a finished run and hands its folder over as done or failed.
-    fn finish(&mut self, item: Item, tmp: &Path, status: ExitStatus, staging: Option<&Path>) -> anyhow::Result<()> {
-        let outcome = if status.success() {
-            check_outputs(tmp)
-        } else {
-            Err(error_from_log(&tmp.join(RUN_LOG), status))
+    /// `failure`: the watcher's own reason to fail the run, whatever its status.
+    fn finish(
+        &mut self,
+        item: Item,
+        tmp: &Path,
+        status: ExitStatus,
+        staging: Option<&Path>,
+        failure: Option<String>,
+    ) -> anyhow::Result<()> {
+        let outcome = match failure {
+            Some(msg) => Err(msg),
+            None if status.success() => check_outputs(tmp),
+            None => Err(error_from_log(&tmp.join(RUN_LOG), status)),
         };
         if let (Ok(()), Some(st)) = (&outcome, staging) {
             // what the import said (optics, focal shift, unmatched files) stays with the result
@@ -631,6 +651,20 @@ impl Watch {
         }
         self.report.finish();
     }
+}
+
+/// The names of the folders directly in `dir`, sorted.
+fn subfolders(dir: &Path) -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.flatten()
+                .filter(|e| e.path().is_dir())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
 }
 
 /// `(inputs_sha256, attempt)` from an output folder's `watch.json`.
