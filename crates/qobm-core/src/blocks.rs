@@ -6,7 +6,36 @@
 //! output looks complete only after [`BlockSink::finish`] returns.
 //!
 //! [`MemSink`] keeps the volume in memory (small volumes, tests, the untiled path);
-//! [`create_sink`] opens a file output described by a [`SinkSpec`].
+//! [`create_sink`] opens a file output described by a [`SinkSpec`]: a float32 ImageJ TIFF
+//! (BigTIFF past 4 GiB) or an OME-Zarr store with a pyramid, both streamed block by block
+//! (see [`crate::sink`]), under a temporary name until [`BlockSink::finish`], resumable.
+//!
+//! ```
+//! use qobm_core::blocks::{create_sink, OutputFormat, SinkSpec};
+//! use qobm_core::Grid;
+//! let dir = std::env::temp_dir().join(format!("qobm-blocks-doc-{}", std::process::id()));
+//! std::fs::create_dir_all(&dir).unwrap();
+//! let grid = Grid::new([2, 4, 6], [0.5, 0.1, 0.1]).unwrap();
+//! let spec = SinkSpec {
+//!     path: dir.join("dn.tif"),
+//!     grid,
+//!     format: OutputFormat::Tiff,
+//!     chunk_yx: [4, 4],
+//!     resume: false,
+//!     meta: Default::default(),
+//! };
+//! let mut sink = create_sink(&spec).unwrap();
+//! for x in [0, 4] {
+//!     let w = if x == 0 { 4 } else { 2 };
+//!     let block = ndarray::Array3::from_elem((2, 4, w), x as f32);
+//!     assert!(!sink.has_block([0, 0, x], [2, 4, w]).unwrap());
+//!     sink.write_block([0, 0, x], block.view()).unwrap();
+//! }
+//! assert_eq!(sink.finish().unwrap(), vec![spec.path.clone()]);
+//! let v = qobm_core::tiff::read_volume(&spec.path).unwrap();
+//! assert_eq!(v.view()[[1, 3, 5]], 4.0);
+//! std::fs::remove_dir_all(&dir).unwrap();
+//! ```
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -138,8 +167,22 @@ pub struct SinkSpec {
     pub meta: BTreeMap<String, String>,
 }
 
-/// Opens the output `spec` describes.
+/// Opens the output `spec` describes: a streaming TIFF (a float32 ImageJ stack, BigTIFF
+/// past 4 GiB) or an OME-Zarr store with a pyramid. Either is written under a temporary
+/// name beside `spec.path` and renamed into place by [`BlockSink::finish`]; with
+/// `spec.resume`, the blocks an interrupted run journaled and that still match their
+/// checksums are kept ([`BlockSink::has_block`]).
 pub fn create_sink(spec: &SinkSpec) -> Result<Box<dyn BlockSink>> {
+    check_pitch(spec)?;
+    match spec.format {
+        OutputFormat::Tiff => Ok(Box::new(crate::sink::tiff::TiffSink::create(spec, None)?)),
+        OutputFormat::OmeZarr => Ok(Box::new(crate::sink::zarr::OmeZarrSink::create(
+            spec, None,
+        )?)),
+    }
+}
+
+fn check_pitch(spec: &SinkSpec) -> Result<()> {
     for (a, &c) in spec.chunk_yx.iter().enumerate() {
         if c == 0 || c > spec.grid.shape()[a + 1] {
             return Err(CoreError::invalid(
@@ -152,42 +195,17 @@ pub fn create_sink(spec: &SinkSpec) -> Result<Box<dyn BlockSink>> {
             ));
         }
     }
-    match spec.format {
-        OutputFormat::Tiff => Ok(Box::new(BufferedTiffSink {
-            mem: MemSink::new(spec.grid),
-            spec: spec.clone(),
-        })),
-        OutputFormat::OmeZarr => Err(CoreError::invalid(
-            "format",
-            "ome-zarr",
-            "OME-Zarr output is not available in this build; use tiff",
-        )),
-    }
+    Ok(())
 }
 
-/// Assembles the volume in memory and writes it as one TIFF at [`BlockSink::finish`].
-struct BufferedTiffSink {
-    mem: MemSink,
-    spec: SinkSpec,
-}
-
-impl BlockSink for BufferedTiffSink {
-    fn grid(&self) -> &Grid {
-        self.mem.grid()
-    }
-
-    fn write_block(&mut self, origin: [usize; 3], data: ArrayView3<'_, f32>) -> Result<()> {
-        self.mem.write_block(origin, data)
-    }
-
-    fn finish(self: Box<Self>) -> Result<Vec<PathBuf>> {
-        let mut vol = self.mem.into_volume()?;
-        for (k, v) in &self.spec.meta {
-            vol.set_meta(k.clone(), v.clone());
-        }
-        crate::tiff::write_f32(&self.spec.path, &vol)?;
-        Ok(vec![self.spec.path.clone()])
-    }
+/// Opens a streaming TIFF sink like [`create_sink`] with [`OutputFormat::Tiff`], choosing
+/// the container: `Some(true)` BigTIFF, `Some(false)` classic TIFF (an error past 4 GiB),
+/// `None` BigTIFF only when the file would pass 4 GiB.
+pub fn create_tiff_sink(spec: &SinkSpec, bigtiff: Option<bool>) -> Result<Box<dyn BlockSink>> {
+    check_pitch(spec)?;
+    Ok(Box::new(crate::sink::tiff::TiffSink::create(
+        spec, bigtiff,
+    )?))
 }
 
 #[cfg(test)]

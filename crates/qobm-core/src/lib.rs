@@ -35,6 +35,7 @@ mod optics;
 pub mod plot;
 pub mod preview;
 pub mod progress;
+pub mod sink;
 pub mod tiff;
 mod volume;
 

@@ -162,6 +162,24 @@ pub(crate) fn description(
     s
 }
 
+/// [`description`] padded with line breaks (which ImageJ and qobm's reader skip) to the
+/// length of the longest one any display range can give, so a file's layout is fixed
+/// before its range is known.
+pub(crate) fn padded_description(
+    nz: usize,
+    dz_um: f64,
+    min: f64,
+    max: f64,
+    extra: &BTreeMap<String, String>,
+) -> String {
+    let reserved = description(1, nz, dz_um, -f64::MAX, -f64::MAX, extra).len();
+    let mut d = description(1, nz, dz_um, min, max, extra);
+    while d.len() < reserved {
+        d.push('\n');
+    }
+    d
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

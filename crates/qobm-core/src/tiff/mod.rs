@@ -62,6 +62,9 @@ mod read;
 mod stream;
 mod write;
 
+pub(crate) use imagej::padded_description;
+pub(crate) use write::{check_extra, rational, to_io, PageTags};
+
 pub use imagej::ImageJMeta;
 pub use read::{Compression, PlaneSample, StackHeader, StackReader};
 

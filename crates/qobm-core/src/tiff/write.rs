@@ -21,7 +21,7 @@ const CLASSIC_MAX: u64 = u32::MAX as u64;
 const PAGE_OVERHEAD: u64 = 512;
 
 /// Pixels-per-µm as a TIFF RATIONAL, with as many digits as 32 bits allow.
-fn rational(ppu: f64) -> (u32, u32) {
+pub(crate) fn rational(ppu: f64) -> (u32, u32) {
     if !(ppu.is_finite() && ppu > 0.0) {
         return (1, 1);
     }
@@ -47,19 +47,7 @@ pub(crate) fn write(path: &Path, channels: &[&Volume<f32>], opts: &WriteOptions)
             });
         }
     }
-    for (k, v) in &opts.extra {
-        if k.is_empty()
-            || k.contains(['=', '\n', '\r'])
-            || v.contains(['\n', '\r'])
-            || RESERVED.contains(&k.as_str())
-        {
-            return Err(CoreError::invalid(
-                "extra",
-                format!("{k}={v}"),
-                "keys must be non-empty, without '=' or line breaks, and not one of the ImageJ keys qobm writes",
-            ));
-        }
-    }
+    check_extra(&opts.extra)?;
     let [nz, ny, nx] = shape;
     if nx as u64 > u32::MAX as u64 || ny as u64 > u32::MAX as u64 {
         return Err(CoreError::invalid(
@@ -138,6 +126,24 @@ pub(crate) fn write(path: &Path, channels: &[&Volume<f32>], opts: &WriteOptions)
     Ok(())
 }
 
+/// Checks the extra ImageJ `key=value` pairs a caller adds to the description.
+pub(crate) fn check_extra(extra: &std::collections::BTreeMap<String, String>) -> Result<()> {
+    for (k, v) in extra {
+        if k.is_empty()
+            || k.contains(['=', '\n', '\r'])
+            || v.contains(['\n', '\r'])
+            || RESERVED.contains(&k.as_str())
+        {
+            return Err(CoreError::invalid(
+                "extra",
+                format!("{k}={v}"),
+                "keys must be non-empty, without '=' or line breaks, and not one of the ImageJ keys qobm writes",
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// What every page needs: the volumes, the stored type, the description, X/YResolution.
 struct Pages<'a> {
     channels: &'a [&'a Volume<f32>],
@@ -189,9 +195,6 @@ impl Pages<'_> {
         Ok(())
     }
 
-    /// The tags of one page (one strip at `strip`): resolution in pixels per µm with
-    /// ResolutionUnit 1 (none: the unit is ImageJ's `unit=micron`, as ImageJ writes), the
-    /// description on the first page.
     fn tags<W: Write + Seek, K: TiffKind>(
         &self,
         dir: &mut DirectoryEncoder<'_, W, K>,
@@ -199,23 +202,64 @@ impl Pages<'_> {
         first: bool,
     ) -> ::tiff::TiffResult<()> {
         let [_, ny, nx] = self.channels[0].shape();
-        let (bits, format, bps) = match self.format {
-            PixelFormat::F32 => (32u16, 3u16, 4u64),
-            PixelFormat::U16 => (16, 1, 2),
+        let page = PageTags {
+            shape: [ny, nx],
+            format: self.format,
+            xres: self.xres,
+            yres: self.yres,
+        };
+        page.write(dir, strip, first.then_some(self.desc))
+    }
+}
+
+/// The tags of one uncompressed single-strip page.
+pub(crate) struct PageTags {
+    /// `[height, width]` in pixels.
+    pub shape: [usize; 2],
+    /// Stored pixel type.
+    pub format: PixelFormat,
+    /// XResolution in pixels per µm (see [`rational`]).
+    pub xres: (u32, u32),
+    /// YResolution in pixels per µm.
+    pub yres: (u32, u32),
+}
+
+impl PageTags {
+    /// Bytes of one page's pixel data.
+    pub fn page_bytes(&self) -> u64 {
+        let bps = match self.format {
+            PixelFormat::F32 => 4,
+            PixelFormat::U16 => 2,
+        };
+        self.shape[0] as u64 * self.shape[1] as u64 * bps
+    }
+
+    /// Writes the tags of one page whose strip starts at byte `strip`: resolution in pixels
+    /// per µm with ResolutionUnit 1 (none: the unit is ImageJ's `unit=micron`, as ImageJ
+    /// writes), the description when given (the first page).
+    pub fn write<W: Write + Seek, K: TiffKind>(
+        &self,
+        dir: &mut DirectoryEncoder<'_, W, K>,
+        strip: u64,
+        desc: Option<&str>,
+    ) -> ::tiff::TiffResult<()> {
+        let [ny, nx] = self.shape;
+        let (bits, format) = match self.format {
+            PixelFormat::F32 => (32u16, 3u16),
+            PixelFormat::U16 => (16, 1),
         };
         dir.write_tag(Tag::ImageWidth, nx as u32)?;
         dir.write_tag(Tag::ImageLength, ny as u32)?;
         dir.write_tag(Tag::BitsPerSample, bits)?;
         dir.write_tag(Tag::Compression, 1u16)?;
         dir.write_tag(Tag::PhotometricInterpretation, 1u16)?;
-        if first {
-            dir.write_tag(Tag::ImageDescription, self.desc)?;
+        if let Some(desc) = desc {
+            dir.write_tag(Tag::ImageDescription, desc)?;
         }
         dir.write_tag(Tag::StripOffsets, K::convert_offset(strip)?)?;
         dir.write_tag(Tag::SamplesPerPixel, 1u16)?;
         dir.write_tag(Tag::RowsPerStrip, ny as u32)?;
-        let bytes = nx as u64 * ny as u64 * bps;
-        dir.write_tag(Tag::StripByteCounts, K::convert_offset(bytes)?)?;
+        dir.write_tag(Tag::StripByteCounts, K::convert_offset(self.page_bytes())?)?;
         let rational = |(n, d): (u32, u32)| Rational { n, d };
         dir.write_tag(Tag::XResolution, rational(self.xres))?;
         dir.write_tag(Tag::YResolution, rational(self.yres))?;
@@ -225,7 +269,7 @@ impl Pages<'_> {
 }
 
 /// The encoder's errors as I/O errors (the atomic writer's currency).
-fn to_io(e: ::tiff::TiffError) -> std::io::Error {
+pub(crate) fn to_io(e: ::tiff::TiffError) -> std::io::Error {
     match e {
         ::tiff::TiffError::IoError(e) => e,
         other => std::io::Error::other(other.to_string()),

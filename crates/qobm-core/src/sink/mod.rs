@@ -1,0 +1,214 @@
+//! Streaming file sinks behind [`crate::blocks::create_sink`]: a BigTIFF written block by
+//! block with positioned writes ([`tiff`]) and an OME-Zarr store with a pyramid ([`zarr`]),
+//! both resumable through a block [`journal`].
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use ndarray::ArrayView3;
+
+use crate::blocks::check_block;
+use crate::{CoreError, Grid, Result};
+
+pub(crate) mod journal;
+pub(crate) mod tiff;
+pub mod zarr;
+
+use journal::{Entry, Journal};
+
+/// The name an output is written under until it is complete: `.<name>.tmp-partial` beside
+/// it (a [`crate::atomic::is_temp_name`], so folder scanners leave it alone). Unlike
+/// [`crate::atomic::temp_path`] it is the same for every process, so a resumed run finds
+/// the interrupted run's file.
+pub fn partial_path(path: &Path) -> PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "output".to_string());
+    let p = path.with_file_name(format!(".{name}.tmp-partial"));
+    debug_assert!(crate::atomic::is_temp_name(&format!(".{name}.tmp-partial")));
+    p
+}
+
+/// The block journal kept beside (TIFF) a partial output: `<partial>.journal`.
+pub fn journal_path(partial: &Path) -> PathBuf {
+    let name = partial
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    partial.with_file_name(format!("{name}.journal"))
+}
+
+/// Maps an I/O error to [`CoreError::Io`] naming `path`.
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CoreError + '_ {
+    move |source| CoreError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// The smallest and largest value of `data`; an error naming `what` and the voxel (in the
+/// whole volume) when a value is NaN or infinite — a sink never writes one silently.
+pub(crate) fn finite_range(
+    data: &ArrayView3<'_, f32>,
+    origin: [usize; 3],
+    what: &str,
+) -> Result<[f32; 2]> {
+    let mut range = [f32::INFINITY, f32::NEG_INFINITY];
+    for ((z, y, x), &v) in data.indexed_iter() {
+        if !v.is_finite() {
+            return Err(CoreError::invalid(
+                "block",
+                v,
+                format!(
+                    "{what}: voxel [{}, {}, {}] is not finite",
+                    origin[0] + z,
+                    origin[1] + y,
+                    origin[2] + x
+                ),
+            ));
+        }
+        range = [range[0].min(v), range[1].max(v)];
+    }
+    Ok(range)
+}
+
+/// Which blocks of one output are on disk and verified: those written by this run and
+/// those of an interrupted run that [`crate::blocks::BlockSink::has_block`] re-checked.
+#[derive(Debug)]
+pub(crate) struct Ledger {
+    grid: Grid,
+    what: String,
+    journal: Journal,
+    /// Blocks written in this run, by origin: shape and value range.
+    written: BTreeMap<[usize; 3], ([usize; 3], [f32; 2])>,
+    /// Journal blocks re-verified in this run.
+    verified: Mutex<BTreeSet<[usize; 3]>>,
+}
+
+impl Ledger {
+    /// Opens the journal at `path` for `identity` when `resume` (`.1` = true when an
+    /// earlier run's journal was found), else starts a new one.
+    pub fn open(
+        grid: Grid,
+        what: &str,
+        path: &Path,
+        identity: &str,
+        resume: bool,
+    ) -> Result<(Ledger, bool)> {
+        let old = if resume {
+            Journal::open(path, identity)?
+        } else {
+            None
+        };
+        let found = old.is_some();
+        let journal = match old {
+            Some(j) => j,
+            None => Journal::create(path, identity)?,
+        };
+        if found {
+            tracing::info!(output = what, blocks = journal.entries().len(), "resuming");
+        }
+        Ok((
+            Ledger {
+                grid,
+                what: what.to_string(),
+                journal,
+                written: BTreeMap::new(),
+                verified: Mutex::new(BTreeSet::new()),
+            },
+            found,
+        ))
+    }
+
+    /// The journal's path.
+    pub fn journal_path(&self) -> &Path {
+        self.journal.path()
+    }
+
+    /// The journal's entry for exactly this block, if any.
+    pub fn journaled(&self, origin: [usize; 3], shape: [usize; 3]) -> Option<&Entry> {
+        self.journal
+            .entries()
+            .get(&origin)
+            .filter(|e| e.shape == shape)
+    }
+
+    /// Records that the journal's block at `origin` was re-read and still matches.
+    pub fn mark_verified(&self, origin: [usize; 3]) {
+        if let Ok(mut v) = self.verified.lock() {
+            v.insert(origin);
+        }
+    }
+
+    fn live(&self) -> Vec<([usize; 3], [usize; 3], [f32; 2])> {
+        let verified = self.verified.lock().map(|v| v.clone()).unwrap_or_default();
+        let mut out: Vec<_> = self.written.iter().map(|(&o, &(s, r))| (o, s, r)).collect();
+        for o in verified {
+            if let (Some(e), false) = (
+                self.journal.entries().get(&o),
+                self.written.contains_key(&o),
+            ) {
+                out.push((o, e.shape, e.range));
+            }
+        }
+        out
+    }
+
+    /// Checks that a block fits the grid and overlaps no block of this output (rewriting a
+    /// journal block at the same origin and shape is allowed: it replaces it).
+    pub fn check_new(&self, origin: [usize; 3], shape: [usize; 3]) -> Result<()> {
+        check_block(&self.grid, origin, shape, &self.what)?;
+        for (o, s, _) in self.live() {
+            if o == origin && s == shape && !self.written.contains_key(&o) {
+                continue;
+            }
+            if (0..3).all(|a| origin[a] < o[a] + s[a] && o[a] < origin[a] + shape[a]) {
+                return Err(CoreError::invalid(
+                    "block",
+                    format!("{origin:?} + {shape:?}"),
+                    format!("{}: overlaps the block written at {o:?} + {s:?}", self.what),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// Journals a block whose data is written, synced and verified.
+    pub fn record(&mut self, entry: Entry) -> Result<()> {
+        self.written
+            .insert(entry.origin, (entry.shape, entry.range));
+        if let Ok(mut v) = self.verified.lock() {
+            v.remove(&entry.origin);
+        }
+        self.journal.append(entry)
+    }
+
+    /// The value range of the whole volume, or an error when the blocks written and
+    /// verified do not cover it (the partial output is kept for a resumed run).
+    pub fn complete(&self) -> Result<[f32; 2]> {
+        let live = self.live();
+        let n: u64 = live
+            .iter()
+            .map(|(_, s, _)| s.iter().map(|&d| d as u64).product::<u64>())
+            .sum();
+        let want = self.grid.len() as u64;
+        if n != want {
+            return Err(CoreError::invalid(
+                "blocks",
+                format!("{n} of {want} voxels"),
+                format!(
+                    "{}: the blocks written do not cover the volume; the partial output is \
+                     kept for a resumed run",
+                    self.what
+                ),
+            ));
+        }
+        Ok(live
+            .iter()
+            .fold([f32::INFINITY, f32::NEG_INFINITY], |r, (_, _, b)| {
+                [r[0].min(b[0]), r[1].max(b[1])]
+            }))
+    }
+}
