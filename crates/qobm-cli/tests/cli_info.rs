@@ -101,3 +101,77 @@ fn info_reads_the_header_only_unless_stats_are_asked_for() {
     assert_eq!(code(&o), 1, "{}", stdout(&o));
     assert!(stderr(&o).contains("page 0"), "{}", stderr(&o));
 }
+
+/// Writes a `[4, 40, 48]` volume (value = x) through a streaming sink in 16 × 16 blocks.
+fn write_streamed(path: &std::path::Path, format: qobm_core::blocks::OutputFormat, big: bool) {
+    use qobm_core::blocks::{create_sink, create_tiff_sink, SinkSpec};
+    let g = Grid::new([4, 40, 48], [0.5, 0.2, 0.1]).unwrap();
+    let spec = SinkSpec {
+        path: path.to_path_buf(),
+        grid: g,
+        format,
+        chunk_yx: [16, 16],
+        resume: false,
+        meta: Default::default(),
+    };
+    let mut sink = if big {
+        create_tiff_sink(&spec, Some(true)).unwrap()
+    } else {
+        create_sink(&spec).unwrap()
+    };
+    for y in (0..40).step_by(16) {
+        for x in (0..48).step_by(16) {
+            let h = 16.min(40 - y);
+            let b = ndarray::Array3::from_shape_fn((4, h, 16), |(_, _, i)| (x + i) as f32);
+            sink.write_block([0, y, x], b.view()).unwrap();
+        }
+    }
+    sink.finish().unwrap();
+}
+
+#[test]
+fn info_on_a_streamed_bigtiff() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path().join("dn.tif");
+    write_streamed(&p, qobm_core::blocks::OutputFormat::Tiff, true);
+    let o = qobm(&["info", "--stats", &p.display().to_string()]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let s = stdout(&o);
+    assert!(s.contains("format:   BigTIFF"), "{s}");
+    assert!(s.contains("[z, y, x] = [4, 40, 48]"), "{s}");
+    assert!(s.contains("[dz, dy, dx] = [0.5, 0.2, 0.1] µm"), "{s}");
+    // mean of x over 0..48 is 23.5
+    assert!(
+        s.contains("min 0.000000e0, max 4.700000e1, mean 2.350000e1"),
+        "{s}"
+    );
+}
+
+#[test]
+fn info_on_an_ome_zarr_store_reads_its_levels() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path().join("dn.zarr");
+    write_streamed(&p, qobm_core::blocks::OutputFormat::OmeZarr, false);
+    // Header only: removing every chunk leaves `info` working.
+    for level in ["0", "1"] {
+        std::fs::remove_dir_all(p.join(level).join("c")).unwrap();
+    }
+    let o = qobm(&["info", &p.display().to_string()]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let s = stdout(&o);
+    assert!(s.contains("format:   OME-Zarr (NGFF 0.5)"), "{s}");
+    assert!(
+        s.contains("axes:     [z, y, x] (micrometer, micrometer, micrometer)"),
+        "{s}"
+    );
+    assert!(s.contains("levels:   2"), "{s}");
+    assert!(s.contains("shape:    [z, y, x] = [4, 40, 48]"), "{s}");
+    assert!(s.contains("voxel:    [z, y, x] = [0.5, 0.2, 0.1]"), "{s}");
+    assert!(
+        s.contains("level 1:  shape [4, 20, 24], chunks [4, 8, 8], voxel [0.5, 0.4, 0.2]"),
+        "{s}"
+    );
+    let o = qobm(&["info", "--stats", &p.display().to_string()]);
+    assert_eq!(code(&o), 1);
+    assert!(stderr(&o).contains("TIFF stacks only"), "{}", stderr(&o));
+}

@@ -9,7 +9,7 @@ use qobm_core::tiff::StackReader;
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// A TIFF stack (plain, ImageJ hyperstack or BigTIFF; uncompressed, LZW, Deflate or
-    /// PackBits).
+    /// PackBits), or an OME-Zarr store (a folder with `zarr.json`, NGFF 0.5).
     pub file: PathBuf,
     /// Also print per-channel min / max / mean, read plane by plane (one plane in memory).
     #[arg(long)]
@@ -21,6 +21,14 @@ pub struct Args {
 /// computed streaming over the planes.
 pub fn run(args: Args, _g: &crate::Global) -> anyhow::Result<()> {
     let ctx = || format!("reading {}", args.file.display());
+    if args.file.join("zarr.json").is_file() {
+        anyhow::ensure!(
+            !args.stats,
+            "--stats reads TIFF stacks only; {} is an OME-Zarr store",
+            args.file.display()
+        );
+        return zarr(&args.file);
+    }
     let mut r = StackReader::open(&args.file).with_context(ctx)?;
     let h = r.header().clone();
     let [nz, ny, nx] = h.shape;
@@ -67,6 +75,34 @@ pub fn run(args: Args, _g: &crate::Global) -> anyhow::Result<()> {
             }
         }
         None => println!("description: (none)"),
+    }
+    Ok(())
+}
+
+/// Prints an OME-Zarr store's metadata: axes, units, and per level shape, chunks, voxel.
+fn zarr(path: &std::path::Path) -> anyhow::Result<()> {
+    let info = qobm_core::sink::zarr::read_info(path)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let list = |v: &[String]| v.join(", ");
+    let nums = |v: &[f64]| v.iter().map(|&x| sig(x)).collect::<Vec<_>>().join(", ");
+    let ints = |v: &[u64]| v.iter().map(u64::to_string).collect::<Vec<_>>().join(", ");
+    println!("file:     {}", path.display());
+    println!("format:   OME-Zarr (NGFF {})", info.version);
+    println!("axes:     [{}] ({})", list(&info.axes), list(&info.units));
+    println!("levels:   {}", info.levels.len());
+    if let Some(l0) = info.levels.first() {
+        println!("dtype:    {}", l0.data_type);
+        println!("shape:    [{}] = [{}]", list(&info.axes), ints(&l0.shape));
+        println!("voxel:    [{}] = [{}]", list(&info.axes), nums(&l0.scale));
+    }
+    for l in &info.levels {
+        println!(
+            "level {}:  shape [{}], chunks [{}], voxel [{}]",
+            l.path,
+            ints(&l.shape),
+            ints(&l.chunks),
+            nums(&l.scale)
+        );
     }
     Ok(())
 }
