@@ -237,14 +237,8 @@ mod tests {
         text.push_str(&format!(
             "{{\"origin\":[0,0],\"shape\":[1,1,1],\"sha256\":\"{sha}\",\"min\":0,\"max\":0}}\n"
         ));
-        text.push_str(
-            &std::fs::read_to_string(&p)
-                .unwrap()
-                .lines()
-                .nth(1)
-                .unwrap()
-                .to_string(),
-        );
+        let good = std::fs::read_to_string(&p).unwrap();
+        text.push_str(good.lines().nth(1).unwrap());
         text.push('\n');
         std::fs::write(&p, text).unwrap();
         let err = Journal::open(&p, "o").unwrap_err().to_string();

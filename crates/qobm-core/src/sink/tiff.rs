@@ -15,7 +15,7 @@
 use std::fs::{File, OpenOptions};
 use std::io::Cursor;
 use std::os::unix::fs::FileExt;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use ::tiff::encoder::{TiffEncoder, TiffKind};
 use ndarray::{ArrayView3, Axis};

@@ -77,7 +77,9 @@ pub(crate) fn level_count(chunk_yx: [usize; 2], ny: usize, nx: usize) -> usize {
     let mut n = 1;
     while n < MAX_LEVELS {
         let f = 1usize << n;
-        let ok = chunk_yx.iter().all(|&c| c % f == 0 && c / f >= MIN_CHUNK)
+        let ok = chunk_yx
+            .iter()
+            .all(|&c| c.is_multiple_of(f) && c / f >= MIN_CHUNK)
             && ny.div_ceil(f) >= MIN_FIELD
             && nx.div_ceil(f) >= MIN_FIELD;
         if !ok {
@@ -211,8 +213,8 @@ impl OmeZarrSink {
         let [cy, cx] = self.spec.chunk_yx;
         let on_pitch = origin[0] == 0
             && shape[0] == nz
-            && origin[1] % cy == 0
-            && origin[2] % cx == 0
+            && origin[1].is_multiple_of(cy)
+            && origin[2].is_multiple_of(cx)
             && shape[1] == cy.min(ny - origin[1].min(ny))
             && shape[2] == cx.min(nx - origin[2].min(nx));
         if !on_pitch {
