@@ -36,6 +36,7 @@ mod optics;
 pub mod plot;
 pub mod preview;
 pub mod progress;
+pub mod sink;
 pub mod tiff;
 mod volume;
 
