@@ -1,7 +1,9 @@
 //! The `qobm` command-line tool: `qobm run`, `qobm info`, `qobm primitives`, ... Each
 //! subcommand lives in its own file under `cmd/` (see `cmd/mod.rs` for how to add one).
 //!
-//! Exit codes: 0 success, 1 failure (the error and its causes on stderr), 2 usage error.
+//! Exit codes: 0 success, 1 failure (the error and its causes on stderr), 2 usage error,
+//! 124 a `--timeout` or `--max-ops` limit stopped the run, 130 interrupted (Ctrl-C or
+//! SIGTERM cancelled the running primitive; no output of the run was completed).
 //! Logs go to stderr (`-v` more, `-q` only errors; `RUST_LOG` overrides).
 //!
 //! The workspace-level end-to-end tests (scripts, exit codes, `info`, `primitives`,
@@ -10,8 +12,8 @@
 
 use std::io::IsTerminal;
 use std::process::ExitCode;
-use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 
 use clap::Parser;
 use qobm_core::progress::Job;
@@ -28,11 +30,22 @@ const VERSION: &str = concat!(
     ")"
 );
 
+/// Exit code when a `--timeout` or `--max-ops` limit stopped the run.
+pub const EXIT_LIMIT: u8 = 124;
+/// Exit code when Ctrl-C (SIGINT) or SIGTERM cancelled the run.
+pub const EXIT_INTERRUPTED: u8 = 130;
+
 /// qobm: epi-mode 3D refractive-index tomography (qOBM) — scripts, simulation,
 /// reconstruction.
 #[derive(Parser, Debug)]
-#[command(name = "qobm", version = VERSION, propagate_version = true)]
-struct Cli {
+#[command(
+    name = "qobm",
+    version = VERSION,
+    propagate_version = true,
+    after_help = "Exit codes: 0 success, 1 failure, 2 usage error, 124 a --timeout or \
+                  --max-ops limit stopped the run, 130 interrupted (Ctrl-C or SIGTERM)."
+)]
+pub(crate) struct Cli {
     /// More log output (-v debug, -vv trace).
     #[arg(short, long, global = true, action = clap::ArgAction::Count)]
     verbose: u8,
@@ -40,7 +53,7 @@ struct Cli {
     #[arg(short, long, global = true, conflicts_with = "verbose")]
     quiet: bool,
     #[command(subcommand)]
-    command: cmd::Command,
+    pub(crate) command: cmd::Command,
 }
 
 /// What every subcommand gets: the job (progress + Ctrl-C cancellation) and flags.
@@ -49,12 +62,47 @@ pub struct Global {
     pub job: Job,
     /// `-q` was given.
     pub quiet: bool,
+    signals: Arc<Signals>,
+}
+
+/// What the Ctrl-C/SIGTERM handler acts on.
+struct Signals {
+    /// A signal arrived (the run ends with [`EXIT_INTERRUPTED`] if it fails).
+    received: AtomicBool,
+    /// The job of the running repl line, cancelled instead of the process's job.
+    line: Mutex<Option<Job>>,
 }
 
 impl Global {
     /// A script runtime with every primitive, recording this build's commit.
     pub fn runtime(&self) -> qobm_script::Runtime {
         qobm_script::Runtime::new().with_commit(GIT_COMMIT)
+    }
+    /// A fresh job for one repl line: Ctrl-C cancels it (not the process's job) until
+    /// the next call.
+    pub fn line_job(&self) -> Job {
+        let job = Job::new(
+            Arc::new(AtomicBool::new(false)),
+            Arc::new(progress::BarProgress::new(self.quiet)),
+        );
+        let mut slot = self.signals.line.lock().unwrap_or_else(|p| p.into_inner());
+        *slot = Some(job.clone());
+        job
+    }
+}
+
+/// The exit code of a failed command: a limit, an interruption, or a plain failure.
+fn exit_code(e: &anyhow::Error, interrupted: bool) -> u8 {
+    use qobm_script::ErrorKind;
+    let kind = e
+        .chain()
+        .find_map(|c| c.downcast_ref::<qobm_script::ScriptError>())
+        .map(|s| s.kind);
+    match kind {
+        Some(ErrorKind::MaxOps | ErrorKind::Timeout) => EXIT_LIMIT,
+        _ if interrupted => EXIT_INTERRUPTED,
+        Some(ErrorKind::Cancelled) => EXIT_INTERRUPTED,
+        _ => 1,
     }
 }
 
@@ -90,14 +138,21 @@ fn main() -> ExitCode {
 
     let cancel = Arc::new(AtomicBool::new(false));
     let job = Job::new(cancel, Arc::new(progress::BarProgress::new(cli.quiet)));
-    let j = job.clone();
+    let signals = Arc::new(Signals {
+        received: AtomicBool::new(false),
+        line: Mutex::new(None),
+    });
+    let (j, s) = (job.clone(), signals.clone());
     if let Err(e) = ctrlc::set_handler(move || {
-        if j.is_cancelled() {
+        s.received.store(true, Ordering::SeqCst);
+        let line = s.line.lock().unwrap_or_else(|p| p.into_inner()).clone();
+        let target = line.unwrap_or_else(|| j.clone());
+        if target.is_cancelled() {
             eprintln!("interrupted twice: exiting now");
-            std::process::exit(130);
+            std::process::exit(i32::from(EXIT_INTERRUPTED));
         }
         eprintln!("cancelling (Ctrl-C again to exit at once)...");
-        j.cancel();
+        target.cancel();
     }) {
         tracing::warn!("cannot install the Ctrl-C handler: {e}");
     }
@@ -105,6 +160,7 @@ fn main() -> ExitCode {
     let g = Global {
         job,
         quiet: cli.quiet,
+        signals,
     };
     match cli.command.run(&g) {
         Ok(()) => ExitCode::SUCCESS,
@@ -120,7 +176,7 @@ fn main() -> ExitCode {
                     shown.push_str(&c);
                 }
             }
-            ExitCode::from(1)
+            ExitCode::from(exit_code(&e, g.signals.received.load(Ordering::SeqCst)))
         }
     }
 }

@@ -1,4 +1,4 @@
-//! Ctrl-C cancels a running script (exit 1, "cancelled"); -q silences logs, -v adds more.
+//! Ctrl-C cancels a running script (exit 130, "cancelled"); -q silences logs, -v adds more.
 
 mod common;
 use common::*;
@@ -36,7 +36,7 @@ fn sigint_cancels_a_running_script() {
     assert!(t0.elapsed() < Duration::from_secs(20));
     assert_eq!(
         o.status.code(),
-        Some(1),
+        Some(130),
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );

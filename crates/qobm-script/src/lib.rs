@@ -53,7 +53,7 @@ pub use registry::{
 /// The Rhai version this crate is built on (for callers building option maps).
 pub use rhai;
 pub use runtime::{
-    dynamic_to_json, parse_set, parse_set_value, run_script, ErrorKind, RunReport, Runtime,
-    ScriptError,
+    dynamic_to_json, parse_set, parse_set_value, run_script, ErrorKind, Limits, RunReport, Runtime,
+    ScriptError, Session,
 };
 pub use values::{rust_err, script_err, CVol, Vol};

@@ -1,8 +1,11 @@
 //! Running scripts: the engine with every primitive, `--set` parameters, errors with
-//! `file:line:column`, cancellation.
+//! `file:line:column`, cancellation, bounds on a run ([`Limits`]) and interactive
+//! sessions ([`Session`]).
 
 use std::path::Path;
-use std::time::Instant;
+use std::sync::atomic::{AtomicU64, AtomicU8, Ordering};
+use std::sync::{mpsc, Arc};
+use std::time::{Duration, Instant};
 
 use qobm_core::progress::Job;
 use rhai::{Dynamic, Engine, EvalAltResult, Map, Position, Scope, AST};
@@ -19,8 +22,12 @@ pub enum ErrorKind {
     Syntax,
     /// An error while running (a `throw`, a failing primitive, a type error...).
     Runtime,
-    /// The run was cancelled (Ctrl-C).
+    /// The run was cancelled (Ctrl-C, SIGTERM, or the caller's [`Job::cancel`]).
     Cancelled,
+    /// The run performed more script operations than [`Limits::max_ops`].
+    MaxOps,
+    /// The run lasted longer than [`Limits::timeout`].
+    Timeout,
     /// A `--set key=value` argument is malformed.
     BadSet,
 }
@@ -187,6 +194,94 @@ pub fn parse_set(arg: &str) -> Result<(String, String), ScriptError> {
     Ok((k.to_string(), v.to_string()))
 }
 
+/// Bounds on one run, for unattended use (`qobm run --max-ops N --timeout SECONDS`).
+///
+/// `max_ops` counts Rhai operations (each expression, statement and function call is
+/// one); a run past it stops at once with [`ErrorKind::MaxOps`]. `timeout` is wall-clock
+/// time from the start of the run: when it passes, the run's [`Job`] is cancelled, which
+/// stops the script within 256 operations and a running primitive at its next
+/// cancellation check, with [`ErrorKind::Timeout`].
+///
+/// ```
+/// use std::time::Duration;
+/// use qobm_script::{ErrorKind, Limits, Runtime};
+/// let job = qobm_core::progress::Job::silent();
+/// let mut rt = Runtime::new();
+/// rt.set_limits(Limits { max_ops: Some(10_000), timeout: None });
+/// let e = rt.run_source("spin", "loop {}", &[], &job).unwrap_err();
+/// assert_eq!(e.kind, ErrorKind::MaxOps);
+/// rt.set_limits(Limits { max_ops: None, timeout: Some(Duration::from_millis(50)) });
+/// let e = rt.run_source("spin", "loop {}", &[], &job).unwrap_err();
+/// assert_eq!(e.kind, ErrorKind::Timeout);
+/// assert!(job.is_cancelled(), "a timeout cancels the run's job");
+/// ```
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Limits {
+    /// Stop after this many script operations (`None`: no bound).
+    pub max_ops: Option<u64>,
+    /// Stop after this much wall-clock time (`None`: no bound).
+    pub timeout: Option<Duration>,
+}
+
+const HIT_NONE: u8 = 0;
+const HIT_MAX_OPS: u8 = 1;
+const HIT_TIMEOUT: u8 = 2;
+
+/// What the engine's progress callback and the timeout watchdog share: the operation
+/// bound of the current run and which limit (if any) stopped it.
+#[derive(Debug)]
+struct Guard {
+    max_ops: AtomicU64,
+    hit: AtomicU8,
+}
+
+impl Guard {
+    fn hit(&self, what: u8) {
+        let _ = self
+            .hit
+            .compare_exchange(HIT_NONE, what, Ordering::SeqCst, Ordering::SeqCst);
+    }
+}
+
+/// Cancels `job` when `timeout` passes, unless dropped first.
+struct Watchdog {
+    stop: Option<mpsc::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Watchdog {
+    fn start(timeout: Option<Duration>, guard: &Arc<Guard>, job: &Job) -> Watchdog {
+        let Some(t) = timeout else {
+            return Watchdog {
+                stop: None,
+                thread: None,
+            };
+        };
+        let (tx, rx) = mpsc::channel::<()>();
+        let (guard, job) = (guard.clone(), job.clone());
+        let thread = std::thread::spawn(move || {
+            if let Err(mpsc::RecvTimeoutError::Timeout) = rx.recv_timeout(t) {
+                guard.hit(HIT_TIMEOUT);
+                tracing::warn!(seconds = t.as_secs_f64(), "timeout: cancelling the run");
+                job.cancel();
+            }
+        });
+        Watchdog {
+            stop: Some(tx),
+            thread: Some(thread),
+        }
+    }
+}
+
+impl Drop for Watchdog {
+    fn drop(&mut self) {
+        drop(self.stop.take());
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 /// The outcome of a successful run.
 #[derive(Debug, Clone)]
 pub struct RunReport {
@@ -218,6 +313,8 @@ pub struct Runtime {
     registry: Registry,
     ctx: Ctx,
     commit: String,
+    limits: Limits,
+    guard: Arc<Guard>,
 }
 
 impl Default for Runtime {
@@ -248,7 +345,16 @@ impl Runtime {
         engine.set_max_expr_depths(256, 256);
         engine.on_debug(|s, src, pos| tracing::debug!(source = src.unwrap_or(""), %pos, "{s}"));
         let c = ctx.clone();
+        let guard = Arc::new(Guard {
+            max_ops: AtomicU64::new(u64::MAX),
+            hit: AtomicU8::new(HIT_NONE),
+        });
+        let g = guard.clone();
         engine.on_progress(move |ops| {
+            if ops > g.max_ops.load(Ordering::Relaxed) {
+                g.hit(HIT_MAX_OPS);
+                return Some(Dynamic::from("max-ops".to_string()));
+            }
             // Checked every 256 operations: cheap, and a loop stops within microseconds.
             if ops % 256 == 0 && c.job().is_cancelled() {
                 Some(Dynamic::from("cancelled".to_string()))
@@ -261,7 +367,17 @@ impl Runtime {
             registry,
             ctx,
             commit: "unknown".into(),
+            limits: Limits::default(),
+            guard,
         }
+    }
+    /// Bounds every later run (and every [`Session`] line) by `limits`.
+    pub fn set_limits(&mut self, limits: Limits) {
+        self.limits = limits;
+    }
+    /// The bounds in force.
+    pub fn limits(&self) -> Limits {
+        self.limits
     }
     /// Sets the git commit recorded in provenance (the CLI passes its build's commit).
     pub fn with_commit(mut self, commit: impl Into<String>) -> Self {
@@ -339,6 +455,7 @@ impl Runtime {
         let t0 = Instant::now();
         let mut params = Map::new();
         let mut prov = Provenance::new(env!("CARGO_PKG_VERSION"), &self.commit);
+        prov.script.sets = sets.iter().map(|(k, v)| format!("{k}={v}")).collect();
         prov.set_script(path, src);
         for (k, v) in sets {
             let val = parse_set_value(v);
@@ -353,10 +470,7 @@ impl Runtime {
         }
         scope.push_constant("params", params);
         tracing::info!(script = name, "running");
-        let value = self
-            .engine
-            .eval_ast_with_scope::<Dynamic>(&mut scope, &ast)
-            .map_err(|e| ScriptError::from_rhai(name, *e))?;
+        let value = self.eval_bounded(name, &mut scope, &ast, job)?;
         let seconds = t0.elapsed().as_secs_f64();
         let mut provenance = self.ctx.provenance().clone();
         provenance.timing("total", seconds);
@@ -365,6 +479,141 @@ impl Runtime {
             provenance,
             seconds,
         })
+    }
+}
+
+impl Runtime {
+    /// Evaluates `ast` in `scope` under the run's [`Limits`]; an error says which limit
+    /// stopped it ([`ErrorKind::MaxOps`], [`ErrorKind::Timeout`]) before anything else.
+    fn eval_bounded(
+        &self,
+        name: &str,
+        scope: &mut Scope<'static>,
+        ast: &AST,
+        job: &Job,
+    ) -> Result<Dynamic, ScriptError> {
+        let max = self.limits.max_ops.unwrap_or(u64::MAX);
+        self.guard.max_ops.store(max, Ordering::Relaxed);
+        self.guard.hit.store(HIT_NONE, Ordering::SeqCst);
+        let watchdog = Watchdog::start(self.limits.timeout, &self.guard, job);
+        let result = self.engine.eval_ast_with_scope::<Dynamic>(scope, ast);
+        drop(watchdog);
+        let hit = self.guard.hit.load(Ordering::SeqCst);
+        result.map_err(|e| {
+            let mut err = ScriptError::from_rhai(name, *e);
+            match hit {
+                HIT_MAX_OPS => {
+                    err.kind = ErrorKind::MaxOps;
+                    err.message = format!("stopped: more than {max} script operations (--max-ops)");
+                }
+                HIT_TIMEOUT => {
+                    let t = self.limits.timeout.unwrap_or_default().as_secs_f64();
+                    err.kind = ErrorKind::Timeout;
+                    err.message = format!("stopped: the run took longer than {t} s (--timeout)");
+                }
+                _ => {
+                    if job.is_cancelled() && err.kind == ErrorKind::Runtime {
+                        // a primitive noticed the cancellation and returned its error
+                        err.kind = ErrorKind::Cancelled;
+                    }
+                }
+            }
+            err
+        })
+    }
+
+    /// Starts an interactive session (what `qobm repl` runs on): `let` variables and
+    /// `fn` definitions persist from one [`Session::eval`] to the next; `sets` become
+    /// constants as in a run.
+    ///
+    /// ```
+    /// let mut rt = qobm_script::Runtime::new();
+    /// let job = qobm_core::progress::Job::silent();
+    /// let mut s = rt.session("repl", &[("n".into(), "3".into())]);
+    /// s.eval("let g = grid([n, n, n], [1.0, 1.0, 1.0]);", &job).unwrap();
+    /// s.eval("fn twice(x) { 2 * x }", &job).unwrap();
+    /// assert_eq!(s.eval("twice(g.len)", &job).unwrap().as_int().unwrap(), 54);
+    /// let e = s.eval("nope(1)", &job).unwrap_err();
+    /// assert_eq!(e.line, Some(1));
+    /// assert_eq!(s.eval("n", &job).unwrap().as_int().unwrap(), 3, "errors keep the session");
+    /// ```
+    pub fn session(&mut self, name: &str, sets: &[(String, String)]) -> Session<'_> {
+        let mut prov = Provenance::new(env!("CARGO_PKG_VERSION"), &self.commit);
+        prov.tool = "qobm repl".into();
+        let mut params = Map::new();
+        let mut scope = Scope::new();
+        for (k, v) in sets {
+            let val = parse_set_value(v);
+            prov.param(k.clone(), dynamic_to_json(&val));
+            scope.push_constant_dynamic(k.clone(), val.clone());
+            params.insert(k.as_str().into(), val);
+        }
+        scope.push_constant("params", params.clone());
+        self.ctx.reset(Job::silent(), prov, params.clone());
+        Session {
+            rt: self,
+            name: name.to_string(),
+            scope,
+            fns: AST::empty(),
+            params,
+        }
+    }
+}
+
+/// An interactive session on a [`Runtime`] (see [`Runtime::session`]).
+pub struct Session<'a> {
+    rt: &'a mut Runtime,
+    name: String,
+    scope: Scope<'static>,
+    fns: AST,
+    params: Map,
+}
+
+impl std::fmt::Debug for Session<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Session")
+            .field("name", &self.name)
+            .field("variables", &self.scope.len())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Session<'_> {
+    /// Runs one entry (one or more statements) under `job`; returns the value of its last
+    /// expression. After an error the session keeps what the statements before it did.
+    pub fn eval(&mut self, text: &str, job: &Job) -> Result<Dynamic, ScriptError> {
+        let prov = self.rt.ctx.provenance().clone();
+        self.rt.ctx.reset(job.clone(), prov, self.params.clone());
+        let ast = self.rt.compile(&self.name, text)?;
+        let full = self.fns.merge(&ast);
+        let value = self
+            .rt
+            .eval_bounded(&self.name, &mut self.scope, &full, job)?;
+        self.fns = self.fns.merge(&ast.clone_functions_only());
+        Ok(value)
+    }
+    /// The registry of every primitive (for `:help`).
+    pub fn registry(&self) -> &Registry {
+        self.rt.registry()
+    }
+    /// Whether `text` parses as a complete entry; `false` when more input could finish
+    /// it (the script ends early, a string is open, or a bracket is left open), so a
+    /// prompt can ask for another line.
+    pub fn is_complete(&self, text: &str) -> bool {
+        use rhai::{LexError, ParseErrorType as P};
+        let Err(e) = self.rt.engine.compile(text) else {
+            return true;
+        };
+        match *e.0 {
+            P::UnexpectedEOF | P::BadInput(LexError::UnterminatedString) => false,
+            P::MissingToken(..) => {
+                let depth = |open: char, close: char| {
+                    text.matches(open).count() as i64 - text.matches(close).count() as i64
+                };
+                depth('{', '}') <= 0 && depth('(', ')') <= 0 && depth('[', ']') <= 0
+            }
+            _ => true,
+        }
     }
 }
 

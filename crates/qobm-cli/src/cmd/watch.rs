@@ -85,6 +85,9 @@ pub struct Args {
     /// A parameter passed on to the protocol (`qobm run --set`). Repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
+    /// Bounds on each protocol run, passed on to `qobm run` (a run stopped by one fails).
+    #[command(flatten)]
+    pub limits: super::run::LimitArgs,
 }
 
 /// One version of one acquisition, queued or running.
@@ -390,6 +393,7 @@ impl Watch {
         for s in &self.args.sets {
             cmd.arg("--set").arg(s);
         }
+        cmd.args(self.args.limits.to_args());
         cmd.env("RAYON_NUM_THREADS", self.threads.to_string())
             .stdin(Stdio::null())
             .stdout(log.try_clone()?)
