@@ -41,7 +41,10 @@ fn max_ops_stops_an_endless_loop_at_the_bound() {
         let o = qobm(&["run", &s, "--max-ops", &n.to_string()]);
         assert_eq!(code(&o), 124, "{}", stderr(&o));
         assert!(stderr(&o).contains("--max-ops"), "{}", stderr(&o));
-        assert!(stderr(&o).contains(&format!("{s}:")), "names the script line");
+        assert!(
+            stderr(&o).contains(&format!("{s}:")),
+            "names the script line"
+        );
         last_count(&stdout(&o))
     };
     let (a, b) = (run(200_000), run(400_000));
@@ -49,7 +52,11 @@ fn max_ops_stops_an_endless_loop_at_the_bound() {
     // twice the operations, twice the iterations: the bound is what stopped it
     let ratio = b as f64 / a as f64;
     assert!((1.8..2.2).contains(&ratio), "{a} then {b} iterations");
-    assert_eq!(code(&qobm(&["run", &s, "--max-ops", "0"])), 2, "0 is a usage error");
+    assert_eq!(
+        code(&qobm(&["run", &s, "--max-ops", "0"])),
+        2,
+        "0 is a usage error"
+    );
 }
 
 fn elapsed_of(args: &[&str]) -> (std::process::Output, Duration) {
@@ -73,11 +80,25 @@ fn timeout_stops_a_loop_and_a_long_primitive_within_a_second() {
 
     let long = script(tmp.path(), "long.rhai", LONG);
     let out = tmp.path().display().to_string();
-    let (o, t) = elapsed_of(&["run", &long, "--set", &format!("OUT={out}"), "--timeout", "1"]);
+    let (o, t) = elapsed_of(&[
+        "run",
+        &long,
+        "--set",
+        &format!("OUT={out}"),
+        "--timeout",
+        "1",
+    ]);
     assert_eq!(code(&o), 124, "{}", stderr(&o));
-    assert!(t < Duration::from_secs(2), "primitive cancelled after {t:?}");
+    assert!(
+        t < Duration::from_secs(2),
+        "primitive cancelled after {t:?}"
+    );
     assert!(stdout(&o).contains("started") && !stdout(&o).contains("finished"));
-    assert!(stderr(&o).contains("long.rhai:5:"), "the otf3d line: {}", stderr(&o));
+    assert!(
+        stderr(&o).contains("long.rhai:5:"),
+        "the otf3d line: {}",
+        stderr(&o)
+    );
     assert!(!tmp.path().join("never.tif").exists());
 }
 
@@ -115,7 +136,11 @@ fn sigint_and_sigterm_cancel_a_running_primitive_with_exit_130() {
         std::thread::sleep(Duration::from_millis(200)); // inside otf3d by now
         signal(&child, sig);
         let o = child.wait_with_output().unwrap();
-        assert!(t0.elapsed() < Duration::from_secs(3), "{sig}: {:?}", t0.elapsed());
+        assert!(
+            t0.elapsed() < Duration::from_secs(3),
+            "{sig}: {:?}",
+            t0.elapsed()
+        );
         assert_eq!(o.status.code(), Some(130), "{sig}: {}", stderr(&o));
         assert!(stderr(&o).contains("cancelled"), "{}", stderr(&o));
     }

@@ -2,9 +2,11 @@
 //! `provenance.json` format (`qobm-provenance/1`), written by the reconstruction pipeline
 //! ([`crate::pipeline::write_outputs`]) and by scripts (qobm-script re-exports this module).
 //!
-//! A record holds the tool, qobm version and commit, the script (if any), parameters,
-//! input and output files with their SHA-256 and size, seeds, timings, the thread count,
-//! and tool-specific fields ([`Provenance::extra`], written at the top level).
+//! A record holds the tool, qobm version and commit, the command line and working
+//! folder of the process, the script (if any, with its `--set` arguments as given),
+//! parameters, input and output files with their SHA-256 and size, seeds, timings, the
+//! thread count, and tool-specific fields ([`Provenance::extra`], written at the top
+//! level). [`Provenance::read`] loads one back (what `qobm reproduce` does).
 //!
 //! ```
 //! let mut p = qobm_recon::provenance::Provenance::new("0.1.0", "abc1234");
@@ -21,7 +23,7 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use crate::{ReconError, Result};
@@ -53,7 +55,7 @@ pub fn sha256_file(path: &Path) -> std::io::Result<(String, u64)> {
 }
 
 /// The script that ran.
-#[derive(Debug, Clone, Default, Serialize)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct ScriptRecord {
     /// Path as given on the command line, if from a file.
     pub path: Option<PathBuf>,
@@ -61,10 +63,13 @@ pub struct ScriptRecord {
     pub sha256: String,
     /// Full text.
     pub text: String,
+    /// The `--set` arguments, `key=value` exactly as given, in order.
+    #[serde(default)]
+    pub sets: Vec<String>,
 }
 
 /// One file read or written.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FileRecord {
     /// Path as the script named it.
     pub path: PathBuf,
@@ -75,7 +80,7 @@ pub struct FileRecord {
 }
 
 /// One timed step.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Timing {
     /// Step name (usually the primitive).
     pub name: String,
@@ -83,10 +88,18 @@ pub struct Timing {
     pub seconds: f64,
 }
 
+/// The format tag of every record.
+pub const FORMAT: &str = "qobm-provenance/1";
+
+fn format_tag() -> &'static str {
+    FORMAT
+}
+
 /// The provenance record of one run.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Provenance {
-    /// Always `qobm-provenance/1`.
+    /// Always `qobm-provenance/1` ([`Provenance::read`] checks it).
+    #[serde(skip_deserializing, default = "format_tag")]
     pub format: &'static str,
     /// What wrote the record (`qobm run`, `qobm reconstruct`, ...).
     pub tool: String,
@@ -96,6 +109,13 @@ pub struct Provenance {
     pub qobm_commit: String,
     /// Seconds since the Unix epoch when the record was started.
     pub started_unix_s: f64,
+    /// The process's command line (`qobm reconstruct ACQ --out DIR ...`), as given.
+    #[serde(default)]
+    pub command: Vec<String>,
+    /// The process's working folder: relative paths in `command`, `inputs` and
+    /// `outputs` are relative to it.
+    #[serde(default)]
+    pub cwd: Option<PathBuf>,
     /// The script.
     pub script: ScriptRecord,
     /// Parameters: `--set` values and whatever primitives record.
@@ -109,6 +129,7 @@ pub struct Provenance {
     /// Timings, in order.
     pub timings: Vec<Timing>,
     /// Rayon worker threads.
+    #[serde(default)]
     pub threads: usize,
     /// Tool-specific fields (e.g. the reconstruction's α, source, warnings), written at the
     /// top level of the JSON object beside the common ones.
@@ -128,6 +149,10 @@ impl Provenance {
                 .duration_since(UNIX_EPOCH)
                 .map(|d| d.as_secs_f64())
                 .unwrap_or(0.0),
+            command: std::env::args_os()
+                .map(|a| a.to_string_lossy().into_owned())
+                .collect(),
+            cwd: std::env::current_dir().ok(),
             script: ScriptRecord::default(),
             parameters: BTreeMap::new(),
             inputs: Vec::new(),
@@ -141,12 +166,14 @@ impl Provenance {
     /// Records a tool-specific field (replaces an earlier value of the same name; a name
     /// of a common field is kept apart by prefixing `extra.`).
     pub fn extra(&mut self, name: impl Into<String>, value: serde_json::Value) {
-        const COMMON: [&str; 12] = [
+        const COMMON: [&str; 14] = [
             "format",
             "tool",
             "qobm_version",
             "qobm_commit",
             "started_unix_s",
+            "command",
+            "cwd",
             "script",
             "parameters",
             "inputs",
@@ -161,12 +188,13 @@ impl Provenance {
         }
         self.extra.insert(name, value);
     }
-    /// Records the script text (and hashes it).
+    /// Records the script text (and hashes it); its `--set` arguments stay as they were.
     pub fn set_script(&mut self, path: Option<&Path>, text: &str) {
         self.script = ScriptRecord {
             path: path.map(Path::to_path_buf),
             sha256: sha256_hex(text.as_bytes()),
             text: text.to_string(),
+            sets: std::mem::take(&mut self.script.sets),
         };
     }
     /// Records a parameter (replaces an earlier value of the same name).
@@ -214,6 +242,35 @@ impl Provenance {
     /// The record as JSON.
     pub fn to_json(&self) -> serde_json::Value {
         serde_json::to_value(self).unwrap_or(serde_json::Value::Null)
+    }
+    /// Reads a record written by [`Provenance::write`]; an error names the file and
+    /// what is wrong (not JSON, another format, a field of the wrong type).
+    ///
+    /// ```
+    /// let path = std::env::temp_dir().join(format!("qobm-doc-{}.json", std::process::id()));
+    /// let mut p = qobm_recon::provenance::Provenance::new("0.1.0", "abc1234");
+    /// p.set_script(None, "print(1);");
+    /// p.write(&path).unwrap();
+    /// let back = qobm_recon::provenance::Provenance::read(&path).unwrap();
+    /// assert_eq!(back.script.text, "print(1);");
+    /// std::fs::write(&path, r#"{"format": "other/2"}"#).unwrap();
+    /// assert!(qobm_recon::provenance::Provenance::read(&path).is_err());
+    /// std::fs::remove_file(&path).unwrap();
+    /// ```
+    pub fn read(path: &Path) -> Result<Provenance> {
+        let bad = |reason: String| ReconError::invalid("provenance", path.display(), reason);
+        let text = std::fs::read_to_string(path).map_err(|source| qobm_core::CoreError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
+        match v.get("format").and_then(|f| f.as_str()) {
+            Some(FORMAT) => {}
+            Some(f) => return Err(bad(format!("field `format` is {f:?}, not {FORMAT:?}"))),
+            None => return Err(bad(format!("no field `format` (expected {FORMAT:?})"))),
+        }
+        serde_json::from_value(v).map_err(|e| bad(e.to_string()))
     }
     /// Writes pretty JSON atomically (`qobm_core::atomic`), creating the parent folder.
     pub fn write(&self, path: &Path) -> Result<()> {

@@ -17,7 +17,8 @@
 //!    and the dispatch.
 //!
 //! Exit codes are the binary's, not the subcommand's: `Ok` → 0, `Err` → 1 (printed with
-//! its cause chain), usage errors → 2 (clap).
+//! its cause chain), usage errors → 2 (clap), an error from a `--timeout`/`--max-ops`
+//! limit → 124, an error after Ctrl-C or SIGTERM → 130 (see `main.rs`).
 
 pub mod bench_tikhonov;
 pub mod spec_args;
@@ -68,4 +69,8 @@ subcommands! {
     Watch => watch,
     /// Acquire a through-focus stack on a rig (sim, serial devices, folder camera) by a plan
     Acquire => acquire,
+    /// Re-run a recorded run (provenance.json) after checking its inputs; compare every output
+    Reproduce => reproduce,
+    /// Interactive prompt on the script engine (:help NAME shows a primitive, :quit leaves)
+    Repl => repl,
 }
