@@ -28,8 +28,8 @@ print("finished");
 fn last_count(stdout: &str) -> u64 {
     stdout
         .lines()
-        .filter_map(|l| l.trim().parse().ok())
-        .last()
+        .rev()
+        .find_map(|l| l.trim().parse().ok())
         .unwrap_or(0)
 }
 

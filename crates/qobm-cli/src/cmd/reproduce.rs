@@ -136,17 +136,17 @@ fn check_inputs(rec: &Provenance, r: &Resolver) -> anyhow::Result<()> {
             eprintln!("input {b}");
         }
         bail!(
-            "{} of {} recorded input file(s) missing or changed: not re-running ({})",
+            "{} of {} recorded input file(s) missing or changed (listed above): not re-running",
             bad.len(),
-            rec.inputs.len(),
-            bad.join("; ")
+            rec.inputs.len()
         );
     }
     Ok(())
 }
 
 /// Compares files against the record: `locate` maps a recorded output to the file to
-/// hash; `missing` says whether a missing file is a difference.
+/// hash; `missing_is_difference` says whether a missing file is a difference (or only a
+/// warning).
 fn compare(
     outputs: &[FileRecord],
     locate: impl Fn(&FileRecord) -> PathBuf,
