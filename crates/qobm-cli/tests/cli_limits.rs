@@ -1,6 +1,6 @@
 //! Unattended runs are bounded: `qobm run --max-ops N` stops an endless loop after N
 //! operations, `--timeout SECONDS` stops a loop and a long primitive (the reference
-//! otf3d, which takes tens of seconds at this size) within a second of the limit — both
+//! otf3d on a large lateral grid) within a second of the limit — both
 //! exit 124. SIGINT and SIGTERM cancel a running primitive: exit 130, nothing written
 //! under the output's final name. `qobm watch` passes the limits on to its runs.
 
@@ -14,8 +14,8 @@ use std::time::{Duration, Instant};
 /// An endless loop printing its counter every 1000 iterations.
 const SPIN: &str = "let i = 0;\nloop {\n  i += 1;\n  if i % 1000 == 0 { print(i); }\n}\n";
 
-/// The reference 3D OTF on a 8×384×384 grid (≈ 15 s on one core; cancelled long before),
-/// then a save that must never happen.
+/// The reference 3D OTF on a 8×384×384 grid (many seconds: far longer than the limits
+/// and signal delays below), then a save that must never happen.
 const LONG: &str = r#"let g = grid([8, 384, 384], [0.2, 0.1, 0.1]);
 let o = optics(#{ wavelength_um: 0.72, n0: 1.40, na: 0.7 });
 let s = source_lobe(g, o, #{ centre_na: 0.4, width_na: 0.3 });
