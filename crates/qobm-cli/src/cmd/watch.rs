@@ -123,6 +123,9 @@ pub struct Args {
     /// `--import-arg=--optics=lab.toml`). Repeatable.
     #[arg(long = "import-arg", value_name = "ARG", allow_hyphen_values = true, requires = "import")]
     pub import_args: Vec<String>,
+    /// Bounds on each protocol run, passed on to `qobm run` (a run stopped by one fails).
+    #[command(flatten)]
+    pub limits: super::run::LimitArgs,
 }
 
 /// One version of one acquisition, queued or running.
@@ -472,6 +475,7 @@ impl Watch {
         for s in &self.args.sets {
             cmd.arg("--set").arg(s);
         }
+        cmd.args(self.args.limits.to_args());
         Ok(cmd.spawn()?)
     }
 
