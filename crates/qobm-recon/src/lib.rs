@@ -36,6 +36,7 @@
 
 #![warn(missing_docs)]
 
+pub mod azimuth;
 mod error;
 pub mod metrics;
 pub mod pipeline;

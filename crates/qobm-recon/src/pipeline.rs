@@ -48,6 +48,32 @@ impl std::str::FromStr for Method {
     }
 }
 
+/// Which azimuth the pair OTFs are built with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
+pub enum AzimuthSource {
+    /// The manifest's `azimuth_deg` (the estimate is still computed and a disagreement
+    /// beyond [`crate::azimuth::AZIMUTH_WARN_DEG`] is warned about).
+    #[default]
+    Manifest,
+    /// The azimuth estimated from each pair's data ([`crate::azimuth::estimate_azimuth`]).
+    Estimate,
+}
+
+/// The azimuth of one opposed pair: the manifest's, the estimate and the one used (°).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PairAzimuth {
+    /// LED names `a`, `b` of the pair (d = (a − b)/(a + b)).
+    pub leds: (String, String),
+    /// The manifest's azimuth of LED `a` (degrees).
+    pub manifest_deg: f64,
+    /// The estimate from the data (`None` when the estimate failed; the reason is in the
+    /// warnings).
+    pub estimate: Option<crate::azimuth::AzimuthEstimate>,
+    /// The azimuth the OTF was built with (degrees).
+    pub used_deg: f64,
+}
+
 /// Options of [`reconstruct`].
 #[derive(Debug, Clone)]
 pub struct ReconOptions {
@@ -77,6 +103,8 @@ pub struct ReconOptions {
     /// and −44.5 / −56.5 / −57.3 % (reflect) against −7.9 / −0.3 / −1.0 % without
     /// (BENCHMARKS "z padding").
     pub otf_pad_z: Option<usize>,
+    /// Azimuth of the pair OTFs: the manifest's (default) or the estimate from the data.
+    pub azimuth: AzimuthSource,
 }
 
 impl Default for ReconOptions {
@@ -90,6 +118,7 @@ impl Default for ReconOptions {
             flat: None,
             cache: OtfCache::from_env(),
             otf_pad_z: Some(0),
+            azimuth: AzimuthSource::Manifest,
         }
     }
 }
@@ -113,6 +142,8 @@ pub struct Reconstruction {
     pub timings: Vec<(String, f64)>,
     /// Where the source came from.
     pub source: String,
+    /// Each pair's manifest, estimated and used azimuth.
+    pub azimuths: Vec<PairAzimuth>,
     /// Optics of the acquisition.
     pub optics: Optics,
 }
@@ -253,6 +284,7 @@ pub fn reconstruct_with(
         );
     }
     let mut diffs = Vec::new();
+    let mut azimuths = Vec::new();
     for &(i, j) in &pairs {
         let mut a = acq.load_led(i)?;
         let mut b = acq.load_led(j)?;
@@ -280,7 +312,14 @@ pub fn reconstruct_with(
                 acq.leds[i].name, acq.leds[j].name
             ));
         }
-        diffs.push((acq.leds[i].azimuth_deg, d));
+        let (manifest_deg, pair_names) = (
+            acq.leds[i].azimuth_deg,
+            (acq.leds[i].name.clone(), acq.leds[j].name.clone()),
+        );
+        let pa = pair_azimuth(&a, &b, &d, manifest_deg, pair_names, &optics, opts, job)?;
+        warnings.extend(pa.1);
+        diffs.push((pa.0.used_deg, d));
+        azimuths.push(pa.0);
     }
     let grid = *diffs[0].1.grid();
     lap("load+subtract", &mut t);
@@ -389,8 +428,67 @@ pub fn reconstruct_with(
         warnings,
         timings,
         source: source_desc,
+        azimuths,
         optics,
     })
+}
+
+/// Estimates one pair's azimuth, compares it with the manifest's and picks the one
+/// `opts.azimuth` asks for; returns it with the warnings. A failed estimate is a warning
+/// with the manifest's azimuth, or the error itself when the estimate was asked for.
+#[allow(clippy::too_many_arguments)]
+fn pair_azimuth(
+    a: &Volume<f32>,
+    b: &Volume<f32>,
+    d: &Volume<f32>,
+    manifest_deg: f64,
+    leds: (String, String),
+    optics: &Optics,
+    opts: &ReconOptions,
+    job: &Job,
+) -> Result<(PairAzimuth, Vec<String>)> {
+    use crate::azimuth::{estimate_azimuth, pair_sum, wrap_deg, AzimuthOptions, AZIMUTH_WARN_DEG};
+    let mut warnings = Vec::new();
+    let pair = format!("{}-{}", leds.0, leds.1);
+    let est = pair_sum(a, b)
+        .and_then(|s| estimate_azimuth(d, Some(&s), &AzimuthOptions::for_optics(optics), job));
+    let est = match est {
+        Ok(e) => Some(e),
+        Err(e) if e.is_cancelled() || opts.azimuth == AzimuthSource::Estimate => return Err(e),
+        Err(e) => {
+            warnings.push(format!(
+                "pair {pair}: no azimuth estimate ({e}); using the manifest's"
+            ));
+            None
+        }
+    };
+    if let Some(e) = &est {
+        let diff = wrap_deg(e.azimuth_deg - manifest_deg);
+        tracing::info!(pair = %pair, manifest_deg, estimate_deg = e.azimuth_deg, sigma_deg = e.sigma_deg, "pair azimuth");
+        if diff.abs() > AZIMUTH_WARN_DEG {
+            let w = format!(
+                "pair {pair}: manifest azimuth {manifest_deg:.1}° differs from the estimate {:.1}° ± {:.1}° by {diff:+.1}° (> {AZIMUTH_WARN_DEG}°){}",
+                e.azimuth_deg,
+                e.sigma_deg,
+                if opts.azimuth == AzimuthSource::Estimate { "; using the estimate" } else { "; --azimuth estimate would use it" }
+            );
+            tracing::warn!("{w}");
+            warnings.push(w);
+        }
+    }
+    let used_deg = match (&est, opts.azimuth) {
+        (Some(e), AzimuthSource::Estimate) => e.azimuth_deg,
+        _ => manifest_deg,
+    };
+    Ok((
+        PairAzimuth {
+            leds,
+            manifest_deg,
+            estimate: est,
+            used_deg,
+        },
+        warnings,
+    ))
 }
 
 /// Writes `dn.tif`, `ri.tif`, previews (`*_ortho.png`, `dn_mip.png`, `dn_fourier.png`),
@@ -490,6 +588,20 @@ pub fn write_outputs(
         serde_json::json!({"shape_zyx": rec.dn.shape(), "voxel_um_zyx": rec.dn.grid().voxel_um()}),
     );
     prov.extra("warnings", serde_json::json!(rec.warnings));
+    prov.extra(
+        "azimuths",
+        serde_json::json!(rec
+            .azimuths
+            .iter()
+            .map(|p| serde_json::json!({
+                "leds": [p.leds.0, p.leds.1],
+                "manifest_deg": p.manifest_deg,
+                "estimate_deg": p.estimate.as_ref().map(|e| e.azimuth_deg),
+                "sigma_deg": p.estimate.as_ref().map(|e| e.sigma_deg),
+                "used_deg": p.used_deg,
+            }))
+            .collect::<Vec<_>>()),
+    );
     prov.extra(
         "profiles",
         serde_json::json!({
