@@ -4,8 +4,9 @@ use std::path::Path;
 
 use qobm_core::fft::PadMode;
 use qobm_core::Optics;
+use qobm_recon::azimuth::{AzimuthOptions, BAND_NA_FACTOR};
 use qobm_recon::pipeline::{
-    reconstruct_with, write_outputs, Method, ModelSourceError, ReconOptions,
+    reconstruct_with, write_outputs, AzimuthSource, Method, ModelSourceError, ReconOptions,
 };
 use qobm_recon::TikhonovPlan;
 use qobm_recon::{Alpha, Quantity, SubtractMode, SubtractOptions, TvOptions};
@@ -93,6 +94,16 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         qobm_recon::effective_slice_um(&views, first.grid.voxel_um()[0]).map_err(|e| rust_err(&e))
     });
 
+    let spec = reg.add(estimate_azimuth_spec());
+    let (s, c) = (spec.clone(), ctx.clone());
+    engine.register_fn("estimate_azimuth", move |a: Vol, b: Vol, m: Map| {
+        estimate_azimuth(&s, &c, &a, &b, Some(m))
+    });
+    let (s, c) = (spec, ctx.clone());
+    engine.register_fn("estimate_azimuth", move |a: Vol, b: Vol| {
+        estimate_azimuth(&s, &c, &a, &b, None)
+    });
+
     let spec = reg.add(reconstruct_spec());
     let (s, c) = (spec.clone(), ctx.clone());
     engine.register_fn(
@@ -115,6 +126,63 @@ fn subtract(spec: &PrimitiveSpec, a: &Vol, b: &Vol, m: Option<Map>) -> RhaiResul
         threshold: o.f64("threshold")? as f32,
     };
     qobm_recon::subtract(a, b, &opts).map_err(|e| rust_err(&e))
+}
+
+/// The declaration of `estimate_azimuth`.
+fn estimate_azimuth_spec() -> PrimitiveSpec {
+    let d = AzimuthOptions::default();
+    PrimitiveSpec::new(
+        "estimate_azimuth",
+        "estimate_azimuth(a: Volume, b: Volume, opts?: Map) -> Map",
+        "illumination azimuth (°, the manifest's azimuth_deg convention) of the opposed pair (a, b) from the spectrum of (a − b)/(a + b), with its uncertainty: #{ azimuth_deg, sigma_deg, axis_deg, sigma_fit_deg, sigma_bands_deg, sign_skewness, modulation, band_cpum }",
+    )
+    .option(OptionSpec::new("offset_adu", OptType::Float, "camera offset subtracted from a and b first").default(0.0).unit("ADU"))
+    .option(OptionSpec::new("na", OptType::Float, "detection NA: caps the band at 1.2·NA/λ0 (the default: 0.9 × Nyquist)").gt(0.0))
+    .option(OptionSpec::new("wavelength_um", OptType::Float, "vacuum wavelength (with na)").default(0.72).unit("µm").gt(0.0))
+    .option(OptionSpec::new("q_min_cpum", OptType::Float, "lowest lateral frequency used (default 3 grid steps)").unit("cycles/µm").min(0.0))
+    .option(OptionSpec::new("q_max_cpum", OptType::Float, "highest lateral frequency used").unit("cycles/µm").gt(0.0).conflicts_with("na"))
+    .option(OptionSpec::new("bands", OptType::Int, "annular frequency bands fitted separately (their scatter enters sigma_deg)").default(d.bands as i64).min(2.0))
+    .option(OptionSpec::new("window_deg", OptType::Float, "half-width of the angular window fitted around the spectrum's null").default(d.window_deg).unit("°").min(10.0).max(60.0))
+}
+
+fn estimate_azimuth(
+    spec: &PrimitiveSpec,
+    ctx: &Ctx,
+    a: &Vol,
+    b: &Vol,
+    m: Option<Map>,
+) -> RhaiResult<Map> {
+    let o = spec.parse(m)?;
+    let off = o.f64("offset_adu")? as f32;
+    let (a, b) = (a.map(|&v| v - off), b.map(|&v| v - off));
+    let q_max = match o.opt_f64("na") {
+        Some(na) => Some(BAND_NA_FACTOR * na / o.f64("wavelength_um")?),
+        None => o.opt_f64("q_max_cpum"),
+    };
+    let opts = AzimuthOptions {
+        q_min_cpum: o.opt_f64("q_min_cpum"),
+        q_max_cpum: q_max,
+        bands: o.usize("bands")?,
+        window_deg: o.f64("window_deg")?,
+        ..Default::default()
+    };
+    let e = qobm_recon::azimuth::estimate_pair_azimuth(&a, &b, &opts, &ctx.job())
+        .map_err(|e| rust_err(&e))?;
+    let mut r = Map::new();
+    for (k, v) in [
+        ("azimuth_deg", e.azimuth_deg),
+        ("sigma_deg", e.sigma_deg),
+        ("axis_deg", e.axis_deg),
+        ("sigma_fit_deg", e.sigma_fit_deg),
+        ("sigma_bands_deg", e.sigma_bands_deg),
+        ("sign_skewness", e.sign_skewness),
+        ("modulation", e.modulation),
+    ] {
+        r.insert(k.into(), v.into());
+    }
+    let band: Array = e.band_cpum.iter().map(|&v| v.into()).collect();
+    r.insert("band_cpum".into(), band.into());
+    Ok(r)
 }
 
 fn to_ri(spec: &PrimitiveSpec, x: &Vol, m: Map) -> RhaiResult<Vol> {
@@ -158,6 +226,7 @@ opt_enum!(Method { "tikhonov" => Method::Tikhonov, "tv" => Method::Tv, "stack2d"
 opt_enum!(PadMode { "zero" => PadMode::Zero, "reflect" => PadMode::Reflect });
 opt_enum!(SubtractMode { "normalized" => SubtractMode::Normalized, "difference" => SubtractMode::Difference });
 opt_enum!(Quantity { "dn" => Quantity::Dn, "v" => Quantity::V });
+opt_enum!(AzimuthSource { "manifest" => AzimuthSource::Manifest, "estimate" => AzimuthSource::Estimate });
 
 /// The solver options shared by `deconvolve` and `reconstruct` (and `qobm reconstruct`):
 /// method, α, padding and the TV options, with their defaults and ranges.
@@ -238,6 +307,7 @@ pub fn reconstruct_spec() -> PrimitiveSpec {
     .option(OptionSpec::new("pad_z", OptType::Int, "planes added along z against wrap-around (0: the periodic model, measured best)").default(0).min(0.0))
     .option(OptionSpec::new("flat", OptType::Any("Volume"), "flat field dividing every LED frame after the camera offset ([1, ny, nx] or the stacks' shape)"))
     .option(OptionSpec::new("profile_at_um", OptType::Vec3, "point [z, y, x] µm from voxel 0 the Δn line profiles pass through (default: the largest |Δn|)").unit("µm"))
+    .option(OptionSpec::new("azimuth", OptType::choice::<AzimuthSource>(), "pair azimuths of the OTFs: the manifest's, or estimated from each pair's data (estimate_azimuth; a disagreement beyond 5° is warned about either way)").default("manifest"))
 }
 
 /// The α rule of a parsed `alpha` / `alpha_rel` pair (they exclude each other).
@@ -275,6 +345,7 @@ pub fn recon_options(o: &Opts) -> RhaiResult<ReconOptions> {
         tv: tv_options(o)?,
         otf_pad_z: Some(o.usize("pad_z")?),
         flat: o.cast::<Vol>("flat")?,
+        azimuth: o.choice("azimuth")?,
         ..Default::default()
     })
 }
