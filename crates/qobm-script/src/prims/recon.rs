@@ -307,7 +307,7 @@ pub fn reconstruct_spec() -> PrimitiveSpec {
     .option(OptionSpec::new("pad_z", OptType::Int, "planes added along z against wrap-around (0: the periodic model, measured best)").default(0).min(0.0))
     .option(OptionSpec::new("flat", OptType::Any("Volume"), "flat field dividing every LED frame after the camera offset ([1, ny, nx] or the stacks' shape)"))
     .option(OptionSpec::new("profile_at_um", OptType::Vec3, "point [z, y, x] µm from voxel 0 the Δn line profiles pass through (default: the largest |Δn|)").unit("µm"))
-    .option(OptionSpec::new("azimuth", OptType::choice::<AzimuthSource>(), "pair azimuths of the OTFs: the manifest's, or estimated from each pair's data (estimate_azimuth; a disagreement beyond 5° is warned about either way)").default("manifest"))
+    .option(OptionSpec::new("azimuth", OptType::choice::<AzimuthSource>(), "pair azimuths of the OTFs: the manifest's, or estimated from each pair's data (estimate_azimuth; a disagreement beyond 5° (AZIMUTH_WARN_DEG) is warned about either way)").default("manifest"))
 }
 
 /// The α rule of a parsed `alpha` / `alpha_rel` pair (they exclude each other).
