@@ -393,6 +393,18 @@ pub fn reconstruct_with(
     })
 }
 
+/// The voxel `[z, y, x]` of largest |x| (the first in memory order on ties): where
+/// [`write_outputs`]' line profiles pass when no point is given.
+pub fn largest_abs_voxel(x: ArrayView3<f32>) -> [usize; 3] {
+    let (mut best, mut at) = (-1f32, [0usize; 3]);
+    for ((iz, iy, ix), v) in x.indexed_iter() {
+        if v.abs() > best {
+            (best, at) = (v.abs(), [iz, iy, ix]);
+        }
+    }
+    at
+}
+
 /// Writes `dn.tif`, `ri.tif`, previews (`*_ortho.png`, `dn_mip.png`, `dn_fourier.png`),
 /// `entropy.csv`, Δn line profiles along x and z (`profile_x.csv/.png`, `profile_z.csv/.png`)
 /// through `profile_at_um` (`[z, y, x]` µm; `None` = the voxel of largest |Δn|) and
@@ -417,15 +429,7 @@ pub fn write_outputs(
     // the profile point first: a bad one fails before anything is written
     let at = match profile_at_um {
         Some(p) => p,
-        None => {
-            let (mut best, mut at) = (-1f32, [0usize; 3]);
-            for ((iz, iy, ix), v) in rec.dn.view().indexed_iter() {
-                if v.abs() > best {
-                    (best, at) = (v.abs(), [iz, iy, ix]);
-                }
-            }
-            rec.dn.grid().voxel_um_at(at)
-        }
+        None => rec.dn.grid().voxel_um_at(largest_abs_voxel(rec.dn.view())),
     };
     let lp = crate::metrics::line_profiles(rec.dn.view(), rec.dn.grid(), at)?;
     let lp_um = rec.dn.grid().voxel_um_at(lp.voxel);

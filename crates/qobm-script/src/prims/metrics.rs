@@ -156,4 +156,16 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, _ctx: &Ctx) {
     engine.register_fn("entropy", |x: Vol| -> Array {
         floats(&metrics::entropy_per_plane(x.view(), 256))
     });
+
+    reg.add(PrimitiveSpec::new(
+        "argmax_um",
+        "argmax_um(x: Volume) -> [float; 3]",
+        "position [z, y, x] µm from voxel 0 of the voxel of largest |x| (the first in [z, y, x] order on ties): where the reconstruction's line profiles pass by default",
+    ));
+    engine.register_fn("argmax_um", |x: Vol| -> Array {
+        floats(
+            &x.grid()
+                .voxel_um_at(qobm_recon::pipeline::largest_abs_voxel(x.view())),
+        )
+    });
 }

@@ -5,12 +5,13 @@ use std::path::Path;
 use qobm_core::fft::PadMode;
 use qobm_core::Optics;
 use qobm_recon::pipeline::{
-    reconstruct_with, write_outputs, Method, ModelSourceError, ReconOptions,
+    acquisition_source, reconstruct_with, write_outputs, Method, ModelSourceError, ReconOptions,
 };
 use qobm_recon::TikhonovPlan;
 use qobm_recon::{Alpha, Quantity, SubtractMode, SubtractOptions, TvOptions};
 use rhai::{Array, Engine, ImmutableString, Map};
 
+use super::acq::AcqRef;
 use super::optics::OtfRef;
 use crate::opt_enum;
 use crate::registry::{
@@ -103,6 +104,31 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     engine.register_fn(
         "reconstruct",
         move |a: ImmutableString, o: ImmutableString| recon(&s, &c, &a, &o, None),
+    );
+
+    reg.add(PrimitiveSpec::new(
+        "acquisition_source",
+        "acquisition_source(acq: Acquisition, grid: Grid) -> Source",
+        "S(u) for azimuth 0 as the reconstruction takes it: [source] file (an error if missing), else mc_source of the manifest's [source] model (tissue + fibre, through the Monte Carlo cache), else the default lobe with a warning",
+    ));
+    let c = ctx.clone();
+    engine.register_fn(
+        "acquisition_source",
+        move |a: AcqRef, g: qobm_core::Grid| -> RhaiResult<qobm_optics::Source> {
+            let job = c.job();
+            let (s, desc) = c
+                .timed("acquisition_source", || {
+                    acquisition_source(&a, &g, Some(&mc_model_source), &job)
+                })
+                .map_err(|e| rust_err(&e))?;
+            if let Some(p) = a.source_path() {
+                if let Err(e) = c.provenance().input_file(&p) {
+                    tracing::warn!("provenance: cannot hash {}: {e}", p.display());
+                }
+            }
+            c.provenance().param("source", desc.into());
+            Ok(s)
+        },
     );
 }
 
@@ -231,7 +257,7 @@ pub fn reconstruct_spec() -> PrimitiveSpec {
         PrimitiveSpec::new(
             "reconstruct",
             "reconstruct(acq_dir: String, out_dir: String, opts?: Map) -> Volume",
-            "acquisition folder → Δn (returned) + dn.tif, ri.tif, previews, entropy.csv, Δn line profiles, provenance.json in out_dir",
+            "acquisition folder → Δn (returned) + dn.tif, ri.tif, previews, entropy.csv, Δn line profiles, provenance.json in out_dir; a convenience for the steps protocols/reconstruct.rhai spells out (read_acquisition, load_stacks, subtract, acquisition_source, otf3d, deconvolve, to_ri, save, preview), same dn.tif bit for bit",
         ),
         "tikhonov (seed Eq. 17), tv (TV-ADMM, Δn ≥ 0) or stack2d (per-plane 2D baseline)",
     )
@@ -321,19 +347,29 @@ fn deconvolve(
     let plan = TikhonovPlan::new(&views, grid.shape(), pad).map_err(|e| rust_err(&e))?;
     let data: Vec<_> = stacks.iter().map(|v| v.view()).collect();
     let job = ctx.job();
-    let x = if method == Method::Tv {
+    let (x, alpha_used) = if method == Method::Tv {
         let opts = TvOptions {
             voxel_um: grid.voxel_um(),
             warm_alpha: alpha,
             ..tv_options(&o)?
         };
-        qobm_recon::tv(&plan, &data, &opts, &job)
-            .map_err(|e| rust_err(&e))?
-            .x
+        let r = qobm_recon::tv(&plan, &data, &opts, &job).map_err(|e| rust_err(&e))?;
+        (r.x, r.warm_alpha)
     } else {
-        plan.solve(&data, alpha, &job).map_err(|e| rust_err(&e))?.0
+        let (x, c) = plan.solve(&data, alpha, &job).map_err(|e| rust_err(&e))?;
+        (x, c.alpha)
     };
-    Vol::new(grid, x).map_err(|e| rust_err(&e))
+    let mut v = Vol::new(grid, x).map_err(|e| rust_err(&e))?;
+    // The metadata the pipeline gives its Δn (pipeline::reconstruct_with), so a protocol
+    // built from the primitives writes the same dn.tif as `qobm reconstruct`.
+    let quantity = match otfs[0].target {
+        qobm_optics::Target::V => "v",
+        _ => "dn",
+    };
+    v.set_meta("quantity", quantity);
+    v.set_meta("method", format!("{method:?}").to_lowercase());
+    v.set_meta("alpha", alpha_used.to_string());
+    Ok(v)
 }
 
 /// `deconvolve(..., #{ method: "stack2d" })`: every plane with the 2D OTFs (`otf2d`
@@ -370,9 +406,13 @@ fn deconvolve_stack2d(
         .collect();
     let data: Vec<_> = stacks.iter().map(|v| v.view()).collect();
     let k0 = 2.0 * std::f64::consts::PI / wl;
-    let (x, _) = qobm_recon::stack2d(&data, &views, alpha, k0, slice, &ctx.job())
+    let (x, c) = qobm_recon::stack2d(&data, &views, alpha, k0, slice, &ctx.job())
         .map_err(|e| rust_err(&e))?;
-    Vol::new(*stacks[0].grid(), x).map_err(|e| rust_err(&e))
+    let mut v = Vol::new(*stacks[0].grid(), x).map_err(|e| rust_err(&e))?;
+    v.set_meta("quantity", "dn");
+    v.set_meta("method", "stack2d");
+    v.set_meta("alpha", c.alpha.to_string());
+    Ok(v)
 }
 
 fn recon(spec: &PrimitiveSpec, ctx: &Ctx, acq: &str, out: &str, m: Option<Map>) -> RhaiResult<Vol> {
