@@ -1,7 +1,7 @@
 // Cut a region of interest out of a volume and take single planes: the voxel size
 // travels with the data, so every written file keeps its scale in Fiji.
 //
-//   qobm run scripts/crop_and_slice.rhai --set out=out/crop
+//   qobm run examples/scripts/crop_and_slice.rhai --set out=out/crop
 
 let out = param("out", "out/crop");
 

@@ -1,7 +1,7 @@
 // fft followed by ifft gives the volume back: check the round-trip error of the 3D FFT
 // engine on a non-power-of-two grid and fail loudly if it exceeds the f32 bound.
 //
-//   qobm run scripts/fft_roundtrip.rhai --set out=/tmp/fft
+//   qobm run examples/scripts/fft_roundtrip.rhai --set out=/tmp/fft
 //
 // Writes `out/spectrum.tif` (2 channels: real, imaginary, FFT order) and a Fourier preview.
 

@@ -1,7 +1,7 @@
 // A weak bead through the first-Born forward model of two opposed LED pairs, then back:
 // the seed's Eq. 17 (Tikhonov, α by GCV) and the exact RI conversion.
 //
-//   qobm run scripts/forward_and_invert.rhai --set out=out/forward_and_invert
+//   qobm run examples/scripts/forward_and_invert.rhai --set out=out/forward_and_invert
 
 let out = param("out", "out/forward_and_invert");
 let g = grid([32, 96, 96], [0.4, 0.12, 0.12]);                  // [z, y, x], µm

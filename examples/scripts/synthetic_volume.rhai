@@ -1,7 +1,7 @@
 // Build a synthetic volume (a bead on a 32x64x64 grid), write it as a Fiji-ready TIFF
 // stack plus PNG previews, and record what was done.
 //
-//   qobm run scripts/synthetic_volume.rhai --set out=out/synthetic --set radius_um=2.0
+//   qobm run examples/scripts/synthetic_volume.rhai --set out=out/synthetic --set radius_um=2.0
 //
 // Outputs in `out` (default "out/synthetic"): bead.tif, bead_u16.tif, ortho.png,
 // mip.png, fourier.png, provenance.json.

@@ -1,4 +1,4 @@
-//! Every example script in `scripts/` runs through the built binary and writes into the
+//! Every example script in `examples/scripts/` runs through the built binary and writes into the
 //! folder given by `--set out=DIR` (CI runs this, so a broken example fails CI).
 
 mod common;
@@ -6,7 +6,7 @@ use common::*;
 
 #[test]
 fn every_script_in_scripts_runs_and_writes_into_out() {
-    let dir = common::repo_root().join("scripts");
+    let dir = common::repo_root().join("examples/scripts");
     let mut scripts: Vec<_> = std::fs::read_dir(&dir)
         .unwrap()
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -42,7 +42,7 @@ fn every_script_in_scripts_runs_and_writes_into_out() {
 #[test]
 fn synthetic_volume_writes_tiff_previews_and_provenance() {
     let tmp = tempfile::tempdir().unwrap();
-    let s = common::repo_root().join("scripts/synthetic_volume.rhai");
+    let s = common::repo_root().join("examples/scripts/synthetic_volume.rhai");
     let out = tmp.path().join("syn");
     let o = qobm(&[
         "-q",
