@@ -966,3 +966,203 @@ fn axis_formatter(scale: Scale, (a, b): (f64, f64), max: usize) -> impl Fn(&f64)
         }
     }
 }
+
+/// One image of an [`image_grid`]: samples `[row, column]` and the physical size of one
+/// sample `(height, width)` (µm, or any unit shared by the row), so that panels are drawn
+/// aspect-true.
+#[derive(Debug, Clone)]
+pub struct ImagePanel<'a> {
+    /// The samples, `[row, column]` (row 0 at the top).
+    pub image: ndarray::ArrayView2<'a, f32>,
+    /// Size of one sample, `(height, width)`.
+    pub sample: (f64, f64),
+}
+
+/// Where the parts of an [`image_grid`] went.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GridFigure {
+    /// Image size (width, height) in pixels.
+    pub size: (u32, u32),
+    /// `panels[row][column]`: where each image went.
+    pub panels: Vec<Vec<PixelRect>>,
+    /// Grey window `(black, white)` of each column (its panels' finite min and max).
+    pub windows: Vec<(f32, f32)>,
+}
+
+/// Width in pixels of one [`image_grid`] column.
+pub const GRID_PANEL_W: u32 = 220;
+
+/// A multi-panel figure (the seed's Fig. 2a–b layout): `panels[row][column]` as grey
+/// images, one grey window per column (its panels' finite min..max, printed under the column
+/// title), column titles on top, row titles on the left; every panel [`GRID_PANEL_W`] pixels
+/// wide, its height from its aspect. Nearest-sample rendering (each sample a block of
+/// pixels). Errors if the rows are ragged or a panel is empty.
+pub fn image_grid(
+    path: &Path,
+    columns: &[&str],
+    rows: &[&str],
+    panels: &[Vec<ImagePanel<'_>>],
+) -> Result<GridFigure> {
+    let nc = columns.len();
+    if panels.len() != rows.len() || panels.iter().any(|r| r.len() != nc) || nc == 0 {
+        return Err(CoreError::invalid(
+            "panels",
+            format!("{} rows", panels.len()),
+            format!(
+                "need {} rows of {nc} panels (one per column title)",
+                rows.len()
+            ),
+        ));
+    }
+    if let Some(p) = panels.iter().flatten().find(|p| p.image.is_empty()) {
+        return Err(CoreError::invalid(
+            "panels",
+            format!("{:?}", p.image.dim()),
+            "a panel has no samples",
+        ));
+    }
+    let windows: Vec<(f32, f32)> = (0..nc)
+        .map(|c| {
+            let (lo, hi) = panels
+                .iter()
+                .flat_map(|r| r[c].image.iter())
+                .filter(|v| v.is_finite())
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+                    (a.min(v), b.max(v))
+                });
+            if lo.is_finite() && hi > lo {
+                (lo, hi)
+            } else {
+                (lo.min(0.0), lo.max(0.0) + 1.0)
+            }
+        })
+        .collect();
+    // the left margin fits the widest row title
+    let mut left = 24u32;
+    for t in rows {
+        left = left.max(render_text(t, 16)?.0 + 4);
+    }
+    let (top, gap) = (58u32, 8u32);
+    // each row as tall as its tallest panel
+    let heights: Vec<u32> = panels
+        .iter()
+        .map(|r| {
+            r.iter()
+                .map(|p| {
+                    let (h, w) = p.image.dim();
+                    let phys = (h as f64 * p.sample.0) / (w as f64 * p.sample.1);
+                    ((GRID_PANEL_W as f64 * phys).round() as u32).clamp(8, 4 * GRID_PANEL_W)
+                })
+                .max()
+                .unwrap_or(8)
+        })
+        .collect();
+    let width = left + nc as u32 * (GRID_PANEL_W + gap) + gap;
+    let height = top + heights.iter().map(|h| h + gap).sum::<u32>() + gap;
+    let mut c = Canvas::new(width, height, [255; 3]);
+    let mut rects = Vec::with_capacity(rows.len());
+    let mut y = top;
+    for (r, row) in panels.iter().enumerate() {
+        let mut rr = Vec::with_capacity(nc);
+        for (k, p) in row.iter().enumerate() {
+            let (ih, iw) = p.image.dim();
+            let phys = (ih as f64 * p.sample.0) / (iw as f64 * p.sample.1);
+            let h = ((GRID_PANEL_W as f64 * phys).round() as u32).clamp(8, 4 * GRID_PANEL_W);
+            let rect = PixelRect {
+                x: left + k as u32 * (GRID_PANEL_W + gap),
+                y,
+                w: GRID_PANEL_W,
+                h,
+            };
+            let (lo, hi) = windows[k];
+            c.paint(rect, |ox, oy| {
+                let i = ((oy as usize * ih) / h as usize).min(ih - 1);
+                let j = ((ox as usize * iw) / GRID_PANEL_W as usize).min(iw - 1);
+                let v = p.image[[i, j]];
+                let t = if v.is_finite() {
+                    ((v - lo) / (hi - lo)).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
+                let g = (t * 255.0).round() as u8;
+                [g, g, g]
+            });
+            rr.push(rect);
+        }
+        y += heights[r] + gap;
+        rects.push(rr);
+    }
+    c.draw(|root| {
+        let st = style(16, BLACK, TOP_LEFT);
+        let small = style(12, BLACK, TOP_LEFT);
+        for (k, t) in columns.iter().enumerate() {
+            let x = (left + k as u32 * (GRID_PANEL_W + gap)) as i32;
+            text(root, t, (x, 6), &st)?;
+            let (lo, hi) = windows[k];
+            let w = format!("{:.3e} … {:.3e}", lo, hi);
+            text(root, &w, (x, 30), &small)?;
+        }
+        for (r, t) in rows.iter().enumerate() {
+            text(root, t, (8, rects[r][0].y as i32 + 4), &st)?;
+        }
+        Ok(())
+    })?;
+    c.save(path)?;
+    Ok(GridFigure {
+        size: (width, height),
+        panels: rects,
+        windows,
+    })
+}
+
+#[cfg(test)]
+mod image_grid_tests {
+    use super::*;
+
+    #[test]
+    fn panels_land_where_reported_with_their_column_window() {
+        // column 0: a left-to-right ramp 0..1; column 1: a constant 5 with one bright sample
+        let ramp = ndarray::Array2::from_shape_fn((4, 8), |(_, j)| j as f32 / 7.0);
+        let mut spot = ndarray::Array2::from_elem((4, 8), 5.0f32);
+        spot[[0, 0]] = 6.0;
+        let tall = ndarray::Array2::from_shape_fn((8, 8), |(i, _)| i as f32);
+        let p = |a: &ndarray::Array2<f32>, s| ImagePanel {
+            image: a.view(),
+            sample: s,
+        };
+        let panels = vec![
+            vec![p(&ramp, (1.0, 1.0)), p(&spot, (1.0, 1.0))],
+            vec![p(&tall, (2.0, 1.0)), p(&tall, (2.0, 1.0))],
+        ];
+        let path = std::env::temp_dir().join(format!("qobm-grid-{}.png", std::process::id()));
+        let f = image_grid(&path, &["ramp", "spot"], &["xy", "xz"], &panels).unwrap();
+        let img = image::open(&path).unwrap().to_rgb8();
+        std::fs::remove_file(&path).unwrap();
+        assert_eq!(img.dimensions(), f.size);
+        // aspect: 4 samples of 1 over 8 of 1 → half as tall as wide; 8 of 2 over 8 → 2× as tall
+        assert_eq!(f.panels[0][0].h, GRID_PANEL_W / 2);
+        assert_eq!(f.panels[1][0].h, 2 * GRID_PANEL_W);
+        // per-column windows from the data (row 1 adds 0..7 to both columns)
+        assert_eq!(f.windows[0], (0.0, 7.0));
+        assert_eq!(f.windows[1], (0.0, 7.0));
+        let at = |r: PixelRect, fx: f64, fy: f64| {
+            let (x, y) = (
+                r.x + (fx * r.w as f64) as u32,
+                r.y + (fy * r.h as f64) as u32,
+            );
+            img.get_pixel(x, y)[0]
+        };
+        let r = f.panels[0][0];
+        assert!(
+            at(r, 0.02, 0.5) < at(r, 0.98, 0.5),
+            "the ramp gets brighter to the right"
+        );
+        // the tall panel: row index i → grey i/7·255, top black, bottom white
+        let t = f.panels[1][1];
+        assert_eq!(at(t, 0.5, 0.01), 0);
+        assert_eq!(at(t, 0.5, 0.99), 255);
+        // ragged rows are an error
+        let bad = vec![vec![p(&ramp, (1.0, 1.0))]];
+        assert!(image_grid(&path, &["a", "b"], &["xy"], &bad).is_err());
+    }
+}

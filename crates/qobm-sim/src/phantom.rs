@@ -351,6 +351,15 @@ pub struct TissueParams {
     pub axon_radius_um: (f64, f64),
     /// Δn of a tube (added to the background).
     pub axon_dn: f64,
+    /// Number of cell bodies (ellipsoids flattened along z, each with a nucleus), placed
+    /// after the tubes from the same seed (0: the texture and tubes alone).
+    pub cells: usize,
+    /// Cell body lateral semi-axis range in µm (the axial one is 0.6× it).
+    pub cell_radius_um: (f64, f64),
+    /// Δn of a cell body (added to the background).
+    pub cell_dn: f64,
+    /// Δn a nucleus adds on top of its cell (radius 0.45× the cell's, off-centre).
+    pub nucleus_dn: f64,
     /// RNG seed.
     pub seed: u64,
 }
@@ -363,6 +372,10 @@ impl Default for TissueParams {
             axons: 12,
             axon_radius_um: (0.4, 1.2),
             axon_dn: 0.015,
+            cells: 0,
+            cell_radius_um: (2.0, 3.5),
+            cell_dn: 0.008,
+            nucleus_dn: 0.012,
             seed: 1,
         }
     }
@@ -428,10 +441,26 @@ pub fn tissue(grid: &Grid, p: &TissueParams) -> Volume<f32> {
             p.axon_dn,
         );
     }
+    for _ in 0..p.cells {
+        let r = rng.gen_range(p.cell_radius_um.0..=p.cell_radius_um.1);
+        let c = [0, 1, 2].map(|i| rng.gen_range(0.0..ext[i]));
+        let body = Shape::Ellipsoid {
+            center: c,
+            semi: [0.6 * r, r, r],
+        };
+        add_shape(&mut a, grid, &body, p.cell_dn);
+        let off: f64 = rng.gen_range(0.0..std::f64::consts::TAU);
+        let nc = [
+            c[0],
+            c[1] + 0.25 * r * off.sin(),
+            c[2] + 0.25 * r * off.cos(),
+        ];
+        add_shape(&mut a, grid, &Shape::sphere(nc, 0.45 * r), p.nucleus_dn);
+    }
     let mut v = Volume::new(*grid, a).expect("shape matches grid by construction");
     v.set_meta(
         "phantom",
-        format!("tissue axons={} seed={}", p.axons, p.seed),
+        format!("tissue axons={} cells={} seed={}", p.axons, p.cells, p.seed),
     );
     v
 }
@@ -510,5 +539,40 @@ mod tests {
         assert!((rms - p.background_rms_dn).abs() < 1e-6, "{rms}");
         let c = tissue(&g, &TissueParams { seed: 2, ..p });
         assert_ne!(a.view(), c.view());
+    }
+
+    #[test]
+    fn tissue_cells_add_bodies_and_brighter_nuclei_and_keep_the_tubes() {
+        let g = Grid::new([16, 64, 64], [0.5, 0.2, 0.2]).unwrap();
+        let base = TissueParams {
+            background_rms_dn: 0.0,
+            ..Default::default()
+        };
+        let tubes = tissue(&g, &base);
+        let with = TissueParams {
+            cells: 6,
+            ..base.clone()
+        };
+        let v = tissue(&g, &with);
+        assert_eq!(v.view(), tissue(&g, &with).view(), "seeded");
+        let extra = &v.view() - &tubes.view();
+        // every changed voxel is a body (cell_dn), a nucleus on a body (cell + nucleus
+        // Δn) or a partial-volume edge between: nothing exceeds one body + one nucleus per
+        // overlapping cell, and both levels are present
+        let body = extra
+            .iter()
+            .filter(|&&x| (x as f64 - with.cell_dn).abs() < 1e-6)
+            .count();
+        let nucleus = extra
+            .iter()
+            .filter(|&&x| (x as f64 - with.cell_dn - with.nucleus_dn).abs() < 1e-6)
+            .count();
+        assert!(
+            body > 100 && nucleus > 20,
+            "body {body}, nucleus {nucleus} voxels"
+        );
+        assert!(body > nucleus, "nuclei are smaller than their cells");
+        assert!(extra.iter().all(|&x| x >= 0.0), "cells only add index");
+        assert!(v.meta()["phantom"].contains("cells=6"));
     }
 }

@@ -27,6 +27,7 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     arithmetic(engine, reg, ctx);
     inspection(engine, reg);
     run_params(engine, reg, ctx);
+    figures(engine, reg, ctx);
 }
 
 /// The declaration of `optics`' options (0 < NA < n0) — also the optics flags of `qobm otf`.
@@ -695,4 +696,106 @@ fn run_params(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
                 .map_err(|e| script_err(format!("{}: {e}", p.display())))
         },
     );
+}
+
+/// A script array of single-plane volumes as figure panels (`who` names the caller).
+fn panel_rows(who: &str, panels: Array) -> RhaiResult<Vec<Vec<Vol>>> {
+    panels
+        .into_iter()
+        .enumerate()
+        .map(|(r, row)| {
+            let t = row.type_name();
+            let row = row
+                .into_array()
+                .map_err(|_| script_err(format!("{who}: panels[{r}] is {t}, not an array")))?;
+            row.into_iter()
+                .enumerate()
+                .map(|(c, v)| {
+                    let t = v.type_name();
+                    let v = v.try_cast::<Vol>().ok_or_else(|| {
+                        script_err(format!("{who}: panels[{r}][{c}] is {t}, not a Volume"))
+                    })?;
+                    if v.shape()[0] != 1 {
+                        return Err(script_err(format!(
+                            "{who}: panels[{r}][{c}] has {} planes: give one plane (slice(v, \"z\", k))",
+                            v.shape()[0]
+                        )));
+                    }
+                    Ok(v)
+                })
+                .collect()
+        })
+        .collect()
+}
+
+fn strings(who: &str, what: &str, a: Array) -> RhaiResult<Vec<String>> {
+    a.into_iter()
+        .map(|v| {
+            v.into_immutable_string()
+                .map(|s| s.to_string())
+                .map_err(|t| script_err(format!("{who}: {what} holds a {t}, not a string")))
+        })
+        .collect()
+}
+
+fn figures(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
+    reg.add(PrimitiveSpec::new(
+        "figure_grid",
+        "figure_grid(path: String, columns: [String], rows: [String], panels: [[Volume]])",
+        "Writes a multi-panel PNG (seed Fig. 2a–b layout): panels[row][column] single-plane volumes (slice(...)) as grey images, aspect-true from their voxel size, one grey window per column (printed under its title)",
+    ));
+    let c = ctx.clone();
+    engine.register_fn(
+        "figure_grid",
+        move |path: ImmutableString, cols: Array, rows: Array, panels: Array| -> RhaiResult<()> {
+            let cols = strings("figure_grid", "columns", cols)?;
+            let rows = strings("figure_grid", "rows", rows)?;
+            let vols = panel_rows("figure_grid", panels)?;
+            let grid: Vec<Vec<qobm_core::plot::ImagePanel<'_>>> = vols
+                .iter()
+                .map(|r| {
+                    r.iter()
+                        .map(|v| {
+                            let d = v.grid().voxel_um();
+                            qobm_core::plot::ImagePanel {
+                                image: v.view().index_axis_move(Axis(0), 0),
+                                sample: (d[1], d[2]),
+                            }
+                        })
+                        .collect()
+                })
+                .collect();
+            let p = Path::new(path.as_str());
+            make_parent(p)?;
+            let cr: Vec<&str> = cols.iter().map(String::as_str).collect();
+            let rr: Vec<&str> = rows.iter().map(String::as_str).collect();
+            c.timed("figure_grid", || {
+                qobm_core::plot::image_grid(p, &cr, &rr, &grid)
+            })
+            .map_err(|e| rust_err(&e))?;
+            record_output(&c, p);
+            Ok(())
+        },
+    );
+
+    reg.add(PrimitiveSpec::new(
+        "fftshift",
+        "fftshift(x: Volume) -> Volume",
+        "An FFT-order volume (|fft|, abs(otf_volume(t))) with zero frequency moved to index n/2 on each axis; its voxel becomes the frequency pitch 1/(N·d) (cycles/µm), so slices and figures are aspect-true in frequency",
+    ));
+    engine.register_fn("fftshift", |x: Vol| -> RhaiResult<Vol> {
+        let sh = x.shape();
+        let d = x.grid().voxel_um();
+        let src = x.view();
+        let out = Array3::from_shape_fn((sh[0], sh[1], sh[2]), |(k, j, i)| {
+            // output index n/2 holds frequency 0
+            let f = |o: usize, n: usize| (o + n - n / 2) % n;
+            src[[f(k, sh[0]), f(j, sh[1]), f(i, sh[2])]]
+        });
+        let pitch = [0, 1, 2].map(|a| 1.0 / (sh[a] as f64 * d[a]));
+        let g = Grid::new(sh, pitch).map_err(|e| rust_err(&e))?;
+        let mut v = Vol::new(g, out).map_err(|e| rust_err(&e))?;
+        v.set_meta("axes", "frequency (cycles/µm), zero at n/2");
+        Ok(v)
+    });
 }

@@ -31,7 +31,7 @@ fn floats(v: &[f64]) -> Array {
 }
 
 /// Registers the metrics primitives.
-pub fn register(engine: &mut Engine, reg: &mut Registry, _ctx: &Ctx) {
+pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     let spec = reg.add(
         PrimitiveSpec::new(
             "bead_metrics",
@@ -162,10 +162,71 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, _ctx: &Ctx) {
         "argmax_um(x: Volume) -> [float; 3]",
         "position [z, y, x] µm from voxel 0 of the voxel of largest |x| (the first in [z, y, x] order on ties): where the reconstruction's line profiles pass by default",
     ));
+    reg.add(PrimitiveSpec::new(
+        "save_table",
+        "save_table(path: String, rows: [Map])",
+        "writes a CSV table: the first row's keys as header (sorted, as script maps keep them), one line per row map (numbers, strings, () as empty); every row must have the same keys",
+    ));
+    let c = ctx.clone();
+    engine.register_fn(
+        "save_table",
+        move |path: ImmutableString, rows: Array| -> RhaiResult<()> {
+            let p = std::path::Path::new(path.as_str());
+            let text = table_csv(rows)?;
+            if let Some(d) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(d)
+                    .map_err(|e| script_err(format!("save_table: {}: {e}", d.display())))?;
+            }
+            qobm_core::atomic::write_bytes(p, text.as_bytes())
+                .map_err(|e| script_err(format!("save_table: {}: {e}", p.display())))?;
+            if let Err(e) = c.provenance().output_file(p) {
+                tracing::warn!("provenance: cannot hash {}: {e}", p.display());
+            }
+            Ok(())
+        },
+    );
+
     engine.register_fn("argmax_um", |x: Vol| -> Array {
         floats(
             &x.grid()
                 .voxel_um_at(qobm_recon::pipeline::largest_abs_voxel(x.view())),
         )
     });
+}
+
+/// The CSV text of a table of row maps (header from the first row's keys).
+fn table_csv(rows: Array) -> RhaiResult<String> {
+    let mut maps = Vec::with_capacity(rows.len());
+    for (i, r) in rows.into_iter().enumerate() {
+        let t = r.type_name();
+        maps.push(
+            r.try_cast::<Map>()
+                .ok_or_else(|| script_err(format!("save_table: rows[{i}] is {t}, not a map")))?,
+        );
+    }
+    let Some(first) = maps.first() else {
+        return Err(script_err("save_table: no rows"));
+    };
+    let keys: Vec<String> = first.keys().map(|k| k.to_string()).collect();
+    let cell = |v: &Dynamic| -> String {
+        if v.is_unit() {
+            String::new()
+        } else if let Ok(f) = v.as_float() {
+            format!("{f:e}")
+        } else {
+            v.to_string().replace([',', '\n'], " ")
+        }
+    };
+    let mut out = keys.join(",") + "\n";
+    for (i, m) in maps.iter().enumerate() {
+        let mine: Vec<String> = m.keys().map(|k| k.to_string()).collect();
+        if mine != keys {
+            return Err(script_err(format!(
+                "save_table: rows[{i}] has keys {mine:?}, rows[0] has {keys:?}"
+            )));
+        }
+        let line: Vec<String> = m.values().map(cell).collect();
+        out += &(line.join(",") + "\n");
+    }
+    Ok(out)
 }

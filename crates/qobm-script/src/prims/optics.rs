@@ -145,12 +145,17 @@ fn sources(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     reg.add(PrimitiveSpec::new(
         "save_source",
         "save_source(source: Source, path: string)",
-        "Writes a source as source.tif (32-bit, fftshift order)",
+        "Writes a source as source.tif (32-bit, fftshift order), creating the folder",
     ));
     engine.register_fn(
         "save_source",
         |s: Source, p: ImmutableString| -> RhaiResult<()> {
-            s.write(Path::new(p.as_str())).map_err(|e| rust_err(&e))
+            let p = Path::new(p.as_str());
+            if let Some(d) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(d)
+                    .map_err(|e| script_err(format!("save_source: {}: {e}", d.display())))?;
+            }
+            s.write(p).map_err(|e| rust_err(&e))
         },
     );
     reg.add(PrimitiveSpec::new(
@@ -194,6 +199,39 @@ fn sources(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         "One LED as an Illumination (the OTF of I/I0 − 1)",
     ));
     engine.register_fn("single", |s: Source| Illumination::Single(s));
+
+    reg.add(PrimitiveSpec::new(
+        "source_volume",
+        "source_volume(source: Source, optics: Optics) -> Volume",
+        "S(u) as a [1, ny, nx] volume in fftshift order (u = 0 at [ny/2, nx/2], voxel the frequency pitch in cycles/µm), with the pupil NA/λ0 and the fraction of S inside it in its metadata (pupil_radius, in_pupil)",
+    ));
+    engine.register_fn("source_volume", |s: Source, o: Optics| -> RhaiResult<Vol> {
+        let sh = s.shifted();
+        let (ny, nx) = sh.dim();
+        let [py, px] = s.pitch();
+        let g = Grid::new([1, ny, nx], [1.0, py, px]).map_err(|e| rust_err(&e))?;
+        let r = o.na() / o.wavelength_um();
+        let (mut inside, mut total) = (0.0, 0.0);
+        for ((y, x), w) in sh.indexed_iter() {
+            let (fy, fx) = (
+                (y as f64 - (ny / 2) as f64) * py,
+                (x as f64 - (nx / 2) as f64) * px,
+            );
+            total += w;
+            if fy * fy + fx * fx <= r * r {
+                inside += w;
+            }
+        }
+        let data = sh.mapv(|w| w as f32).insert_axis(ndarray::Axis(0));
+        let mut v = Vol::new(g, data).map_err(|e| rust_err(&e))?;
+        v.set_meta("quantity", "S(u)");
+        v.set_meta("pupil_radius", r.to_string());
+        v.set_meta(
+            "in_pupil",
+            (if total > 0.0 { inside / total } else { 0.0 }).to_string(),
+        );
+        Ok(v)
+    });
 }
 
 fn lobe(spec: &PrimitiveSpec, g: Grid, o: Optics, m: Option<Map>) -> RhaiResult<Source> {

@@ -3,8 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-use qobm_core::Optics;
+use qobm_core::{Grid, Optics};
 use qobm_optics::Source;
+use qobm_sim::phantom::TissueParams;
 use qobm_sim::simulate::{
     named_scene, scene_from_tiff, simulate, truth_path, write_acquisition, Model, Scene, SimOptions,
 };
@@ -98,6 +99,48 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
     engine.register_fn("simulate", move |dn: Vol, o: Optics| {
         run(&s, &c, SceneArg::Volume(dn, o), None)
     });
+
+    let d = TissueParams::default();
+    let spec = reg.add(
+        PrimitiveSpec::new(
+            "tissue_phantom",
+            "tissue_phantom(grid: Grid, opts?: Map) -> Volume",
+            "A seeded tissue scene Δn (seed Figs. 3–4): band-limited texture, axon-like tubes, cell bodies with nuclei; deterministic for a seed",
+        )
+        .option(OptionSpec::new("background_rms_dn", OptType::Float, "RMS Δn of the texture").default(d.background_rms_dn).min(0.0))
+        .option(OptionSpec::new("correlation_um", OptType::Float, "texture correlation length").default(d.correlation_um).unit("µm").gt(0.0))
+        .option(OptionSpec::new("axons", OptType::Int, "number of axon-like tubes").default(d.axons as i64).min(0.0))
+        .option(OptionSpec::new("axon_dn", OptType::Float, "Δn of a tube").default(d.axon_dn))
+        .option(OptionSpec::new("cells", OptType::Int, "number of cell bodies, each with a nucleus").default(8).min(0.0))
+        .option(OptionSpec::new("cell_dn", OptType::Float, "Δn of a cell body").default(d.cell_dn))
+        .option(OptionSpec::new("nucleus_dn", OptType::Float, "Δn a nucleus adds to its cell").default(d.nucleus_dn))
+        .option(OptionSpec::new("seed", OptType::Int, "random seed").default(d.seed as i64).min(0.0)),
+    );
+    let (s, c) = (spec.clone(), ctx.clone());
+    engine.register_fn("tissue_phantom", move |g: Grid, m: Map| {
+        tissue_phantom(&s, &c, g, Some(m))
+    });
+    let (s, c) = (spec, ctx.clone());
+    engine.register_fn("tissue_phantom", move |g: Grid| {
+        tissue_phantom(&s, &c, g, None)
+    });
+}
+
+fn tissue_phantom(spec: &PrimitiveSpec, ctx: &Ctx, g: Grid, m: Option<Map>) -> RhaiResult<Vol> {
+    let o = spec.parse(m)?;
+    let p = TissueParams {
+        background_rms_dn: o.f64("background_rms_dn")?,
+        correlation_um: o.f64("correlation_um")?,
+        axons: o.usize("axons")?,
+        axon_dn: o.f64("axon_dn")?,
+        cells: o.usize("cells")?,
+        cell_dn: o.f64("cell_dn")?,
+        nucleus_dn: o.f64("nucleus_dn")?,
+        seed: o.usize("seed")? as u64,
+        ..TissueParams::default()
+    };
+    ctx.provenance().seed("tissue_phantom", p.seed);
+    Ok(ctx.timed("tissue_phantom", || qobm_sim::phantom::tissue(&g, &p)))
 }
 
 enum SceneArg {
