@@ -32,10 +32,19 @@ pub fn qobm_bin() -> PathBuf {
     bin
 }
 
+/// The OTF and Monte Carlo cache of this test process (`QOBM_CACHE`): a temporary folder,
+/// so runs neither read nor fill the user's cache.
+pub fn cache_dir() -> &'static Path {
+    static DIR: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| tempfile::tempdir().expect("a temporary cache folder"))
+        .path()
+}
+
 /// Runs `qobm args...` (logs at error level, one rayon pool size from the machine).
 pub fn qobm(args: &[&str]) -> Output {
     Command::new(qobm_bin())
         .args(args)
+        .env("QOBM_CACHE", cache_dir())
         .env("RUST_LOG", "error")
         .env_remove("RAYON_NUM_THREADS")
         .output()
@@ -52,6 +61,7 @@ pub fn run_script(script: &Path, sets: &[(&str, String)]) -> Output {
     Command::new(qobm_bin())
         .args(&args)
         .current_dir(repo_root())
+        .env("QOBM_CACHE", cache_dir())
         .env("RUST_LOG", "error")
         .env_remove("RAYON_NUM_THREADS")
         .output()
