@@ -1126,10 +1126,12 @@ mod image_grid_tests {
         let mut spot = ndarray::Array2::from_elem((4, 8), 5.0f32);
         spot[[0, 0]] = 6.0;
         let tall = ndarray::Array2::from_shape_fn((8, 8), |(i, _)| i as f32);
-        let p = |a: &ndarray::Array2<f32>, s| ImagePanel {
-            image: a.view(),
-            sample: s,
-        };
+        fn p(a: &ndarray::Array2<f32>, s: (f64, f64)) -> ImagePanel<'_> {
+            ImagePanel {
+                image: a.view(),
+                sample: s,
+            }
+        }
         let panels = vec![
             vec![p(&ramp, (1.0, 1.0)), p(&spot, (1.0, 1.0))],
             vec![p(&tall, (2.0, 1.0)), p(&tall, (2.0, 1.0))],

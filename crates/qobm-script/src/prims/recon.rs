@@ -116,11 +116,9 @@ pub fn register(engine: &mut Engine, reg: &mut Registry, ctx: &Ctx) {
         "acquisition_source",
         move |a: AcqRef, g: qobm_core::Grid| -> RhaiResult<qobm_optics::Source> {
             let job = c.job();
-            let (s, desc) = c
-                .timed("acquisition_source", || {
-                    acquisition_source(&a, &g, Some(&mc_model_source), &job)
-                })
-                .map_err(|e| rust_err(&e))?;
+            let (s, desc) = c.timed("acquisition_source", || {
+                acquisition_source(&a, &g, Some(&mc_model_source), &job).map_err(|e| rust_err(&e))
+            })?;
             if let Some(p) = a.source_path() {
                 if let Err(e) = c.provenance().input_file(&p) {
                     tracing::warn!("provenance: cannot hash {}: {e}", p.display());
