@@ -68,6 +68,6 @@ save_profile(`${out}/profile_x`, "x", xs, #{ dn: profile(dn, "x", at) });
 save_profile(`${out}/profile_z`, "z", z, #{ dn: profile(dn, "z", at) });
 
 note("acquisition", acq_dir);
-note("alpha", dn.meta.alpha);
+note("alpha_used", parse_float(dn.meta.alpha));        // the α the solver used, |T|² units
 write_provenance(`${out}/provenance.json`);
 print(`reconstructed ${acq_dir} with ${method} (α = ${dn.meta.alpha}): Δn ${dn.shape}, written to ${out}`);

@@ -54,9 +54,14 @@ fn the_reconstruct_protocol_takes_a_numeric_alpha() {
         "alpha=0.01",
     ]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
-    // The solver used exactly that α (the pipeline reports the α it used, not the input).
+    // The solver used exactly that α (the protocol records the α deconvolve used, not the
+    // input, as `alpha_used`).
     let p = provenance(&out);
-    assert_eq!(p["alpha"], serde_json::json!(0.01), "{p}");
+    assert_eq!(
+        p["parameters"]["alpha_used"],
+        serde_json::json!(0.01),
+        "{p}"
+    );
     assert_eq!(p["parameters"]["alpha"], serde_json::json!(0.01), "{p}");
 
     // A heavier α gives a flatter volume: the option changes the result.
@@ -78,11 +83,7 @@ fn the_reconstruct_protocol_takes_a_numeric_alpha() {
         v.view().iter().fold(0f32, |m, x| m.max(x.abs()))
     };
     let (p1, p2) = (peak(&out), peak(&out2));
-    let a_rel = provenance(&out)["alpha_rel"].as_f64().unwrap();
-    assert!(
-        a_rel < 10.0 && p2 < p1,
-        "alpha_rel {a_rel} vs 10: peaks {p1} vs {p2}"
-    );
+    assert!(p2 < p1, "alpha 0.01 vs alpha_rel 10: peaks {p1} vs {p2}");
 
     // A wrong type names the option, its declared type and the script line.
     let o = qobm(&[
@@ -100,7 +101,7 @@ fn the_reconstruct_protocol_takes_a_numeric_alpha() {
     let text = std::fs::read_to_string(protocol()).unwrap();
     let line = 1 + text
         .lines()
-        .position(|l| l.contains("reconstruct(acq"))
+        .position(|l| l.starts_with("let dn = deconvolve("))
         .unwrap();
     let e = stderr(&o);
     assert!(
@@ -109,7 +110,7 @@ fn the_reconstruct_protocol_takes_a_numeric_alpha() {
     );
     assert!(
         e.contains(
-            "reconstruct: option 'alpha' must be float|\"auto\"|\"gcv\"|\"discrepancy\", got string \"fast\""
+            "deconvolve: option 'alpha' must be float|\"auto\"|\"gcv\"|\"discrepancy\", got string \"fast\""
         ),
         "{e}"
     );
