@@ -44,6 +44,7 @@ mod ri;
 mod stack2d;
 mod subtract;
 mod tikhonov;
+pub mod tile;
 mod tv;
 mod util;
 

@@ -77,6 +77,9 @@ pub struct ReconOptions {
     /// and −44.5 / −56.5 / −57.3 % (reflect) against −7.9 / −0.3 / −1.0 % without
     /// (BENCHMARKS "z padding").
     pub otf_pad_z: Option<usize>,
+    /// Lateral tiling ([`crate::tile`]): `None` (default) never tiles; `Some` tiles when the
+    /// predicted untiled peak exceeds its budget or it forces a core.
+    pub tiling: Option<crate::tile::run::TileRequest>,
 }
 
 impl Default for ReconOptions {
@@ -90,6 +93,7 @@ impl Default for ReconOptions {
             flat: None,
             cache: OtfCache::from_env(),
             otf_pad_z: Some(0),
+            tiling: None,
         }
     }
 }
@@ -241,6 +245,11 @@ pub fn reconstruct_with(
     let acq = Acquisition::read(dir)?;
     if !acq.complete {
         tracing::warn!("{}: acquisition.toml says complete = false", dir.display());
+    }
+    if let Some(req) = &opts.tiling {
+        if let Some(r) = crate::tile::run::reconstruct_in_memory(&acq, opts, req, model, job)? {
+            return Ok(r);
+        }
     }
     let optics = acq.optics;
     let pairs = opposed_pairs(&acq)?;

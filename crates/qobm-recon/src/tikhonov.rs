@@ -520,6 +520,26 @@ impl TikhonovPlan {
             });
     }
 
+    /// Lateral energy map of the estimator's impulse responses (data → solution, seed
+    /// Eq. 17): e(y, x) = Σ_k Σ_z |g_k(z, y, x)|², g_k = F⁻¹{conj(T_k) / (Σ|T|² + α)}, on the
+    /// padded grid (FFT order, centre at voxel 0). How far it reaches is how much overlap a
+    /// tile needs. Allocates one half spectrum and one padded real volume at a time.
+    pub fn kernel_energy(&self, alpha: f64) -> ndarray::Array2<f64> {
+        let [_, py, px] = self.pad_shape;
+        let mut e = ndarray::Array2::<f64>::zeros((py, px));
+        for t in &self.half {
+            let mut g = t.mapv(|v| v.conj());
+            self.divide(&mut g, alpha);
+            let r = fft::irfft3(g, px);
+            for plane in r.outer_iter() {
+                ndarray::Zip::from(&mut e)
+                    .and(&plane)
+                    .for_each(|e, &v| *e += (v as f64) * (v as f64));
+            }
+        }
+        e
+    }
+
     /// A complete solve: back-projection, α by `rule`, inversion (seed Eq. 17).
     pub fn solve(
         &self,

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use qobm_recon::pipeline::{reconstruct_with, write_outputs};
+use qobm_recon::tile::run::{reconstruct_to_dir, TiledOutput};
 use qobm_script::prims::recon::mc_model_source;
 use qobm_script::prims::recon::{recon_options, reconstruct_spec};
 
@@ -47,6 +48,32 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
                 .with_context(|| format!("--flat {}: reading the flat field", p.display()))?,
         );
     }
+    if let Some(req) = opts.tiling.clone() {
+        let out = TiledOutput {
+            dir: args.out.clone(),
+            format: args.opts.choice("format")?,
+            params: {
+                let mut p = args.opts.to_json();
+                p["flat"] = args.flat.as_ref().map(|p| p.display().to_string()).into();
+                p
+            },
+        };
+        let tiled = reconstruct_to_dir(&args.acq_dir, &opts, &req, &out, Some(&mc_model_source), &g.job)
+            .with_context(|| format!("reconstructing {} (tiled)", args.acq_dir.display()))?;
+        if let Some((r, files)) = tiled {
+            let note = format!(
+                ", tiled: {} tiles written, {} resumed",
+                r.tiles_written, r.tiles_skipped
+            );
+            report(g, &args, r.alpha, &note, &r.warnings, &r.timings, files)?;
+            if !g.quiet {
+                if let Some(kb) = peak_rss_kb() {
+                    println!("  peak RSS {kb} kB");
+                }
+            }
+            return Ok(());
+        }
+    }
     let rec = reconstruct_with(&args.acq_dir, &opts, Some(&mc_model_source), &g.job)
         .with_context(|| format!("reconstructing {}", args.acq_dir.display()))?;
     let mut params = args.opts.to_json();
@@ -59,17 +86,31 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         args.opts.vec3("profile_at_um"),
     )
     .with_context(|| format!("writing {}", args.out.display()))?;
-    for w in &rec.warnings {
+    report(g, &args, rec.alpha, "", &rec.warnings, &rec.timings, files)?;
+    Ok(())
+}
+
+/// Logs the warnings and prints α, the timings and the files written (unless quiet).
+fn report(
+    g: &crate::Global,
+    args: &Args,
+    alpha: (f64, f64),
+    note: &str,
+    warnings: &[String],
+    timings: &[(String, f64)],
+    files: Vec<PathBuf>,
+) -> anyhow::Result<()> {
+    for w in warnings {
         tracing::warn!("{w}");
     }
     if !g.quiet {
         println!(
-            "alpha = {:.3e} (alpha/max|T|^2 = {:.3e}), method {}",
-            rec.alpha.0,
-            rec.alpha.1,
+            "alpha = {:.3e} (alpha/max|T|^2 = {:.3e}), method {}{note}",
+            alpha.0,
+            alpha.1,
             args.opts.str("method")?
         );
-        for (k, v) in &rec.timings {
+        for (k, v) in timings {
             println!("  {k:<16} {v:8.2} s");
         }
         for f in files {
@@ -77,4 +118,11 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// This process's peak resident set (`VmHWM` of /proc/self/status, kB), if readable.
+pub fn peak_rss_kb() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let l = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    l.split_whitespace().nth(1)?.parse().ok()
 }

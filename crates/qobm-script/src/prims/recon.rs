@@ -2,11 +2,13 @@
 
 use std::path::Path;
 
+use qobm_core::blocks::OutputFormat;
 use qobm_core::fft::PadMode;
 use qobm_core::Optics;
 use qobm_recon::pipeline::{
     reconstruct_with, write_outputs, Method, ModelSourceError, ReconOptions,
 };
+use qobm_recon::tile::run::TileRequest;
 use qobm_recon::TikhonovPlan;
 use qobm_recon::{Alpha, Quantity, SubtractMode, SubtractOptions, TvOptions};
 use rhai::{Array, Engine, ImmutableString, Map};
@@ -157,6 +159,7 @@ opt_enum!(AlphaRule { "auto" => AlphaRule::Gcv, "gcv" => AlphaRule::Gcv, "discre
 opt_enum!(Method { "tikhonov" => Method::Tikhonov, "tv" => Method::Tv, "stack2d" => Method::Stack2d });
 opt_enum!(PadMode { "zero" => PadMode::Zero, "reflect" => PadMode::Reflect });
 opt_enum!(SubtractMode { "normalized" => SubtractMode::Normalized, "difference" => SubtractMode::Difference });
+opt_enum!(OutputFormat { "tiff" => OutputFormat::Tiff, "ome-zarr" => OutputFormat::OmeZarr });
 opt_enum!(Quantity { "dn" => Quantity::Dn, "v" => Quantity::V });
 
 /// The solver options shared by `deconvolve` and `reconstruct` (and `qobm reconstruct`):
@@ -238,6 +241,38 @@ pub fn reconstruct_spec() -> PrimitiveSpec {
     .option(OptionSpec::new("pad_z", OptType::Int, "planes added along z against wrap-around (0: the periodic model, measured best)").default(0).min(0.0))
     .option(OptionSpec::new("flat", OptType::Any("Volume"), "flat field dividing every LED frame after the camera offset ([1, ny, nx] or the stacks' shape)"))
     .option(OptionSpec::new("profile_at_um", OptType::Vec3, "point [z, y, x] µm from voxel 0 the Δn line profiles pass through (default: the largest |Δn|)").unit("µm"))
+    .option(OptionSpec::new("max_memory", OptType::Str, "memory budget of the solve, e.g. 8G or 512M (K/M/G/T = powers of 1024); the field is tiled laterally when the untiled solve would exceed it (default: half of MemTotal)"))
+    .option(OptionSpec::new("tile", OptType::Str, "force lateral tiling with cores of \"Y,X\" voxels (multiples of 64)"))
+    .option(OptionSpec::new("resume", OptType::Bool, "tiled: keep the tiles an interrupted run of the same output already wrote and verified").default(false))
+    .option(OptionSpec::new("format", OptType::choice::<OutputFormat>(), "format of dn and ri in a tiled run").default("tiff"))
+}
+
+/// The tiling request of options parsed by [`reconstruct_spec`]: `max_memory` (default
+/// [`qobm_recon::tile::default_budget`]), `tile` ("Y,X" cores), `resume`.
+pub fn tile_request(o: &Opts) -> RhaiResult<TileRequest> {
+    let budget = match o.opt_str("max_memory") {
+        Some(s) => qobm_recon::tile::parse_size(&s).map_err(|e| rust_err(&e))?,
+        None => qobm_recon::tile::default_budget(),
+    };
+    let core = match o.opt_str("tile") {
+        None => None,
+        Some(t) => {
+            let v: Vec<Option<usize>> = t.split(',').map(|p| p.trim().parse().ok()).collect();
+            match v[..] {
+                [Some(y), Some(x)] => Some([y, x]),
+                _ => {
+                    return Err(script_err(format!(
+                        "invalid tile = {t:?}: expected \"Y,X\", two voxel counts (multiples of 64)"
+                    )))
+                }
+            }
+        }
+    };
+    Ok(TileRequest {
+        core,
+        resume: o.bool("resume")?,
+        ..TileRequest::with_budget(budget)
+    })
 }
 
 /// The α rule of a parsed `alpha` / `alpha_rel` pair (they exclude each other).
@@ -275,6 +310,7 @@ pub fn recon_options(o: &Opts) -> RhaiResult<ReconOptions> {
         tv: tv_options(o)?,
         otf_pad_z: Some(o.usize("pad_z")?),
         flat: o.cast::<Vol>("flat")?,
+        tiling: Some(tile_request(o)?),
         ..Default::default()
     })
 }

@@ -1,0 +1,537 @@
+//! Lateral tiling of a reconstruction in bounded memory (issue 15).
+//!
+//! A field `[nz, ny, nx]` is cut into lateral tiles of one shape `[nz, ty, tx]`: a *core*
+//! of `core` voxels per axis on a grid of pitch `core` (a multiple of [`CORE_ALIGN`]), plus
+//! an *overlap* of `overlap` voxels on each side. Every tile is read, subtracted and solved
+//! on its whole extent (zeros outside the field, as the untiled solve's zero padding), and
+//! only its core is written: cores never overlap and cover the field once, so blocks handed
+//! to a [`qobm_core::blocks::BlockSink`] never overlap. One OTF per pair is built on the
+//! tile grid once and reused for every tile.
+//!
+//! * [`TileLayout`] — the geometry (core, overlap, tile shape, tile list);
+//! * [`plan_tiling`] — the layout from the estimator's lateral reach ([`kernel_radius_px`])
+//!   and a memory budget ([`MemoryModel`], [`default_budget`]);
+//! * [`run`] — the tiled Tikhonov / TV / stack2d solve writing to sinks
+//!   ([`run::reconstruct_tiled`]);
+//! * [`stats`] — previews and entropy-by-depth accumulated from the streamed blocks.
+//!
+//! ```
+//! use qobm_recon::tile::TileLayout;
+//! // 300 × 300 field, 128-voxel cores, 16 voxels of overlap: 3 × 3 tiles of 160 × 160
+//! let l = TileLayout::new([8, 300, 300], [128, 128], [16, 16]).unwrap();
+//! assert_eq!(l.tile_shape(), [8, 160, 160]);
+//! assert_eq!(l.count(), 9);
+//! let t = l.tile(8);
+//! assert_eq!((t.core_origin, t.core_shape), ([256, 256], [44, 44]));
+//! ```
+
+pub mod run;
+pub mod stats;
+
+use ndarray::{Array2, Array3};
+
+use crate::pipeline::Method;
+use crate::{ReconError, Result, TikhonovPlan};
+use qobm_core::fft::{self, Direction};
+use qobm_core::{Grid, Optics, C32};
+use qobm_optics::{padded_shape, OtfOptions};
+
+/// Tile cores start on multiples of this many voxels (and are this many voxels long, times
+/// an integer): an OME-Zarr pyramid of up to 7 levels halves a chunk 6 times.
+pub const CORE_ALIGN: usize = 64;
+
+/// Default relative truncation error a tile's overlap is sized for: the overlap holds all
+/// but ε² of the estimator kernel's energy ([`kernel_radius_px`]), so data left outside a
+/// tile change its core by about ε relative (measured, tests/tiled.rs).
+pub const DEFAULT_TOLERANCE: f64 = 1e-3;
+
+/// Fraction of the PSF's energy [`psf_radius_px`] reports the radius of (logged beside the
+/// kernel's, for comparison: the PSF reaches far less far than the inverse filter).
+pub const PSF_ENERGY_FRACTION: f64 = 0.995;
+
+/// Default memory budget as a fraction of `MemTotal` (/proc/meminfo).
+pub const DEFAULT_BUDGET_FRACTION: f64 = 0.5;
+
+/// One tile of a [`TileLayout`] (lateral indices, voxels).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Tile {
+    /// Index in raster order (row of tiles, then column).
+    pub index: usize,
+    /// First voxel `[y, x]` of the core in the field.
+    pub core_origin: [usize; 2],
+    /// Core size `[y, x]` (the core pitch, less at the far edges).
+    pub core_shape: [usize; 2],
+    /// Field coordinate `[y, x]` of the tile's first voxel (may be negative at the edges:
+    /// voxels outside the field are zeros).
+    pub tile_origin: [i64; 2],
+}
+
+impl Tile {
+    /// The field rows (axis 0) or columns (axis 1) the tile reads, clipped to the field,
+    /// and where they go in the tile.
+    pub fn read_range(
+        &self,
+        axis: usize,
+        field: usize,
+        tile: usize,
+    ) -> (std::ops::Range<usize>, usize) {
+        let t0 = self.tile_origin[axis];
+        let lo = t0.max(0) as usize;
+        let hi = ((t0 + tile as i64).max(0) as usize).min(field);
+        (lo..hi.max(lo), (lo as i64 - t0) as usize)
+    }
+}
+
+/// The lateral tiling of a field: core pitch, overlap and the list of tiles.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TileLayout {
+    field: [usize; 3],
+    core: [usize; 2],
+    overlap: [usize; 2],
+    counts: [usize; 2],
+}
+
+impl TileLayout {
+    /// Tiles of core `core` (`[y, x]` voxels, ≥ 1) and overlap `overlap` on `field`. An axis
+    /// whose size is at most its core is not cut: its core is the axis and its overlap 0.
+    pub fn new(field: [usize; 3], core: [usize; 2], overlap: [usize; 2]) -> Result<TileLayout> {
+        let mut c = core;
+        let mut o = overlap;
+        let mut counts = [1; 2];
+        for a in 0..2 {
+            let n = field[a + 1];
+            if core[a] == 0 || n == 0 {
+                return Err(ReconError::invalid(
+                    "tile",
+                    format!("{core:?}"),
+                    format!("tile cores and the field {field:?} must be non-empty"),
+                ));
+            }
+            if n <= core[a] {
+                c[a] = n;
+                o[a] = 0;
+            } else {
+                counts[a] = n.div_ceil(core[a]);
+            }
+        }
+        Ok(TileLayout {
+            field,
+            core: c,
+            overlap: o,
+            counts,
+        })
+    }
+
+    /// The field shape `[nz, ny, nx]`.
+    pub fn field(&self) -> [usize; 3] {
+        self.field
+    }
+    /// Core pitch `[y, x]` (voxels).
+    pub fn core(&self) -> [usize; 2] {
+        self.core
+    }
+    /// Overlap `[y, x]` on each side of a core (voxels).
+    pub fn overlap(&self) -> [usize; 2] {
+        self.overlap
+    }
+    /// Number of tiles `[along y, along x]`.
+    pub fn counts(&self) -> [usize; 2] {
+        self.counts
+    }
+    /// Total number of tiles.
+    pub fn count(&self) -> usize {
+        self.counts[0] * self.counts[1]
+    }
+    /// Whether the field is cut at all.
+    pub fn is_tiled(&self) -> bool {
+        self.count() > 1
+    }
+    /// The one shape `[nz, ty, tx]` every tile is solved on.
+    pub fn tile_shape(&self) -> [usize; 3] {
+        [
+            self.field[0],
+            self.core[0] + 2 * self.overlap[0],
+            self.core[1] + 2 * self.overlap[1],
+        ]
+    }
+    /// Tile `index` (raster order).
+    pub fn tile(&self, index: usize) -> Tile {
+        let (iy, ix) = (index / self.counts[1], index % self.counts[1]);
+        let mut t = Tile {
+            index,
+            core_origin: [0; 2],
+            core_shape: [0; 2],
+            tile_origin: [0; 2],
+        };
+        for (a, i) in [iy, ix].into_iter().enumerate() {
+            let o = i * self.core[a];
+            t.core_origin[a] = o;
+            t.core_shape[a] = self.core[a].min(self.field[a + 1] - o);
+            t.tile_origin[a] = o as i64 - self.overlap[a] as i64;
+        }
+        t
+    }
+    /// Every tile, the central one (where α is chosen) first, then raster order.
+    pub fn order(&self) -> Vec<usize> {
+        let c = self.central();
+        std::iter::once(c)
+            .chain((0..self.count()).filter(|&i| i != c))
+            .collect()
+    }
+    /// The tile holding the field's centre voxel.
+    pub fn central(&self) -> usize {
+        let iy = (self.field[1] / 2) / self.core[0];
+        let ix = (self.field[2] / 2) / self.core[1];
+        iy * self.counts[1] + ix
+    }
+}
+
+/// Peak memory of a solve as bytes per padded voxel of the solve's grid plus bytes per
+/// data voxel, per method. Values from `qobm reconstruct`'s measured peak RSS (Tikhonov
+/// 26.4 B per padded voxel, TV 55 B: BENCHMARKS "`qobm reconstruct` end to end: peak
+/// memory" and "TV-ADMM"), plus, tiled, the two LED regions of one pair (8 B per tile voxel).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MemoryModel {
+    /// Bytes per padded voxel (plan, spectra, solver state).
+    pub per_padded: f64,
+    /// Bytes per (unpadded) data voxel (stacks, differences, output).
+    pub per_data: f64,
+}
+
+impl MemoryModel {
+    /// The model of `method`.
+    pub fn of(method: Method) -> MemoryModel {
+        match method {
+            Method::Tikhonov | Method::Stack2d => MemoryModel {
+                per_padded: 26.4,
+                per_data: 8.0,
+            },
+            Method::Tv => MemoryModel {
+                per_padded: 55.0,
+                per_data: 8.0,
+            },
+        }
+    }
+    /// Predicted peak (bytes) of a solve of `data` voxels on a padded grid of `padded`.
+    pub fn bytes(&self, data: [usize; 3], padded: [usize; 3]) -> u64 {
+        let n = |s: [usize; 3]| s.iter().map(|&v| v as f64).product::<f64>();
+        (self.per_padded * n(padded) + self.per_data * n(data)) as u64
+    }
+}
+
+/// The padded grid shape the solve of a `shape` volume runs on (the OTF's padding rules).
+pub fn solve_shape(
+    shape: [usize; 3],
+    voxel_um: [f64; 3],
+    optics: &Optics,
+    pad_z: Option<usize>,
+) -> Result<[usize; 3]> {
+    let g = Grid::new(shape, voxel_um)?;
+    Ok(padded_shape(
+        &g,
+        optics,
+        &OtfOptions {
+            pad_z,
+            ..Default::default()
+        },
+    ))
+}
+
+/// `MemTotal` of /proc/meminfo in bytes, if readable.
+pub fn mem_total_bytes() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = s.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// The default memory budget: [`DEFAULT_BUDGET_FRACTION`] of `MemTotal` (8 GiB when
+/// /proc/meminfo cannot be read), logged.
+pub fn default_budget() -> u64 {
+    let b = match mem_total_bytes() {
+        Some(t) => (t as f64 * DEFAULT_BUDGET_FRACTION) as u64,
+        None => 8 << 30,
+    };
+    tracing::info!(
+        budget_bytes = b,
+        fraction = DEFAULT_BUDGET_FRACTION,
+        "memory budget: default fraction of MemTotal"
+    );
+    b
+}
+
+/// Parses a size such as `8G`, `512M`, `1.5GiB` or `1000000` (bytes; K/M/G/T are powers of
+/// 1024).
+pub fn parse_size(s: &str) -> Result<u64> {
+    let t = s.trim();
+    let bad = || {
+        ReconError::invalid(
+            "max_memory",
+            s,
+            "expected a size such as 8G, 512M, 1.5GiB or a number of bytes",
+        )
+    };
+    let cut = t
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(t.len());
+    let (num, unit) = t.split_at(cut);
+    let v: f64 = num.parse().map_err(|_| bad())?;
+    let mul = match unit
+        .trim()
+        .to_ascii_uppercase()
+        .trim_end_matches("IB")
+        .trim_end_matches('B')
+    {
+        "" => 1u64,
+        "K" => 1 << 10,
+        "M" => 1 << 20,
+        "G" => 1 << 30,
+        "T" => 1 << 40,
+        _ => return Err(bad()),
+    };
+    let b = v * mul as f64;
+    if !(b.is_finite() && b >= 1.0) {
+        return Err(bad());
+    }
+    Ok(b as u64)
+}
+
+/// Radius (in units of `dx`) of the disc around voxel 0 of a periodic lateral energy map
+/// `e[y, x]` (FFT order, centre at voxel 0) holding `fraction` of its total, distances in µm
+/// from the voxel size `[dy, dx]`.
+pub fn energy_radius_map(e: &Array2<f64>, voxel_yx_um: [f64; 2], fraction: f64) -> f64 {
+    let (ny, nx) = e.dim();
+    let mut v: Vec<(f64, f64)> = e
+        .indexed_iter()
+        .map(|((y, x), &w)| {
+            let sy = y.min(ny - y) as f64 * voxel_yx_um[0];
+            let sx = x.min(nx - x) as f64 * voxel_yx_um[1];
+            ((sy * sy + sx * sx).sqrt(), w)
+        })
+        .collect();
+    v.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let total: f64 = v.iter().map(|p| p.1).sum();
+    if total <= 0.0 {
+        return 0.0;
+    }
+    let mut acc = 0.0;
+    for (r, w) in &v {
+        acc += w;
+        if acc >= fraction * total {
+            return r / voxel_yx_um[1];
+        }
+    }
+    v.last().map_or(0.0, |p| p.0 / voxel_yx_um[1])
+}
+
+/// [`energy_radius_map`] of Σ_z |h(z, y, x)|² for a real volume `h` on a periodic grid.
+pub fn energy_radius(h: &Array3<f32>, voxel_yx_um: [f64; 2], fraction: f64) -> f64 {
+    let (_, ny, nx) = h.dim();
+    let mut e = Array2::<f64>::zeros((ny, nx));
+    for plane in h.outer_iter() {
+        ndarray::Zip::from(&mut e)
+            .and(&plane)
+            .for_each(|e, &v| *e += (v as f64) * (v as f64));
+    }
+    energy_radius_map(&e, voxel_yx_um, fraction)
+}
+
+/// The lateral radius (voxels) holding [`PSF_ENERGY_FRACTION`] of the energy of the 3D PSF
+/// of an OTF (full spectrum, FFT order): the inverse 3D FFT, then [`energy_radius`].
+pub fn psf_radius_px(otf: &Array3<C32>, voxel_yx_um: [f64; 2]) -> f64 {
+    let mut h = otf.clone();
+    fft::fft3(&mut h, Direction::Inverse);
+    let re = h.mapv(|c| c.re);
+    energy_radius(&re, voxel_yx_um, PSF_ENERGY_FRACTION)
+}
+
+/// The reach (voxels) of a Tikhonov solve's estimator: the radius holding 1 − `tol`² of the
+/// energy of its impulse responses at `alpha` ([`TikhonovPlan::kernel_energy`]). Data
+/// farther than this from a voxel contribute about `tol` (relative) to it.
+pub fn kernel_radius_px(plan: &TikhonovPlan, alpha: f64, voxel_yx_um: [f64; 2], tol: f64) -> f64 {
+    energy_radius_map(&plan.kernel_energy(alpha), voxel_yx_um, 1.0 - tol * tol)
+}
+
+/// What [`plan_tiling`] decided.
+#[derive(Debug, Clone)]
+pub struct TilingPlan {
+    /// The layout (one tile covering the field when no tiling is needed).
+    pub layout: TileLayout,
+    /// Predicted peak of the untiled solve (bytes).
+    pub untiled_bytes: u64,
+    /// Predicted peak of one tile's solve (bytes; = untiled when not tiled).
+    pub tile_bytes: u64,
+    /// The budget it was planned for (bytes).
+    pub budget: u64,
+    /// The estimator kernel's reach the overlap comes from (voxels; 0 when not measured).
+    pub kernel_radius_px: f64,
+}
+
+/// Chooses the tiling of a `field` solve: untiled when its predicted peak fits `budget`
+/// and no `force_core` is given; otherwise the largest square core (a multiple of
+/// [`CORE_ALIGN`]) whose tile fits, or `force_core`, with `overlap` voxels on each side
+/// (from [`kernel_radius_px`]). Errors when even a
+/// [`CORE_ALIGN`] core does not fit the budget, or a forced core is not a multiple of it.
+#[allow(clippy::too_many_arguments)]
+pub fn plan_tiling(
+    field: [usize; 3],
+    voxel_um: [f64; 3],
+    optics: &Optics,
+    method: Method,
+    pad_z: Option<usize>,
+    budget: u64,
+    force_core: Option<[usize; 2]>,
+    overlap: usize,
+    kernel_radius_px: f64,
+) -> Result<TilingPlan> {
+    let model = MemoryModel::of(method);
+    let untiled = model.bytes(field, solve_shape(field, voxel_um, optics, pad_z)?);
+    let ov = overlap;
+    let tile_bytes = |l: &TileLayout| -> Result<u64> {
+        let t = l.tile_shape();
+        Ok(model.bytes(t, solve_shape(t, voxel_um, optics, pad_z)?))
+    };
+    let layout = match force_core {
+        Some(c) => {
+            if c.iter().any(|&v| v == 0 || v % CORE_ALIGN != 0) {
+                return Err(ReconError::invalid(
+                    "tile",
+                    format!("{},{}", c[0], c[1]),
+                    format!("tile cores must be positive multiples of {CORE_ALIGN} voxels"),
+                ));
+            }
+            TileLayout::new(field, c, [ov, ov])?
+        }
+        None if untiled <= budget => TileLayout::new(field, [field[1], field[2]], [0, 0])?,
+        None => {
+            let max_n = field[1].max(field[2]);
+            let mut best = None;
+            let mut c = CORE_ALIGN;
+            while c < max_n {
+                let l = TileLayout::new(field, [c, c], [ov, ov])?;
+                if tile_bytes(&l)? <= budget {
+                    best = Some(l);
+                } else {
+                    break;
+                }
+                c += CORE_ALIGN;
+            }
+            best.ok_or_else(|| {
+                ReconError::invalid(
+                    "max_memory",
+                    budget,
+                    format!(
+                        "even a {CORE_ALIGN}×{CORE_ALIGN} core with {ov} voxels of overlap needs more (method {method:?})"
+                    ),
+                )
+            })?
+        }
+    };
+    let tb = if layout.is_tiled() {
+        tile_bytes(&layout)?
+    } else {
+        untiled
+    };
+    Ok(TilingPlan {
+        layout,
+        untiled_bytes: untiled,
+        tile_bytes: tb,
+        budget,
+        kernel_radius_px,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn layout_covers_the_field_once_with_one_tile_shape() {
+        let l = TileLayout::new([4, 300, 200], [128, 64], [10, 7]).unwrap();
+        assert_eq!(l.counts(), [3, 4]);
+        let mut hits = vec![0u8; 300 * 200];
+        for i in 0..l.count() {
+            let t = l.tile(i);
+            for y in 0..t.core_shape[0] {
+                for x in 0..t.core_shape[1] {
+                    hits[(t.core_origin[0] + y) * 200 + t.core_origin[1] + x] += 1;
+                }
+            }
+            let (r, off) = t.read_range(0, 300, l.tile_shape()[1]);
+            assert!(r.end <= 300 && off + r.len() <= l.tile_shape()[1]);
+        }
+        assert!(hits.iter().all(|&h| h == 1));
+        assert_eq!(l.order()[0], l.central());
+        assert_eq!(l.order().len(), 12);
+        // an axis no larger than its core is not cut
+        let l = TileLayout::new([4, 100, 200], [128, 64], [10, 7]).unwrap();
+        assert_eq!(l.tile_shape(), [4, 100, 78]);
+    }
+
+    #[test]
+    fn energy_radius_of_a_gaussian_matches_the_analytic_disc() {
+        // h = exp(-r²/(2σ²)): |h|² has σ' = σ/√2 and the fraction inside r is
+        // 1 − exp(−r²/(2σ'²)) = 1 − exp(−r²/σ²) (independent of the numerics here).
+        let (n, s) = (128usize, 6.0f64);
+        let h = Array3::from_shape_fn((3, n, n), |(_, y, x)| {
+            let (dy, dx) = (y.min(n - y) as f64, x.min(n - x) as f64);
+            (-(dy * dy + dx * dx) / (2.0 * s * s)).exp() as f32
+        });
+        let f: f64 = 0.995;
+        let want = s * (-(1.0 - f).ln()).sqrt();
+        let got = energy_radius(&h, [0.1, 0.1], f);
+        assert!((got - want).abs() < 0.6, "{got} vs {want}");
+    }
+
+    #[test]
+    fn sizes_parse_and_bad_ones_are_refused() {
+        assert_eq!(parse_size("8G").unwrap(), 8 << 30);
+        assert_eq!(parse_size("512MiB").unwrap(), 512 << 20);
+        assert_eq!(parse_size("1.5g").unwrap(), 3 << 29);
+        assert_eq!(parse_size("1000").unwrap(), 1000);
+        for b in ["", "G", "8Q", "-1G", "0"] {
+            assert!(parse_size(b).is_err(), "{b}");
+        }
+    }
+
+    #[test]
+    fn plan_tiles_only_past_the_budget_and_refuses_unaligned_cores() {
+        let o = Optics::new(0.72, 1.4, 0.7).unwrap();
+        let v = [0.5, 0.12, 0.12];
+        let f = [32, 1024, 1024];
+        let p = plan_tiling(
+            f,
+            v,
+            &o,
+            Method::Tikhonov,
+            Some(0),
+            u64::MAX,
+            None,
+            40,
+            20.0,
+        )
+        .unwrap();
+        assert!(!p.layout.is_tiled());
+        let budget = p.untiled_bytes / 3;
+        let p = plan_tiling(f, v, &o, Method::Tikhonov, Some(0), budget, None, 40, 20.0).unwrap();
+        assert!(p.layout.is_tiled() && p.tile_bytes <= budget);
+        assert_eq!(p.layout.core()[0] % CORE_ALIGN, 0);
+        assert_eq!(p.layout.overlap(), [40, 40]);
+        // TV needs more per voxel, so its cores are no larger
+        let q = plan_tiling(f, v, &o, Method::Tv, Some(0), budget, None, 40, 20.0).unwrap();
+        assert!(q.layout.core()[0] <= p.layout.core()[0]);
+        assert!(plan_tiling(f, v, &o, Method::Tikhonov, Some(0), 1 << 20, None, 40, 20.0).is_err());
+        assert!(plan_tiling(
+            f,
+            v,
+            &o,
+            Method::Tikhonov,
+            Some(0),
+            0,
+            Some([100, 128]),
+            40,
+            20.0
+        )
+        .is_err());
+    }
+}

@@ -1,0 +1,821 @@
+//! The tiled solve: stacks read region by region, opposed pairs subtracted per tile, one
+//! solver plan (OTFs on the tile grid) for every tile, α chosen once on the central tile,
+//! each tile's core written to the `dn` and `ri` sinks.
+//!
+//! [`Tiled::prepare`] plans the tiling (PSF radius, memory budget) and builds the OTFs;
+//! the caller then opens its sinks with the core pitch as block pitch
+//! ([`TileLayout::core`], `SinkSpec::chunk_yx`) and calls [`Tiled::run`].
+
+use std::ops::Range;
+use std::time::Instant;
+
+use ndarray::{s, Array2, Array3, ArrayView3};
+
+use super::stats::StreamStats;
+use super::{plan_tiling, TileLayout, TilingPlan};
+use crate::pipeline::{acquisition_source, opposed_pairs, Method, ModelSource, ReconOptions};
+use crate::tikhonov::{Alpha, TikhonovPlan};
+use crate::tv::{tv, Constraint, TvOptions};
+use crate::{
+    born_warnings, stack2d, subtract, to_ri, Quantity, ReconError, Result, SubtractOptions,
+};
+use qobm_core::acquisition::Acquisition;
+use qobm_core::blocks::{create_sink, BlockSink, MemSink, OutputFormat, SinkSpec};
+use qobm_core::progress::Job;
+use qobm_core::tiff::StackReader;
+use qobm_core::{Grid, Optics, Volume, C32};
+use qobm_optics::{otf2d, otf3d_cached, pair, OtfOptions, Source, Target};
+
+/// What the caller asks of the tiling.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TileRequest {
+    /// Memory budget (bytes) the predicted peak must fit.
+    pub budget: u64,
+    /// Force this core size `[y, x]` (voxels, multiples of [`super::CORE_ALIGN`]).
+    pub core: Option<[usize; 2]>,
+    /// Force this overlap (voxels per side) instead of the PSF's.
+    pub overlap: Option<usize>,
+    /// Skip tiles both sinks report as written and verified.
+    pub resume: bool,
+    /// Relative truncation error the overlap is sized for ([`super::DEFAULT_TOLERANCE`]).
+    pub tolerance: f64,
+    /// Largest side (voxels) of the central region α and the overlap are measured on
+    /// ([`PROBE_MAX`] by default).
+    pub probe_max: usize,
+}
+
+impl TileRequest {
+    /// A request with `budget` bytes, nothing forced, the default tolerance.
+    pub fn with_budget(budget: u64) -> TileRequest {
+        TileRequest {
+            budget,
+            core: None,
+            overlap: None,
+            resume: false,
+            tolerance: super::DEFAULT_TOLERANCE,
+            probe_max: PROBE_MAX,
+        }
+    }
+}
+
+/// The solver built once for every tile.
+enum Solver {
+    Plan(TikhonovPlan),
+    Stack2d {
+        otf: Vec<Array2<C32>>,
+        slice_um: f64,
+    },
+}
+
+/// A planned tiled reconstruction with its OTFs built.
+pub struct Tiled<'a> {
+    acq: &'a Acquisition,
+    opts: &'a ReconOptions,
+    plan: TilingPlan,
+    pairs: Vec<(usize, usize)>,
+    readers: Vec<StackReader>,
+    solver: Solver,
+    field: Grid,
+    source: String,
+    resume: bool,
+    alpha: (f64, f64),
+    otf_seconds: f64,
+}
+
+impl std::fmt::Debug for Tiled<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Tiled").field("plan", &self.plan).finish()
+    }
+}
+
+/// The outcome of [`Tiled::run`].
+#[derive(Debug, Clone)]
+pub struct TiledResult {
+    /// α used on every tile (|T|² units) and α / max Σ|T|² of the probe's plan.
+    pub alpha: (f64, f64),
+    /// Most TV iterations of any tile (0 for direct methods).
+    pub iterations: usize,
+    /// Warnings (beyond-first-Born, masked pixels, ...).
+    pub warnings: Vec<String>,
+    /// Seconds by stage: `otf`, `read` (read + subtract), `solve`, `write` (ri, sinks, stats).
+    pub timings: Vec<(String, f64)>,
+    /// Where the source came from.
+    pub source: String,
+    /// Tiles solved and written.
+    pub tiles_written: usize,
+    /// Tiles skipped because the sinks had them (`resume`).
+    pub tiles_skipped: usize,
+}
+
+/// The source on the tile grid: a `source.tif` is read on the field's grid (its pitch is the
+/// field's when the file does not say) and resampled; a model or the default lobe is built
+/// on the tile grid directly.
+fn tile_source(
+    acq: &Acquisition,
+    field: &Grid,
+    tile: &Grid,
+    model: Option<ModelSource<'_>>,
+    job: &Job,
+) -> Result<(Source, String)> {
+    if acq.source_path().is_some() {
+        let (s, d) = acquisition_source(acq, field, model, job)?;
+        return Ok((s.resampled(tile)?, d));
+    }
+    acquisition_source(acq, tile, model, job)
+}
+
+/// The Δn OTF of the opposed pair at azimuth `az` on `grid`, through the cache.
+fn pair_otf(
+    grid: &Grid,
+    optics: &Optics,
+    source: &Source,
+    az: f64,
+    pad_z: Option<usize>,
+    pad_xy: Option<usize>,
+    opts: &ReconOptions,
+    job: &Job,
+) -> Result<qobm_optics::Otf> {
+    let o = OtfOptions {
+        target: Target::Dn,
+        pad_z,
+        pad_xy,
+        ..Default::default()
+    };
+    Ok(otf3d_cached(
+        grid,
+        optics,
+        &pair(source, az),
+        &o,
+        opts.cache.as_ref(),
+        job,
+    )?)
+}
+
+/// Largest side (voxels) of the central probe region α and the overlap are measured on.
+pub const PROBE_MAX: usize = 1024;
+
+impl<'a> Tiled<'a> {
+    /// Plans the tiling of the acquisition `acq` for `opts` and `req`. Returns `None` when the
+    /// untiled solve fits the budget and no core is forced (the caller runs the untiled
+    /// pipeline); otherwise opens the stacks, builds the source and the solver plan on the
+    /// tile grid, and logs the tiling (tile shape, overlap, count, expected peak).
+    pub fn prepare(
+        acq: &'a Acquisition,
+        opts: &'a ReconOptions,
+        req: &TileRequest,
+        model: Option<ModelSource<'_>>,
+        job: &Job,
+    ) -> Result<Option<Tiled<'a>>> {
+        let pairs = opposed_pairs(acq)?;
+        let mut readers = Vec::with_capacity(acq.leds.len());
+        for i in 0..acq.leds.len() {
+            let p = acq
+                .led_path(i)
+                .ok_or_else(|| ReconError::invalid("led", i, "no stack"))?;
+            readers.push(StackReader::open(&p)?);
+        }
+        let shape = readers[pairs[0].0].header().shape;
+        for (i, r) in readers.iter().enumerate() {
+            if r.header().shape != shape {
+                return Err(ReconError::ShapeMismatch {
+                    context: format!("tiled reconstruction: stack of LED {}", acq.leds[i].name),
+                    expected: shape.to_vec(),
+                    got: r.header().shape.to_vec(),
+                });
+            }
+        }
+        let field = Grid::new(shape, acq.voxel_um)?;
+        let plan_for = |core, overlap, radius| {
+            plan_tiling(
+                shape,
+                acq.voxel_um,
+                &acq.optics,
+                opts.method,
+                opts.otf_pad_z,
+                req.budget,
+                core,
+                overlap,
+                radius,
+            )
+        };
+        let untiled = plan_for(None, 0, 0.0)?;
+        if req.core.is_none() && !untiled.layout.is_tiled() {
+            return Ok(None);
+        }
+        let t0 = Instant::now();
+        let mut me = Tiled {
+            acq,
+            opts,
+            plan: untiled,
+            pairs,
+            readers,
+            solver: Solver::Stack2d {
+                otf: Vec::new(),
+                slice_um: 1.0,
+            },
+            field,
+            source: String::new(),
+            resume: req.resume,
+            alpha: (0.0, 0.0),
+            otf_seconds: 0.0,
+        };
+        let (alpha, radius, probe) = me.probe(req, model, job)?;
+        let overlap = req.overlap.unwrap_or(radius.ceil() as usize);
+        let plan = plan_for(req.core, overlap, radius)?;
+        if !plan.layout.is_tiled() {
+            return Ok(None);
+        }
+        let l = &plan.layout;
+        tracing::info!(
+            tile_shape = ?l.tile_shape(),
+            core = ?l.core(),
+            overlap = ?l.overlap(),
+            tiles = l.count(),
+            kernel_radius_px = radius,
+            probe = ?probe,
+            alpha = alpha.0,
+            alpha_rel = alpha.1,
+            expected_peak_bytes = plan.tile_bytes,
+            untiled_peak_bytes = plan.untiled_bytes,
+            budget_bytes = plan.budget,
+            "tiled reconstruction"
+        );
+        let tg = Grid::new(l.tile_shape(), acq.voxel_um)?;
+        let (src, source) = tile_source(acq, &me.field, &tg, model, job)?;
+        let solver = me.build_solver(&tg, &src, job)?;
+        me.plan = plan;
+        me.solver = solver;
+        me.source = source;
+        me.alpha = alpha;
+        me.otf_seconds = t0.elapsed().as_secs_f64();
+        Ok(Some(me))
+    }
+
+    /// The OTFs of every pair on `grid` from `src`, as the method's solver.
+    fn build_solver(&self, grid: &Grid, src: &Source, job: &Job) -> Result<Solver> {
+        let (acq, opts, tg) = (self.acq, self.opts, grid);
+        let az: Vec<f64> = self
+            .pairs
+            .iter()
+            .map(|&(i, _)| acq.leds[i].azimuth_deg)
+            .collect();
+        Ok(match opts.method {
+            Method::Stack2d => {
+                let otf = az
+                    .iter()
+                    .map(|&a| otf2d(&tg, &acq.optics, &pair(&src, a)))
+                    .collect::<std::result::Result<Vec<_>, _>>()?;
+                let slice_um = match opts.dz_slice_um {
+                    Some(d) => d,
+                    None => {
+                        let t3 = az
+                            .iter()
+                            .map(|&a| pair_otf(&tg, &acq.optics, &src, a, Some(0), None, opts, job))
+                            .collect::<Result<Vec<_>>>()?;
+                        let v: Vec<_> = t3.iter().map(|o| o.data.view()).collect();
+                        crate::stack2d::effective_slice_um(&v, acq.voxel_um[0])?
+                    }
+                };
+                Solver::Stack2d { otf, slice_um }
+            }
+            Method::Tikhonov | Method::Tv => Solver::Plan(TikhonovPlan::from_fn(
+                az.len(),
+                tg.shape(),
+                opts.pad,
+                |k| {
+                    let t = pair_otf(
+                        &tg,
+                        &acq.optics,
+                        &src,
+                        az[k],
+                        opts.otf_pad_z,
+                        None,
+                        opts,
+                        job,
+                    )?;
+                    Ok(ndarray::CowArray::from(t.data))
+                },
+            )?),
+        })
+    }
+
+    /// The tiling chosen.
+    pub fn plan(&self) -> &TilingPlan {
+        &self.plan
+    }
+
+    /// α every tile is solved with (|T|² units) and α / max Σ|T|² of the probe's plan.
+    pub fn alpha(&self) -> (f64, f64) {
+        self.alpha
+    }
+
+    /// The field's grid.
+    pub fn grid(&self) -> &Grid {
+        &self.field
+    }
+
+    /// Reads LED `led`'s region of the tile into `out` (`[nz, rows, cols]`), camera offset
+    /// subtracted as [`Acquisition::load_led`] does.
+    fn read_region(
+        &mut self,
+        led: usize,
+        rows: &Range<usize>,
+        cols: &Range<usize>,
+    ) -> Result<Volume<f32>> {
+        let nz = self.field.shape()[0];
+        let (nr, nc) = (rows.len(), cols.len());
+        let mut v = vec![0f32; nz * nr * nc];
+        let r = &mut self.readers[led];
+        for (z, plane) in v.chunks_exact_mut(nr * nc).enumerate() {
+            r.read_region_into::<f32>(0, z, rows.clone(), cols.clone(), plane)?;
+        }
+        if let Some(off) = self.acq.camera_offset_adu.filter(|&o| o != 0.0) {
+            v.iter_mut().for_each(|x| *x -= off as f32);
+        }
+        let g = Grid::new([nz, nr, nc], self.field.voxel_um())?;
+        let mut vol = Volume::from_vec(g, v)?;
+        vol.set_meta("file", r.path().display().to_string());
+        Ok(vol)
+    }
+
+    /// The flat field's region (`[1 or nz, rows, cols]`), if any.
+    fn flat_region(&self, rows: &Range<usize>, cols: &Range<usize>) -> Result<Option<Volume<f32>>> {
+        let Some(f) = &self.opts.flat else {
+            return Ok(None);
+        };
+        let [fz, fy, fx] = f.shape();
+        let [_, ny, nx] = self.field.shape();
+        if fy != ny || fx != nx {
+            return Err(ReconError::ShapeMismatch {
+                context:
+                    "tiled reconstruction: flat field (expected [1, ny, nx] or the stacks' shape)"
+                        .into(),
+                expected: self.field.shape().to_vec(),
+                got: f.shape().to_vec(),
+            });
+        }
+        let a = f
+            .view()
+            .slice(s![.., rows.clone(), cols.clone()])
+            .to_owned();
+        let g = Grid::new([fz, rows.len(), cols.len()], self.field.voxel_um())?;
+        Ok(Some(Volume::new(g, a)?))
+    }
+
+    /// The normalised-difference stacks of tile `index` on the tile shape (zeros outside
+    /// the field), and the number of masked pixels of its read.
+    fn tile_differences(&mut self, index: usize) -> Result<(Vec<Array3<f32>>, u64)> {
+        let l = &self.plan.layout;
+        let t = l.tile(index);
+        let ts = l.tile_shape();
+        let [_, ny, nx] = self.field.shape();
+        let (rows, oy) = t.read_range(0, ny, ts[1]);
+        let (cols, ox) = t.read_range(1, nx, ts[2]);
+        self.region_differences(rows, cols, ts, [oy, ox])
+    }
+
+    /// The normalised differences of every pair over field rows × cols, placed at `at` in
+    /// zero arrays of `shape`, and the number of masked pixels.
+    fn region_differences(
+        &mut self,
+        rows: Range<usize>,
+        cols: Range<usize>,
+        shape: [usize; 3],
+        at: [usize; 2],
+    ) -> Result<(Vec<Array3<f32>>, u64)> {
+        let flat = self.flat_region(&rows, &cols)?;
+        let mut out = Vec::with_capacity(self.pairs.len());
+        let mut masked = 0;
+        for k in 0..self.pairs.len() {
+            let (i, j) = self.pairs[k];
+            let a = self.read_region(i, &rows, &cols)?;
+            let b = self.read_region(j, &rows, &cols)?;
+            let so = SubtractOptions {
+                flat: flat.clone(),
+                ..Default::default()
+            };
+            let d = subtract(&a, &b, &so)?;
+            masked += d
+                .meta()
+                .get("masked_pixels")
+                .and_then(|m| m.parse::<u64>().ok())
+                .unwrap_or(0);
+            let mut full = Array3::<f32>::zeros((shape[0], shape[1], shape[2]));
+            full.slice_mut(s![.., at[0]..at[0] + rows.len(), at[1]..at[1] + cols.len()])
+                .assign(&d.view());
+            out.push(full);
+        }
+        Ok((out, masked))
+    }
+
+    /// α and the estimator's reach (voxels) measured on the field's central region (at most
+    /// [`PROBE_MAX`] a side, and what fits the budget), solved as the untiled pipeline would
+    /// solve a field of that size. Returns (α, α relative), the radius and the probe shape.
+    fn probe(
+        &mut self,
+        req: &TileRequest,
+        model: Option<ModelSource<'_>>,
+        job: &Job,
+    ) -> Result<((f64, f64), f64, [usize; 3])> {
+        let [nz, ny, nx] = self.field.shape();
+        let v = self.field.voxel_um();
+        let m = super::MemoryModel::of(Method::Tikhonov);
+        let mut side = req.probe_max.max(super::CORE_ALIGN);
+        let fits = |side: usize| -> Result<bool> {
+            let p = [nz, ny.min(side), nx.min(side)];
+            Ok(m.bytes(
+                p,
+                super::solve_shape(p, v, &self.acq.optics, self.opts.otf_pad_z)?,
+            ) <= req.budget)
+        };
+        while side > super::CORE_ALIGN && !fits(side)? {
+            side -= super::CORE_ALIGN;
+        }
+        let shape = [nz, ny.min(side), nx.min(side)];
+        let (y0, x0) = ((ny - shape[1]) / 2, (nx - shape[2]) / 2);
+        let pg = Grid::new(shape, v)?;
+        let (src, _) = tile_source(self.acq, &self.field, &pg, model, job)?;
+        let solver = self.build_solver(&pg, &src, job)?;
+        job.check()?;
+        let (d, _) =
+            self.region_differences(y0..y0 + shape[1], x0..x0 + shape[2], shape, [0, 0])?;
+        let views: Vec<ArrayView3<f32>> = d.iter().map(|a| a.view()).collect();
+        let quiet = Job::silent();
+        let (plan, alpha) = match solver {
+            Solver::Plan(plan) => {
+                let sp = plan.spectra(&views, &quiet)?;
+                let c = plan.choose_alpha(&sp, self.opts.alpha)?;
+                (plan, (c.alpha, c.alpha_rel))
+            }
+            Solver::Stack2d { otf, slice_um } => {
+                let o: Vec<_> = otf.iter().map(|a| a.view()).collect();
+                let (_, c) = stack2d(
+                    &views,
+                    &o,
+                    self.opts.alpha,
+                    self.acq.optics.k0(),
+                    slice_um,
+                    &quiet,
+                )?;
+                // stack2d is a 3D Tikhonov solve whose OTF does not depend on q_z: its reach is
+                // that of a one-plane plan of the 2D OTFs
+                let t: Vec<Array3<C32>> = otf
+                    .iter()
+                    .map(|a| a.clone().insert_axis(ndarray::Axis(0)))
+                    .collect();
+                let tv: Vec<_> = t.iter().map(|a| a.view()).collect();
+                let p =
+                    TikhonovPlan::new(&tv, [1, shape[1], shape[2]], qobm_core::fft::PadMode::Zero)?;
+                (p, (c.alpha, c.alpha_rel))
+            }
+        };
+        let radius = match req.overlap {
+            Some(o) => o as f64,
+            None => {
+                let r = super::kernel_radius_px(&plan, alpha.0, [v[1], v[2]], req.tolerance);
+                let reach = plan.pad_shape()[1].min(plan.pad_shape()[2]) as f64 / 3.0;
+                if r > reach {
+                    tracing::warn!(
+                        radius_px = r,
+                        probe = ?plan.pad_shape(),
+                        "tiling: the estimator reaches beyond a third of the probe grid; the overlap may be too small for the tolerance"
+                    );
+                }
+                r
+            }
+        };
+        Ok((alpha, radius, shape))
+    }
+
+    /// Solves one tile's differences with `alpha`; returns x on the tile shape, the α used
+    /// (|T|² units and relative) and TV's iteration count.
+    fn solve(&self, d: &[Array3<f32>], alpha: Alpha) -> Result<(Array3<f32>, (f64, f64), usize)> {
+        let views: Vec<ArrayView3<f32>> = d.iter().map(|a| a.view()).collect();
+        let quiet = Job::silent();
+        match &self.solver {
+            Solver::Stack2d { otf, slice_um } => {
+                let o: Vec<_> = otf.iter().map(|a| a.view()).collect();
+                let (x, c) = stack2d(&views, &o, alpha, self.acq.optics.k0(), *slice_um, &quiet)?;
+                Ok((x, (c.alpha, c.alpha_rel), 0))
+            }
+            Solver::Plan(plan) if self.opts.method == Method::Tikhonov => {
+                let (x, c) = plan.solve(&views, alpha, &quiet)?;
+                Ok((x, (c.alpha, c.alpha_rel), 0))
+            }
+            Solver::Plan(plan) => {
+                let to = TvOptions {
+                    voxel_um: self.field.voxel_um(),
+                    warm_alpha: alpha,
+                    constraint: Constraint::NonNegative,
+                    ..self.opts.tv.clone()
+                };
+                let r = tv(plan, &views, &to, &quiet)?;
+                Ok((
+                    r.x,
+                    (r.warm_alpha, r.warm_alpha / plan.s_max()),
+                    r.iterations,
+                ))
+            }
+        }
+    }
+
+    /// Tile `index` solved with `alpha` on the whole tile shape (overlap included, zeros
+    /// outside the field read as data): what [`Tiled::run`] crops to the core, exposed for
+    /// seam studies (blending the overlaps instead of cropping).
+    pub fn solve_tile(&mut self, index: usize, alpha: Alpha) -> Result<(Array3<f32>, f64)> {
+        let (d, _) = self.tile_differences(index)?;
+        let (x, a, _) = self.solve(&d, alpha)?;
+        Ok((x, a.0))
+    }
+
+    /// Solves every tile in raster order with the α [`Tiled::prepare`] chose on the central
+    /// probe region, and writes each core to `dn` and its index n to `ri`, feeding `stats`.
+    /// Reports progress per tile (with an ETA in the log) and honours cancellation between
+    /// tile stages. The sinks are not finished: the caller finishes them after success, so
+    /// an interrupted run leaves no output that looks complete.
+    pub fn run(
+        &mut self,
+        dn: &mut dyn BlockSink,
+        ri: &mut dyn BlockSink,
+        mut stats: Option<&mut StreamStats>,
+        job: &Job,
+    ) -> Result<TiledResult> {
+        let layout: TileLayout = self.plan.layout.clone();
+        let nz = self.field.shape()[0];
+        let mut time = [0f64; 3];
+        let mut warnings = Vec::new();
+        let alpha = Alpha::Fixed(self.alpha.0);
+        let mut iterations = 0;
+        let (mut written, mut skipped, mut masked) = (0usize, 0usize, 0u64);
+        let start = Instant::now();
+        job.start("tiles", layout.count() as u64);
+        for (n, idx) in (0..layout.count()).enumerate() {
+            job.check()?;
+            let t = layout.tile(idx);
+            let origin = [0, t.core_origin[0], t.core_origin[1]];
+            let cshape = [nz, t.core_shape[0], t.core_shape[1]];
+            let have =
+                self.resume && dn.has_block(origin, cshape)? && ri.has_block(origin, cshape)?;
+            if have {
+                skipped += 1;
+                job.inc(1);
+                continue;
+            }
+            let t1 = Instant::now();
+            let (d, m) = self.tile_differences(idx)?;
+            masked += m;
+            time[0] += t1.elapsed().as_secs_f64();
+            job.check()?;
+            let t2 = Instant::now();
+            let (x, _, it) = self.solve(&d, alpha)?;
+            drop(d);
+            time[1] += t2.elapsed().as_secs_f64();
+            iterations = iterations.max(it);
+            job.check()?;
+            let t3 = Instant::now();
+            let o = layout.overlap();
+            let core = x
+                .slice(s![
+                    ..,
+                    o[0]..o[0] + t.core_shape[0],
+                    o[1]..o[1] + t.core_shape[1]
+                ])
+                .to_owned();
+            drop(x);
+            let g = Grid::new(cshape, self.field.voxel_um())?;
+            let dv = Volume::new(g, core)?;
+            if warnings.is_empty() {
+                warnings.extend(
+                    born_warnings(dv.view(), &g, &self.acq.optics)
+                        .into_iter()
+                        .map(|w| format!("tile at {:?}: {w}", t.core_origin)),
+                );
+            }
+            let rv = to_ri(&dv, Quantity::Dn, &self.acq.optics)?;
+            dn.write_block(origin, dv.view())?;
+            ri.write_block(origin, rv.view())?;
+            written += 1;
+            if let Some(s) = stats.as_deref_mut() {
+                s.add(origin, dv.view())?;
+            }
+            time[2] += t3.elapsed().as_secs_f64();
+            job.inc(1);
+            let done = n + 1;
+            let el = start.elapsed().as_secs_f64();
+            tracing::info!(
+                tile = idx,
+                done,
+                of = layout.count(),
+                eta_s = el / done as f64 * (layout.count() - done) as f64,
+                "tile written"
+            );
+        }
+        job.finish();
+        if masked > 0 {
+            warnings.push(format!(
+                "{masked} pixels with a + b <= 0 masked (counted per tile read: overlap pixels once per tile reading them)"
+            ));
+        }
+        if skipped > 0 && stats.is_some() {
+            warnings.push(format!(
+                "{skipped} tiles resumed from an earlier run: previews and entropy leave them out"
+            ));
+        }
+        Ok(TiledResult {
+            alpha: self.alpha,
+            iterations,
+            warnings,
+            timings: vec![
+                ("otf".into(), self.otf_seconds),
+                ("read".into(), time[0]),
+                ("solve".into(), time[1]),
+                ("write".into(), time[2]),
+            ],
+            source: self.source.clone(),
+            tiles_written: written,
+            tiles_skipped: skipped,
+        })
+    }
+}
+
+/// [`crate::pipeline::reconstruct_with`]'s tiled branch: the tiled solve into memory sinks,
+/// or `None` when `req` leads to no tiling. The result's `differences` are empty (they are
+/// never held whole).
+pub fn reconstruct_in_memory(
+    acq: &Acquisition,
+    opts: &ReconOptions,
+    req: &TileRequest,
+    model: Option<ModelSource<'_>>,
+    job: &Job,
+) -> Result<Option<crate::pipeline::Reconstruction>> {
+    let Some(mut t) = Tiled::prepare(acq, opts, req, model, job)? else {
+        return Ok(None);
+    };
+    let g = *t.grid();
+    let (mut dn, mut ri) = (MemSink::new(g), MemSink::new(g));
+    let r = t.run(&mut dn, &mut ri, None, job)?;
+    let mut dn = dn.into_volume()?;
+    dn.set_meta("quantity", "dn");
+    dn.set_meta("method", format!("{:?}", opts.method).to_lowercase());
+    dn.set_meta("alpha", r.alpha.0.to_string());
+    let l = &t.plan().layout;
+    dn.set_meta(
+        "tiles",
+        format!(
+            "{}x{} core {:?} overlap {:?}",
+            l.counts()[0],
+            l.counts()[1],
+            l.core(),
+            l.overlap()
+        ),
+    );
+    Ok(Some(crate::pipeline::Reconstruction {
+        dn,
+        ri: ri.into_volume()?,
+        differences: Vec::new(),
+        alpha: r.alpha,
+        iterations: r.iterations,
+        warnings: r.warnings,
+        timings: r.timings,
+        source: r.source,
+        optics: acq.optics,
+    }))
+}
+
+/// Where [`reconstruct_to_dir`] writes and in which format.
+#[derive(Debug, Clone)]
+pub struct TiledOutput {
+    /// Output folder (created).
+    pub dir: std::path::PathBuf,
+    /// `dn` and `ri` format (TIFF: `dn.tif`; OME-Zarr: `dn.zarr`).
+    pub format: OutputFormat,
+    /// Parameters recorded in the provenance.
+    pub params: serde_json::Value,
+}
+
+/// The tiled reconstruction of the acquisition in `acq_dir` streamed into `out`: `dn` and
+/// `ri` through [`create_sink`] (block pitch = the core), previews (`dn_ortho.png`,
+/// `dn_mip.png`, `dn_fourier.png`) of the volume downsampled while it streams (at most 1024
+/// voxels a side), `entropy.csv/.png` accumulated per plane, and `provenance.json` last.
+/// `None` when `req` needs no tiling (the caller runs the untiled pipeline). An error or a
+/// cancellation leaves no `dn`/`ri` that looks complete (the sinks are finished only after
+/// every tile) and no provenance.
+pub fn reconstruct_to_dir(
+    acq_dir: &std::path::Path,
+    opts: &ReconOptions,
+    req: &TileRequest,
+    out: &TiledOutput,
+    model: Option<ModelSource<'_>>,
+    job: &Job,
+) -> Result<Option<(TiledResult, Vec<std::path::PathBuf>)>> {
+    let acq = Acquisition::read(acq_dir)?;
+    if !acq.complete {
+        tracing::warn!(
+            "{}: acquisition.toml says complete = false",
+            acq_dir.display()
+        );
+    }
+    let Some(mut t) = Tiled::prepare(&acq, opts, req, model, job)? else {
+        return Ok(None);
+    };
+    let io = |p: &std::path::Path| {
+        let p = p.to_path_buf();
+        move |e| {
+            ReconError::Core(qobm_core::CoreError::Io {
+                path: p.clone(),
+                source: e,
+            })
+        }
+    };
+    std::fs::create_dir_all(&out.dir).map_err(io(&out.dir))?;
+    let grid = *t.grid();
+    let core = t.plan().layout.core();
+    let ext = match out.format {
+        OutputFormat::Tiff => "tif",
+        OutputFormat::OmeZarr => "zarr",
+    };
+    let method = format!("{:?}", opts.method).to_lowercase();
+    let spec = |q: &str| SinkSpec {
+        path: out.dir.join(format!("{q}.{ext}")),
+        grid,
+        format: out.format,
+        chunk_yx: core,
+        resume: req.resume,
+        meta: [("quantity", q), ("method", method.as_str())]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect(),
+    };
+    let mut dn = create_sink(&spec("dn"))?;
+    let mut ri = create_sink(&spec("ri"))?;
+    let mut stats = StreamStats::new(grid, 1024);
+    let mut r = t.run(&mut *dn, &mut *ri, Some(&mut stats), job)?;
+    job.check()?;
+    let t0 = Instant::now();
+    let mut files = dn.finish()?;
+    files.extend(ri.finish()?);
+    let prev = stats.preview()?;
+    let mut w = |name: &str| {
+        let p = out.dir.join(name);
+        files.push(p.clone());
+        p
+    };
+    qobm_core::preview::orthoslices(&prev, &w("dn_ortho.png"))?;
+    qobm_core::preview::depth_mip(&prev, &w("dn_mip.png"))?;
+    qobm_core::preview::fourier_views(&prev, &w("dn_fourier.png"))?;
+    let ent = stats.entropy(256);
+    let z = grid.coords_um(0);
+    crate::metrics::write_csv(&w("entropy.csv"), &["z_um", "entropy_bits"], &[&z, &ent])?;
+    qobm_core::preview::line_plot_labelled(
+        &z,
+        &[("", &ent)],
+        ("z (µm)", "entropy (bits)"),
+        &w("entropy.png"),
+    )?;
+    r.timings
+        .push(("finish+previews".into(), t0.elapsed().as_secs_f64()));
+    let mut prov = crate::provenance::Provenance::new(env!("CARGO_PKG_VERSION"), "unknown");
+    prov.tool = "qobm reconstruct (tiled)".into();
+    match &out.params {
+        serde_json::Value::Object(m) => prov.parameters.extend(m.clone()),
+        serde_json::Value::Null => {}
+        v => prov.param("parameters", v.clone()),
+    }
+    for i in 0..acq.leds.len() {
+        if let Some(p) = acq.led_path(i) {
+            prov.input_file(&p).map_err(io(&p))?;
+        }
+    }
+    for f in &files {
+        if f.is_file() {
+            prov.output_file(f).map_err(io(f))?;
+        }
+    }
+    for (step, s) in &r.timings {
+        prov.timing(step.clone(), *s);
+    }
+    let l = &t.plan().layout;
+    prov.extra("acquisition", acq_dir.display().to_string().into());
+    prov.extra("alpha", r.alpha.0.into());
+    prov.extra("alpha_rel", r.alpha.1.into());
+    prov.extra("source", r.source.clone().into());
+    prov.extra(
+        "tiling",
+        serde_json::json!({
+            "tile_shape_zyx": l.tile_shape(), "core_yx": l.core(), "overlap_yx": l.overlap(),
+            "tiles": l.count(), "tiles_written": r.tiles_written, "tiles_resumed": r.tiles_skipped,
+            "kernel_radius_px": t.plan().kernel_radius_px, "expected_peak_bytes": t.plan().tile_bytes,
+            "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.plan().budget,
+            "preview_downsampling": stats.factor(),
+        }),
+    );
+    prov.extra(
+        "grid",
+        serde_json::json!({"shape_zyx": grid.shape(), "voxel_um_zyx": grid.voxel_um()}),
+    );
+    prov.extra("warnings", serde_json::json!(r.warnings));
+    let pp = out.dir.join("provenance.json");
+    prov.write(&pp)?;
+    files.push(pp);
+    Ok(Some((r, files)))
+}

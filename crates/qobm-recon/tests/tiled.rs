@@ -1,0 +1,334 @@
+//! Tiled against untiled reconstruction on a field that fits both: the same α, the same
+//! first-Born data of a bead field (16-bit stacks, read region by region), compared over
+//! the volume less one overlap width of border; the seams measured against the untiled
+//! volume's own jumps; α chosen on the central tile against α chosen on the whole field;
+//! the untiled path unchanged when a tiling request leads to no tiling.
+
+use std::path::{Path, PathBuf};
+
+use ndarray::{s, Array3, ArrayView3, Zip};
+use rand::{Rng, SeedableRng};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+use qobm_core::acquisition::{Acquisition, AcquisitionWriter};
+use qobm_core::progress::Job;
+use qobm_core::tiff::PixelFormat;
+use qobm_core::{Grid, Optics, Volume};
+use qobm_optics::{otf3d, pair, OtfOptions, Target};
+use qobm_recon::pipeline::{default_source, reconstruct, Method, ReconOptions};
+use qobm_recon::tile::run::{TileRequest, Tiled};
+use qobm_recon::{Alpha, TvOptions};
+
+const VOXEL: [f64; 3] = [0.5, 0.24, 0.24];
+
+fn optics() -> Optics {
+    Optics::new(0.72, 1.4, 0.7).unwrap()
+}
+
+/// Smooth-edged beads (Δn 0.01, radius 0.8–1.6 µm) at random places, the field densely
+/// filled so jumps are alike everywhere (fixed seed).
+fn bead_field(grid: &Grid, n: usize, seed: u64) -> Array3<f32> {
+    let [nz, ny, nx] = grid.shape();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+    let mut a = Array3::<f32>::zeros((nz, ny, nx));
+    for _ in 0..n {
+        let r: f64 = rng.gen_range(0.8..1.6);
+        let c = [
+            rng.gen_range(0.3..0.7) * nz as f64 * VOXEL[0],
+            rng.gen_range(0.0..1.0) * ny as f64 * VOXEL[1],
+            rng.gen_range(0.0..1.0) * nx as f64 * VOXEL[2],
+        ];
+        let reach = r + 0.5;
+        let lo = |ax: usize| ((c[ax] - reach) / VOXEL[ax]).floor().max(0.0) as usize;
+        let hi = |ax: usize, n: usize| (((c[ax] + reach) / VOXEL[ax]).ceil() as usize).min(n);
+        for z in lo(0)..hi(0, nz) {
+            for y in lo(1)..hi(1, ny) {
+                for x in lo(2)..hi(2, nx) {
+                    let d = [z, y, x]
+                        .iter()
+                        .enumerate()
+                        .map(|(ax, &i)| (i as f64 * VOXEL[ax] - c[ax]).powi(2))
+                        .sum::<f64>()
+                        .sqrt();
+                    // edge of width ≈ 0.15 µm
+                    a[[z, y, x]] += (0.01 / (1.0 + ((d - r) / 0.05).exp())) as f32;
+                }
+            }
+        }
+    }
+    a
+}
+
+/// A four-LED 16-bit acquisition of first-Born data of `truth` (the full field's OTFs,
+/// as the untiled pipeline builds them): I± = 100 + 20000 (1 ± d) + shot noise (Gaussian,
+/// σ = √(20000 (1 ± d)), fixed seed).
+fn write_acquisition(dir: &Path, truth: &Array3<f32>) -> PathBuf {
+    let _ = std::fs::remove_dir_all(dir);
+    let (nz, ny, nx) = truth.dim();
+    let grid = Grid::new([nz, ny, nx], VOXEL).unwrap();
+    let o = optics();
+    let src = default_source(&grid, &o).unwrap();
+    let oo = OtfOptions {
+        target: Target::Dn,
+        pad_z: Some(0),
+        ..Default::default()
+    };
+    let mut w = AcquisitionWriter::create(dir, o, VOXEL).unwrap();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(99);
+    for (k, az) in [0.0, 90.0].into_iter().enumerate() {
+        let t = otf3d(&grid, &o, &pair(&src, az), &oo, &Job::silent()).unwrap();
+        let d = t.apply(truth.view()).unwrap();
+        for (name, sign, a) in [("p", 1.0f32, az), ("m", -1.0, az + 180.0)] {
+            let s = d.mapv(|v| {
+                let i = 20000.0 * (1.0 + sign * v);
+                let n: f32 = rng.sample(rand_distr::StandardNormal);
+                100.0 + i + i.sqrt() * n
+            });
+            let v = Volume::new(grid, s).unwrap();
+            w.write_led(&format!("{name}{k}"), a, &v, PixelFormat::U16)
+                .unwrap();
+        }
+    }
+    w.set_camera_offset(100.0).unwrap();
+    w.finish().unwrap();
+    dir.to_path_buf()
+}
+
+fn base_opts(method: Method, alpha: Alpha) -> ReconOptions {
+    ReconOptions {
+        method,
+        alpha,
+        cache: None,
+        tv: TvOptions {
+            tol: 0.0, // every tile and the untiled solve run the same iterations
+            ..Default::default()
+        },
+        ..Default::default()
+    }
+}
+
+fn forced(core: usize) -> TileRequest {
+    TileRequest {
+        core: Some([core, core]),
+        ..TileRequest::with_budget(u64::MAX)
+    }
+}
+
+/// ‖a − b‖ / ‖b‖ over the volume less `border` voxels laterally.
+fn rel_l2(a: ArrayView3<f32>, b: ArrayView3<f32>, border: usize) -> f64 {
+    let (_, ny, nx) = a.dim();
+    let r = s![.., border..ny - border, border..nx - border];
+    let (mut num, mut den) = (0f64, 0f64);
+    Zip::from(a.slice(r)).and(b.slice(r)).for_each(|&x, &y| {
+        num += ((x - y) as f64).powi(2);
+        den += (y as f64).powi(2);
+    });
+    (num / den).sqrt()
+}
+
+/// Mean |x(i) − x(i−1)| across the lateral lines `borders` (both axes) against the mean
+/// over every other neighbour pair, in the volume less `border` voxels.
+fn seam_ratio(x: ArrayView3<f32>, borders: &[usize], border: usize) -> f64 {
+    let (nz, ny, nx) = x.dim();
+    let (mut on, mut n_on, mut off, mut n_off) = (0f64, 0u64, 0f64, 0u64);
+    for z in 0..nz {
+        for y in border.max(1)..ny - border {
+            for xi in border.max(1)..nx - border {
+                let v = x[[z, y, xi]];
+                for (i, j) in [(y, x[[z, y - 1, xi]]), (xi, x[[z, y, xi - 1]])] {
+                    let d = (v - j).abs() as f64;
+                    if borders.contains(&i) {
+                        on += d;
+                        n_on += 1;
+                    } else {
+                        off += d;
+                        n_off += 1;
+                    }
+                }
+            }
+        }
+    }
+    (on / n_on as f64) / (off / n_off as f64)
+}
+
+/// Linear-taper blend of full tile solutions over the overlap (each voxel the weighted mean
+/// of the tiles covering it): seam option (b).
+fn blended(t: &mut Tiled, alpha: f64) -> Array3<f32> {
+    let l = t.plan().layout.clone();
+    let [nz, ny, nx] = l.field();
+    let ts = l.tile_shape();
+    let o = l.overlap();
+    let mut acc = Array3::<f64>::zeros((nz, ny, nx));
+    let mut wsum = Array3::<f64>::zeros((nz, ny, nx));
+    // weight along one axis: 1 in the core, a linear ramp over the core ± overlap
+    let w1 = |i: usize, n: usize, ov: usize| -> f64 {
+        let d = i.min(n - 1 - i) as f64 + 0.5;
+        (d / (2.0 * ov as f64)).min(1.0)
+    };
+    for idx in 0..l.count() {
+        let tile = l.tile(idx);
+        let (x, _) = t.solve_tile(idx, Alpha::Fixed(alpha)).unwrap();
+        for y in 0..ts[1] {
+            let gy = tile.tile_origin[0] + y as i64;
+            if gy < 0 || gy >= ny as i64 {
+                continue;
+            }
+            for xi in 0..ts[2] {
+                let gx = tile.tile_origin[1] + xi as i64;
+                if gx < 0 || gx >= nx as i64 {
+                    continue;
+                }
+                let w = w1(y, ts[1], o[0]) * w1(xi, ts[2], o[1]);
+                for z in 0..nz {
+                    acc[[z, gy as usize, gx as usize]] += w * x[[z, y, xi]] as f64;
+                    wsum[[z, gy as usize, gx as usize]] += w;
+                }
+            }
+        }
+    }
+    Zip::from(&acc)
+        .and(&wsum)
+        .map_collect(|&a, &w| (a / w) as f32)
+}
+
+fn tmp(name: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("qobm-tiled-{name}-{}", std::process::id()))
+}
+
+#[test]
+fn tiled_tikhonov_matches_untiled_and_more_overlap_matches_better() {
+    let grid = Grid::new([16, 512, 512], VOXEL).unwrap();
+    let truth = bead_field(&grid, 160, 5);
+    let dir = write_acquisition(&tmp("tik"), &truth);
+    let job = Job::silent();
+    let untiled = reconstruct(&dir, &base_opts(Method::Tikhonov, Alpha::Gcv), &job).unwrap();
+    let alpha = untiled.alpha.0;
+    let mut o = base_opts(Method::Tikhonov, Alpha::Fixed(alpha));
+    o.tiling = Some(forced(128));
+    let tiled = reconstruct(&dir, &o, &job).unwrap();
+    assert_eq!(tiled.dn.meta()["tiles"].split(' ').next(), Some("4x4"));
+    let acq = Acquisition::read(&dir).unwrap();
+    let mut t = Tiled::prepare(&acq, &o, &forced(128), None, &job)
+        .unwrap()
+        .unwrap();
+    let ov = t.plan().layout.overlap()[0];
+    let r = t.plan().kernel_radius_px;
+    eprintln!(
+        "kernel radius {r:.1} px, overlap {ov}, tile {:?}",
+        t.plan().layout.tile_shape()
+    );
+    assert!(ov >= 32 && ov < 192, "{ov}");
+    let err_core = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
+    let blend = blended(&mut t, alpha);
+    let err_blend = rel_l2(blend.view(), untiled.dn.view(), ov);
+    let borders = [128, 256, 384];
+    let seam_u = seam_ratio(untiled.dn.view(), &borders, ov);
+    let seam_core = seam_ratio(tiled.dn.view(), &borders, ov);
+    let seam_blend = seam_ratio(blend.view(), &borders, ov);
+    eprintln!(
+        "Tikhonov 16x512x512, cores 128, overlap {ov}: rel L2 tiled vs untiled {err_core:.2e} (core kept), \
+         {err_blend:.2e} (tapered blend); seam ratio untiled {seam_u:.4}, core {seam_core:.4}, blend {seam_blend:.4}"
+    );
+    assert!(err_core <= 1e-2, "{err_core}");
+    assert!(err_blend <= 1.5e-2, "{err_blend}");
+    assert!(seam_core <= 1.1 * seam_u, "{seam_core} vs {seam_u}");
+    assert!(seam_blend <= 1.1 * seam_u, "{seam_blend} vs {seam_u}");
+    // ri is n0 + dn, tile by tile
+    let d = (tiled.ri.view()[[8, 200, 200]] - 1.4) - tiled.dn.view()[[8, 200, 200]];
+    assert!(d.abs() < 1e-6);
+    // the error is truncation: half again the overlap lowers it
+    let more = ov * 3 / 2;
+    o.tiling = Some(TileRequest {
+        overlap: Some(more),
+        ..forced(128)
+    });
+    let wider = reconstruct(&dir, &o, &job).unwrap();
+    let err_more = rel_l2(wider.dn.view(), untiled.dn.view(), ov);
+    eprintln!("overlap {more}: rel L2 {err_more:.2e}");
+    assert!(err_more < 0.8 * err_core, "{err_more} vs {err_core}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn alpha_on_the_central_region_agrees_with_alpha_on_the_whole_field() {
+    let grid = Grid::new([12, 512, 512], VOXEL).unwrap();
+    let truth = bead_field(&grid, 120, 21);
+    let dir = write_acquisition(&tmp("alpha"), &truth);
+    let job = Job::silent();
+    let whole = reconstruct(&dir, &base_opts(Method::Tikhonov, Alpha::Gcv), &job).unwrap();
+    let acq = Acquisition::read(&dir).unwrap();
+    let o = base_opts(Method::Tikhonov, Alpha::Gcv);
+    for side in [256, 384] {
+        let req = TileRequest {
+            probe_max: side,
+            overlap: Some(32),
+            ..forced(128)
+        };
+        let mut t = Tiled::prepare(&acq, &o, &req, None, &job).unwrap().unwrap();
+        let (_, a) = t.solve_tile(0, Alpha::Gcv).unwrap();
+        let ratio = t.alpha().0 / whole.alpha.0;
+        eprintln!(
+            "GCV alpha: central {side}² {:.4e}, whole field {:.4e} (ratio {ratio:.3}); corner tile's own GCV {a:.4e}",
+            t.alpha().0, whole.alpha.0
+        );
+        // GCV on a smaller region picks a larger α (less data per unknown); within 2×
+        assert!((0.5..2.0).contains(&ratio), "{ratio}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn tiled_tv_and_stack2d_match_untiled() {
+    let grid = Grid::new([16, 384, 384], VOXEL).unwrap();
+    let truth = bead_field(&grid, 90, 11);
+    let dir = write_acquisition(&tmp("tv"), &truth);
+    let job = Job::silent();
+    for method in [Method::Stack2d, Method::Tv] {
+        let untiled = reconstruct(&dir, &base_opts(method, Alpha::Gcv), &job).unwrap();
+        let mut o = base_opts(method, Alpha::Fixed(untiled.alpha.0));
+        o.tiling = Some(forced(128));
+        let tiled = reconstruct(&dir, &o, &job).unwrap();
+        let acq = Acquisition::read(&dir).unwrap();
+        let t = Tiled::prepare(&acq, &o, &forced(128), None, &job)
+            .unwrap()
+            .unwrap();
+        let ov = t.plan().layout.overlap()[0].min(150);
+        let err = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
+        let seam_u = seam_ratio(untiled.dn.view(), &[128, 256], ov);
+        let seam_t = seam_ratio(tiled.dn.view(), &[128, 256], ov);
+        eprintln!("{method:?} 16x384x384, cores 128, overlap {}: rel L2 {err:.2e}; seam ratio untiled {seam_u:.4} tiled {seam_t:.4}", t.plan().layout.overlap()[0]);
+        let bound = if method == Method::Tv { 2.5e-2 } else { 1e-2 };
+        assert!(err <= bound, "{method:?}: {err}");
+        assert!(seam_t <= 1.1 * seam_u, "{method:?}: {seam_t} vs {seam_u}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+#[test]
+fn a_request_that_needs_no_tiling_leaves_the_untiled_output_bitwise_the_same() {
+    let grid = Grid::new([8, 256, 256], VOXEL).unwrap();
+    let truth = bead_field(&grid, 20, 3);
+    let dir = write_acquisition(&tmp("same"), &truth);
+    let job = Job::silent();
+    let plain = reconstruct(&dir, &base_opts(Method::Tikhonov, Alpha::Gcv), &job).unwrap();
+    let mut o = base_opts(Method::Tikhonov, Alpha::Gcv);
+    o.tiling = Some(TileRequest::with_budget(u64::MAX));
+    let same = reconstruct(&dir, &o, &job).unwrap();
+    assert!(plain
+        .dn
+        .view()
+        .iter()
+        .zip(same.dn.view().iter())
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
+    // a budget too small for the untiled solve tiles it (cores a multiple of 64)
+    o.tiling = Some(TileRequest {
+        overlap: Some(16),
+        ..TileRequest::with_budget(12 << 20)
+    });
+    let acq = Acquisition::read(&dir).unwrap();
+    let t = Tiled::prepare(&acq, &o, o.tiling.as_ref().unwrap(), None, &job)
+        .unwrap()
+        .unwrap();
+    assert!(t.plan().untiled_bytes > 12 << 20 && t.plan().tile_bytes <= 12 << 20);
+    assert_eq!(t.plan().layout.core()[0] % 64, 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
