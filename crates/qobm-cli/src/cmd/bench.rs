@@ -9,6 +9,8 @@
 //! (no averaging). OTFs from otf3d with the default lobe source; times are wall-clock in
 //! this process; "FFT-eq" divides by one complex 3D FFT of the padded size.
 
+#[path = "bench_wide.rs"]
+pub mod bench_wide;
 #[path = "bench_heldout.rs"]
 mod heldout;
 #[path = "bench_scenes.rs"]
@@ -61,6 +63,8 @@ pub enum Kind {
     },
     /// Cost (FFT-equivalents) and peak memory (bytes per voxel) of one Tikhonov solve
     Tikhonov(super::bench_tikhonov::Args),
+    /// The seed's field size end to end: a periodic-bead BigTIFF acquisition reconstructed tiled
+    Wide(bench_wide::Args),
     /// Fast otf3d against one complex 3D FFT of the same size, and fast vs reference accuracy
     Otf {
         /// Small sizes only (32×128×128; the default is 64×256×256 and 128×512×512).
@@ -101,6 +105,7 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
             Ok(())
         }
         Kind::Tikhonov(a) => super::bench_tikhonov::run(a, &g.job),
+        Kind::Wide(a) => bench_wide::run(a, g),
         Kind::Otf { quick, repeats } => {
             let sizes: Vec<[usize; 3]> = if quick {
                 vec![[32, 128, 128]]
