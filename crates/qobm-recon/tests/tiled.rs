@@ -217,7 +217,7 @@ fn tiled_tikhonov_matches_untiled_and_more_overlap_matches_better() {
         "kernel radius {r:.1} px, overlap {ov}, tile {:?}",
         t.plan().layout.tile_shape()
     );
-    assert!(ov >= 32 && ov < 192, "{ov}");
+    assert!((32..192).contains(&ov), "{ov}");
     let err_core = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
     let blend = blended(&mut t, alpha);
     let err_blend = rel_l2(blend.view(), untiled.dn.view(), ov);

@@ -125,6 +125,7 @@ fn tile_source(
 }
 
 /// The Δn OTF of the opposed pair at azimuth `az` on `grid`, through the cache.
+#[allow(clippy::too_many_arguments)]
 fn pair_otf(
     grid: &Grid,
     optics: &Optics,
@@ -253,7 +254,7 @@ impl<'a> Tiled<'a> {
 
     /// The OTFs of every pair on `grid` from `src`, as the method's solver.
     fn build_solver(&self, grid: &Grid, src: &Source, job: &Job) -> Result<Solver> {
-        let (acq, opts, tg) = (self.acq, self.opts, grid);
+        let (acq, opts, tg, src) = (self.acq, self.opts, grid, src);
         let az: Vec<f64> = self
             .pairs
             .iter()
@@ -263,14 +264,14 @@ impl<'a> Tiled<'a> {
             Method::Stack2d => {
                 let otf = az
                     .iter()
-                    .map(|&a| otf2d(&tg, &acq.optics, &pair(&src, a)))
+                    .map(|&a| otf2d(tg, &acq.optics, &pair(src, a)))
                     .collect::<std::result::Result<Vec<_>, _>>()?;
                 let slice_um = match opts.dz_slice_um {
                     Some(d) => d,
                     None => {
                         let t3 = az
                             .iter()
-                            .map(|&a| pair_otf(&tg, &acq.optics, &src, a, Some(0), None, opts, job))
+                            .map(|&a| pair_otf(tg, &acq.optics, src, a, Some(0), None, opts, job))
                             .collect::<Result<Vec<_>>>()?;
                         let v: Vec<_> = t3.iter().map(|o| o.data.view()).collect();
                         crate::stack2d::effective_slice_um(&v, acq.voxel_um[0])?
@@ -283,16 +284,7 @@ impl<'a> Tiled<'a> {
                 tg.shape(),
                 opts.pad,
                 |k| {
-                    let t = pair_otf(
-                        &tg,
-                        &acq.optics,
-                        &src,
-                        az[k],
-                        opts.otf_pad_z,
-                        None,
-                        opts,
-                        job,
-                    )?;
+                    let t = pair_otf(tg, &acq.optics, src, az[k], opts.otf_pad_z, None, opts, job)?;
                     Ok(ndarray::CowArray::from(t.data))
                 },
             )?),

@@ -135,7 +135,7 @@ impl StreamStats {
         self.hist
             .iter()
             .map(|h| {
-                if !(hi > lo) {
+                if hi.is_nan() || lo.is_nan() || hi <= lo {
                     return 0.0;
                 }
                 let mut coarse = vec![0u64; bins];
