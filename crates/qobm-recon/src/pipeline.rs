@@ -105,6 +105,9 @@ pub struct ReconOptions {
     pub otf_pad_z: Option<usize>,
     /// Azimuth of the pair OTFs: the manifest's (default) or the estimate from the data.
     pub azimuth: AzimuthSource,
+    /// Lateral tiling ([`crate::tile`]): `None` (default) never tiles; `Some` tiles when the
+    /// predicted untiled peak exceeds its budget or it forces a core.
+    pub tiling: Option<crate::tile::run::TileRequest>,
 }
 
 impl Default for ReconOptions {
@@ -119,6 +122,7 @@ impl Default for ReconOptions {
             cache: OtfCache::from_env(),
             otf_pad_z: Some(0),
             azimuth: AzimuthSource::Manifest,
+            tiling: None,
         }
     }
 }
@@ -272,6 +276,11 @@ pub fn reconstruct_with(
     let acq = Acquisition::read(dir)?;
     if !acq.complete {
         tracing::warn!("{}: acquisition.toml says complete = false", dir.display());
+    }
+    if let Some(req) = &opts.tiling {
+        if let Some(r) = crate::tile::run::reconstruct_in_memory(&acq, opts, req, model, job)? {
+            return Ok(r);
+        }
     }
     let optics = acq.optics;
     let pairs = opposed_pairs(&acq)?;
@@ -431,6 +440,20 @@ pub fn reconstruct_with(
         azimuths,
         optics,
     })
+}
+
+/// Each opposed pair's azimuth as the manifest gives it (no estimate): what a tiled run,
+/// which never holds a pair's whole difference stack, builds its OTFs with.
+pub fn manifest_azimuths(acq: &Acquisition) -> Result<Vec<PairAzimuth>> {
+    Ok(opposed_pairs(acq)?
+        .into_iter()
+        .map(|(i, j)| PairAzimuth {
+            leds: (acq.leds[i].name.clone(), acq.leds[j].name.clone()),
+            manifest_deg: acq.leds[i].azimuth_deg,
+            estimate: None,
+            used_deg: acq.leds[i].azimuth_deg,
+        })
+        .collect())
 }
 
 /// Estimates one pair's azimuth, compares it with the manifest's and picks the one
