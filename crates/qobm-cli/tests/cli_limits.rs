@@ -25,6 +25,16 @@ save(sphere(g, #{ radius_um: 1.0, dn: 0.01 }), OUT + "/never.tif");
 print("finished");
 "#;
 
+/// A Monte Carlo source asked for a precision it cannot reach quickly (minutes of photon
+/// transport), uncached, then a save that must never happen.
+const LONG_MC: &str = r#"let g = grid([1, 64, 64], [1.0, 0.1, 0.1]);
+let o = optics(#{ wavelength_um: 0.72, n0: 1.40, na: 0.7 });
+print("started");
+let s = mc_source(g, o, #{ cache: false, target_rel_err: 1e-6, max_photons: 100000000000 });
+save_source(s, OUT + "/never.tif");
+print("finished");
+"#;
+
 fn last_count(stdout: &str) -> u64 {
     stdout
         .lines()
@@ -99,6 +109,17 @@ fn timeout_stops_a_loop_and_a_long_primitive_within_a_second() {
         "the otf3d line: {}",
         stderr(&o)
     );
+    assert!(!tmp.path().join("never.tif").exists());
+
+    // Monte Carlo photon transport checks the job between batches, not per round.
+    let mc = script(tmp.path(), "mc.rhai", LONG_MC);
+    let (o, t) = elapsed_of(&["run", &mc, "--set", &format!("OUT={out}"), "--timeout", "1"]);
+    assert_eq!(code(&o), 124, "{}", stderr(&o));
+    assert!(
+        t < Duration::from_secs(2),
+        "mc_source cancelled after {t:?}"
+    );
+    assert!(stdout(&o).contains("started") && !stdout(&o).contains("finished"));
     assert!(!tmp.path().join("never.tif").exists());
 }
 

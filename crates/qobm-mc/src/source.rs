@@ -685,10 +685,17 @@ pub fn mc_source(
     loop {
         job.check()?;
         let b1 = (nb + round).min(max_batches);
-        let res: Vec<(Vec<f64>, u64)> = (nb..b1)
+        // A cancelled job skips the round's remaining batches (cancellation is sticky, so
+        // a skipped batch always ends the run below).
+        let res: Option<Vec<(Vec<f64>, u64)>> = (nb..b1)
             .into_par_iter()
-            .map(|b| scene.run_batch(o.method, o.seed, b, bs, o.mirror))
+            .map(|b| {
+                (!job.is_cancelled()).then(|| scene.run_batch(o.method, o.seed, b, bs, o.mirror))
+            })
             .collect();
+        let Some(res) = res else {
+            return Err(qobm_core::CoreError::Cancelled.into());
+        };
         for (h, ev) in &res {
             let mut t = 0.0;
             for i in 0..nbins {

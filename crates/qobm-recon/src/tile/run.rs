@@ -167,14 +167,6 @@ impl<'a> Tiled<'a> {
         model: Option<ModelSource<'_>>,
         job: &Job,
     ) -> Result<Option<Tiled<'a>>> {
-        if opts.azimuth == crate::pipeline::AzimuthSource::Estimate {
-            // The estimate needs each pair's whole difference stack, which a tiled run never holds.
-            return Err(ReconError::invalid(
-                "azimuth",
-                "estimate",
-                "a tiled reconstruction builds its OTFs from the manifest's azimuths; estimate them on a crop first (estimate_azimuth) and write them into the manifest",
-            ));
-        }
         let pairs = opposed_pairs(acq)?;
         let mut readers = Vec::with_capacity(acq.leds.len());
         for i in 0..acq.leds.len() {
@@ -233,6 +225,14 @@ impl<'a> Tiled<'a> {
         let plan = plan_for(req.core, overlap, radius)?;
         if !plan.layout.is_tiled() {
             return Ok(None);
+        }
+        if opts.azimuth == crate::pipeline::AzimuthSource::Estimate {
+            // The estimate needs each pair's whole difference stack, which a tiled run never holds.
+            return Err(ReconError::invalid(
+                "azimuth",
+                "estimate",
+                "a tiled reconstruction builds its OTFs from the manifest's azimuths; estimate them on a crop first (estimate_azimuth) and write them into the manifest",
+            ));
         }
         let l = &plan.layout;
         tracing::info!(
