@@ -22,7 +22,7 @@ use std::path::Path;
 use ndarray::ArrayView3;
 
 use crate::{ReconError, Result};
-use qobm_core::{CoreError, Grid};
+use qobm_core::Grid;
 
 /// A spherical bead: centre `[z, y, x]` in µm (from voxel 0's centre), radius µm, Δn.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -425,34 +425,36 @@ pub fn entropy_per_plane(x: ArrayView3<f32>, bins: usize) -> Vec<f64> {
                 h[k.min(bins - 1)] += 1;
                 n += 1;
             }
-            h.iter()
-                .filter(|&&c| c > 0)
-                .map(|&c| {
-                    let p = c as f64 / n as f64;
-                    -p * p.log2()
-                })
-                .sum()
+            histogram_entropy_bits(&h, n)
         })
         .collect()
 }
 
+/// Shannon entropy (bits) of a histogram of `n` counts.
+pub(crate) fn histogram_entropy_bits(h: &[u64], n: u64) -> f64 {
+    h.iter()
+        .filter(|&&c| c > 0)
+        .map(|&c| {
+            let p = c as f64 / n as f64;
+            -p * p.log2()
+        })
+        .sum()
+}
+
 /// Writes a CSV with a header line and one row per sample (`columns` of equal length).
 pub fn write_csv(path: &Path, header: &[&str], columns: &[&[f64]]) -> Result<()> {
-    let io = |e| {
-        ReconError::Core(CoreError::Io {
-            path: path.to_path_buf(),
-            source: e,
-        })
-    };
-    let mut f = std::io::BufWriter::new(std::fs::File::create(path).map_err(io)?);
-    writeln!(f, "{}", header.join(",")).map_err(io)?;
-    let n = columns.iter().map(|c| c.len()).max().unwrap_or(0);
-    for i in 0..n {
-        let row: Vec<String> = columns
-            .iter()
-            .map(|c| c.get(i).map_or(String::new(), |v| format!("{v:.6e}")))
-            .collect();
-        writeln!(f, "{}", row.join(",")).map_err(io)?;
-    }
-    f.flush().map_err(io)
+    // Through the atomic writer: a reader never sees half a table.
+    qobm_core::atomic::write_with(path, |f| {
+        writeln!(f, "{}", header.join(","))?;
+        let n = columns.iter().map(|c| c.len()).max().unwrap_or(0);
+        for i in 0..n {
+            let row: Vec<String> = columns
+                .iter()
+                .map(|c| c.get(i).map_or(String::new(), |v| format!("{v:.6e}")))
+                .collect();
+            writeln!(f, "{}", row.join(","))?;
+        }
+        Ok(())
+    })
+    .map_err(ReconError::Core)
 }

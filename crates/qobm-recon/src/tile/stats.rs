@@ -146,14 +146,7 @@ impl StreamStats {
                     coarse[k.min(bins - 1)] += c as u64;
                     n += c as u64;
                 }
-                coarse
-                    .iter()
-                    .filter(|&&c| c > 0)
-                    .map(|&c| {
-                        let p = c as f64 / n as f64;
-                        -p * p.log2()
-                    })
-                    .sum()
+                crate::metrics::histogram_entropy_bits(&coarse, n)
             })
             .collect()
     }
