@@ -5,6 +5,8 @@
 
 mod common;
 mod labview;
+#[path = "../../qobm-core/tests/pyenv/mod.rs"]
+mod pyenv;
 
 use std::path::{Path, PathBuf};
 
@@ -277,33 +279,14 @@ fn bad_labview_sources_fail_naming_the_file() {
 }
 
 /// Python with `tifffile` and `numpy` (see crates/qobm-core/tests/tiff_roundtrip.rs):
-/// `$QOBM_TIFFFILE_PYTHON`, else the fixtures venv; under CI a missing one fails.
-fn tifffile_python() -> Option<PathBuf> {
-    let py = std::env::var_os("QOBM_TIFFFILE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            common::repo_root().join("crates/qobm-core/tests/fixtures/.venv/bin/python")
-        });
-    let ok = std::process::Command::new(&py)
-        .args(["-c", "import tifffile, numpy"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if !ok && std::env::var_os("CI").is_some() {
-        panic!(
-            "CI is set but {} cannot import tifffile and numpy: .ci/run must create the venv",
-            py.display()
-        );
-    }
-    ok.then_some(py)
+/// Python with tifffile and numpy (qobm-core's `pyenv`: created when missing, never skipped).
+fn tifffile_python() -> std::path::PathBuf {
+    pyenv::python("tifffile, numpy")
 }
 
 #[test]
 fn hyperstack_written_by_tifffile_imports_bit_exact() {
-    let Some(py) = tifffile_python() else {
-        println!("SKIPPED (not under CI): no Python with tifffile (QOBM_TIFFFILE_PYTHON)");
-        return;
-    };
+    let py = tifffile_python();
     let tmp = tempfile::tempdir().unwrap();
     let orig = original(tmp.path());
     let a = Acquisition::read(&orig).unwrap();

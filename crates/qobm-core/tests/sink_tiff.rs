@@ -54,9 +54,7 @@ fn blocks_in_any_order_read_back_whole_and_by_region() {
 
 #[test]
 fn tifffile_reads_the_stack_with_its_imagej_scale() {
-    let Some(py) = python("tifffile, numpy") else {
-        return;
-    };
+    let py = python("tifffile, numpy");
     let dir = tempfile::tempdir().unwrap();
     let vol = volume(SHAPE);
     let script = r#"
@@ -223,7 +221,7 @@ fn nan_is_refused_with_its_voxel_and_bad_meta_with_its_key() {
 /// blocks. A measurement, not a check: run with
 /// `cargo test -p qobm-core --test sink_tiff -- --ignored --nocapture throughput`.
 #[test]
-#[ignore]
+#[ignore = "benchmark: writes 256 MiB per sink and a plain copy; run with --ignored --nocapture"]
 fn throughput_against_plain_write_all() {
     use rand::Rng;
     use rand_xoshiro::rand_core::SeedableRng;

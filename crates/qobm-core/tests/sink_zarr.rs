@@ -68,9 +68,7 @@ fn python_zarr_reads_levels_and_ngff_metadata() {
     assert_eq!(info.levels[1].chunks, [6, 8, 8]);
     assert_eq!(info.levels[1].scale, [0.5, 0.5, 0.4]);
 
-    let Some(py) = python("zarr, numpy") else {
-        return;
-    };
+    let py = python("zarr, numpy");
     let raw = dir.path().join("raw.f32");
     let bytes: Vec<u8> = vol.iter().flat_map(|v| v.to_le_bytes()).collect();
     std::fs::write(&raw, bytes).unwrap();

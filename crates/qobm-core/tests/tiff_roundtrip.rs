@@ -3,6 +3,8 @@
 //! (Python `tifffile` from `tests/fixtures/.venv`, which `.ci/run` creates; required when
 //! `CI` is set, skipped with a message on a developer machine without it).
 
+mod pyenv;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -247,27 +249,9 @@ fn write_replaces_atomically_and_leaves_no_temp_file() {
     ));
 }
 
-/// Python with `tifffile` and `numpy`: `$QOBM_TIFFFILE_PYTHON` if set, else the fixtures
-/// venv (`tests/fixtures/.venv`, which `.ci/run` creates). Under CI (`CI` set) a missing
-/// interpreter fails the test instead of skipping it.
-fn tifffile_python() -> Option<PathBuf> {
-    let py = std::env::var_os("QOBM_TIFFFILE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/.venv/bin/python")
-        });
-    let ok = std::process::Command::new(&py)
-        .args(["-c", "import tifffile, numpy"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if !ok && std::env::var_os("CI").is_some() {
-        panic!(
-            "CI is set but {} cannot import tifffile and numpy: .ci/run must create the venv",
-            py.display()
-        );
-    }
-    ok.then_some(py)
+/// Python with `tifffile` and `numpy` (see `pyenv`: created when missing, never skipped).
+fn tifffile_python() -> PathBuf {
+    pyenv::python("tifffile, numpy")
 }
 
 fn python_reads(py: &Path, file: &Path) -> String {
@@ -295,12 +279,7 @@ with tifffile.TiffFile(sys.argv[1]) as t:
 
 #[test]
 fn tifffile_reads_qobm_files() {
-    let Some(py) = tifffile_python() else {
-        println!(
-            "SKIPPED (not under CI): no tests/fixtures/.venv with tifffile (see tests/fixtures/make_fixtures.py)"
-        );
-        return;
-    };
+    let py = tifffile_python();
     let t = Tmp::new("py");
     let p = t.path("h.tif");
     let a = vol([3, 4, 5], [0.5, 0.108, 0.108], |z, y, x| {

@@ -3,6 +3,9 @@
 
 #![allow(dead_code)]
 
+#[path = "../pyenv/mod.rs"]
+mod pyenv;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -71,33 +74,10 @@ pub fn write_all(
     skipped
 }
 
-/// Python for the independent readers: `$QOBM_TIFFFILE_PYTHON` if set, else the fixtures
-/// venv `.ci/run` creates. `None` (skip) when it cannot import `modules`, except under CI,
-/// where that fails the test.
-pub fn python(modules: &str) -> Option<PathBuf> {
-    let py = std::env::var_os("QOBM_TIFFFILE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| {
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/.venv/bin/python")
-        });
-    let ok = Command::new(&py)
-        .args(["-c", &format!("import {modules}")])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if !ok && std::env::var_os("CI").is_some() {
-        panic!(
-            "CI is set but {} cannot import {modules}: .ci/run must create the venv",
-            py.display()
-        );
-    }
-    if !ok {
-        println!(
-            "SKIPPED (not under CI): {} cannot import {modules}",
-            py.display()
-        );
-    }
-    ok.then_some(py)
+/// Python for the independent readers that imports `modules` (see `pyenv`: created when
+/// missing, never skipped).
+pub fn python(modules: &str) -> PathBuf {
+    pyenv::python(modules)
 }
 
 /// Runs a Python `script` with `args`; its stdout, trimmed (panics with stderr on failure).
