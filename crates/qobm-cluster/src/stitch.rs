@@ -1,0 +1,1 @@
+//! Registration and blending of neighbouring fields into one image.
