@@ -30,9 +30,9 @@
 //!    position rounded to the voxel ([`Resample::Nearest`]: no interpolation blur, but a
 //!    placement error of up to ½ voxel). Voxels no field covers are 0 and counted.
 //!
-//! Memory: one output block row (`chunk_yx[0]` rows × the mosaic width × all planes, twice
-//! while its blocks are computed in parallel) plus the rows of each field that the block row
-//! covers. Progress per pair and per block row through [`Job`]; cancellable between them;
+//! Memory: per worker thread, one output block (`chunk_yx` × all planes) plus the part of
+//! each field that covers it; blocks are computed a thread-count at a time, block row by
+//! block row (a field chunk under several output blocks is decoded once for each). Progress per pair and per block row through [`Job`]; cancellable between them;
 //! [`StitchOptions::resume`] keeps the blocks an interrupted run of the same placement wrote.
 //!
 //! ```no_run
@@ -46,6 +46,10 @@
 //! let report = stitch_fields(&fields, &StitchOptions::for_store(store), &Default::default()).unwrap();
 //! println!("{:?} voxels at {:?}, {} pairs", report.shape, report.out, report.pairs.len());
 //! ```
+
+// The crate's ClusterError holds qobm_recon::ReconError unboxed (error.rs, not this module's);
+// boxing it there would make this allowance unnecessary.
+#![allow(clippy::result_large_err)]
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -764,19 +768,48 @@ fn tap(g: f64, pos: f64, n: usize, start: usize) -> Option<Tap> {
     })
 }
 
-/// The rows of a field (placed at `pos` with `n` rows) needed for global rows `g0..g1`.
-fn rows_needed(g0: f64, g1: f64, pos: f64, n: usize) -> Option<std::ops::Range<usize>> {
+/// The samples of a field (placed at `pos` with `n` samples on one axis) needed for the
+/// global voxels `g0..g1` of that axis (see [`tap`]).
+fn span_needed(g0: f64, g1: f64, pos: f64, n: usize) -> Option<std::ops::Range<usize>> {
     let lo = (g0 - pos - 0.5 - EDGE_EPS).floor().max(0.0);
     let hi = ((g1 - 1.0 - pos + EDGE_EPS).floor() + 2.0).min(n as f64);
     (hi > lo).then_some(lo as usize..hi as usize)
 }
 
-/// A field's rows loaded for one block row.
+/// A field's part loaded for one output block.
 struct Loaded<'a> {
     field: &'a OpenField,
     pos: [f64; 2],
-    row0: usize,
+    /// The loaded part's first sample `[y, x]` in the field.
+    start: [usize; 2],
     data: Array3<f32>,
+}
+
+/// Reads, from every field that covers the output block at `at` (`[y, x]` in the mosaic
+/// whose voxel `[0, 0]` is global voxel `origin`) of lateral size `size`, the part it needs.
+fn load_for_block<'a>(
+    open: &'a [OpenField],
+    pos: &[[f64; 2]],
+    origin: [f64; 2],
+    at: [usize; 2],
+    size: [usize; 2],
+) -> Result<Vec<Loaded<'a>>> {
+    let mut loaded = Vec::new();
+    for (f, p) in open.iter().zip(pos) {
+        let span = |k: usize| {
+            let g0 = origin[k] + at[k] as f64;
+            span_needed(g0, g0 + size[k] as f64, p[k], f.shape[k + 1])
+        };
+        if let (Some(ry), Some(rx)) = (span(0), span(1)) {
+            loaded.push(Loaded {
+                field: f,
+                pos: *p,
+                start: [ry.start, rx.start],
+                data: f.read(0..f.shape[0], ry, rx)?,
+            });
+        }
+    }
+    Ok(loaded)
 }
 
 /// Computes one output block: rows `y0..y0+by`, columns `x0..x0+bx` of the mosaic whose
@@ -799,10 +832,10 @@ fn blend_block(
     for l in loaded {
         let [_, ny, nx] = l.field.shape;
         let ys: Vec<_> = (0..by)
-            .map(|y| tap(origin[0] + (y0 + y) as f64, l.pos[0], ny, l.row0))
+            .map(|y| tap(origin[0] + (y0 + y) as f64, l.pos[0], ny, l.start[0]))
             .collect();
         let xs: Vec<_> = (0..bx)
-            .map(|x| tap(origin[1] + (x0 + x) as f64, l.pos[1], nx, 0))
+            .map(|x| tap(origin[1] + (x0 + x) as f64, l.pos[1], nx, l.start[1]))
             .collect();
         if ys.iter().all(Option::is_none) || xs.iter().all(Option::is_none) {
             continue;
@@ -982,27 +1015,17 @@ pub fn stitch_fields(
                 todo.push((x0, bx));
             }
         }
-        if !todo.is_empty() {
-            let (g0, g1) = (origin[0] + y0 as f64, origin[0] + (y0 + by) as f64);
-            let mut loaded = Vec::new();
-            for (f, p) in open.iter().zip(&pos) {
-                if let Some(r) = rows_needed(g0, g1, p[0], f.shape[1]) {
-                    let data = f.read(0..nz, r.clone(), 0..f.shape[2])?;
-                    loaded.push(Loaded {
-                        field: f,
-                        pos: *p,
-                        row0: r.start,
-                        data,
-                    });
-                }
-            }
-            let blocks: Vec<(usize, Array3<f32>, u64)> = todo
+        // A few blocks at a time, one per thread, each reading only what it covers.
+        for group in todo.chunks(rayon::current_num_threads().max(1)) {
+            job.check()?;
+            let blocks: Vec<(usize, Array3<f32>, u64)> = group
                 .par_iter()
                 .map(|&(x0, bx)| {
+                    let loaded = load_for_block(&open, &pos, origin, [y0, x0], [by, bx])?;
                     let (b, u) = blend_block(&loaded, origin, y0, x0, [nz, by, bx], opts.blend);
-                    (x0, b, u)
+                    Ok((x0, b, u))
                 })
-                .collect();
+                .collect::<Result<_>>()?;
             for (x0, b, u) in blocks {
                 sink.write_block([0, y0, x0], b.view())?;
                 uncovered += u;

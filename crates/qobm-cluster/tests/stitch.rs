@@ -247,15 +247,12 @@ const FRACTIONAL_ERR: [[f64; 2]; 6] = [
 
 fn check_registration(r: &StitchReport, err: &[[f64; 2]; 6]) -> f64 {
     let mut worst = 0.0f64;
-    for i in 0..6 {
+    for (i, e) in err.iter().enumerate() {
         let (p, t) = (placed(r, i), true_pos(i));
-        for k in 0..2 {
-            worst = worst.max((p[k] - t[k]).abs());
-        }
+        worst = worst.max((p[0] - t[0]).abs()).max((p[1] - t[1]).abs());
         assert!(
             (0..2).all(|k| (p[k] - t[k]).abs() <= 0.2),
-            "field {i}: placed {p:?}, true {t:?} (stage error {:?})",
-            err[i]
+            "field {i}: placed {p:?}, true {t:?} (stage error {e:?})"
         );
     }
     for p in r.pairs.iter().filter(|p| p.status == PairStatus::Accepted) {
