@@ -4,35 +4,41 @@
 //! with the stage position of each field's voxel `[0, 0]`. [`stitch_fields`] places them and
 //! writes one OME-Zarr image of the whole mosaic:
 //!
-//! 1. **Registration** ([`register_pair`], [`phase_correlate`]): for every pair of fields whose
-//!    nominal (stage) placements overlap by at least [`MIN_OVERLAP_VOX`] voxels in y and x,
-//!    the overlap window of level 0 is read from both, projected along z (the mean over all
-//!    planes, read a slab of planes at a time: the stage moves in y and x only, so every
-//!    plane has the same lateral offset, and the mean over the depth keeps the texture of
-//!    every plane while averaging the noise down), and phase-correlated: Hann-windowed,
+//! 1. **Registration** ([`register_pair`], [`phase_correlate`]): for every pair of fields
+//!    whose nominal (stage) placements overlap by at least [`MIN_OVERLAP_VOX`] voxels in y
+//!    and x, the overlap window of level 0 is read from both and projected along z (the mean
+//!    over all planes, read [`Z_SLAB`] planes at a time: the stage moves in y and x only, so
+//!    every plane has the same lateral offset, and the depth mean keeps the texture of every
+//!    plane while averaging the noise down), then phase-correlated: `sin²`-windowed,
 //!    normalised cross-power spectrum, integer peak refined to 1/[`UPSAMPLE`] voxel by a
-//!    local upsampled DFT (then a parabola through the fine samples). The confidence is
-//!    `1 - second / peak`: the highest correlation more than [`PEAK_EXCLUSION_VOX`] voxels
-//!    from the peak against the peak's height (0 = ambiguous or no texture, 1 = unique).
-//!    A pair below [`StitchOptions::min_confidence`] keeps its nominal offset; one whose
-//!    correction exceeds [`StitchOptions::max_shift_um`] is rejected with a warning.
+//!    local upsampled DFT and a parabola through the fine samples. Shifts up to half the
+//!    window are found; since a window that stays put biases the peak towards zero, the
+//!    window of the second field is moved by the integer shift found and correlated again
+//!    (at most [`REFINE_PASSES`] times). The confidence is `1 − second / peak`, `second`
+//!    the highest correlation more than [`PEAK_EXCLUSION_VOX`] voxels from the peak
+//!    (0 = ambiguous or no texture, 1 = unique). A pair below
+//!    [`StitchOptions::min_confidence`] keeps its nominal offset; one whose correction
+//!    exceeds [`StitchOptions::max_shift_um`] is rejected with a warning.
 //! 2. **Global positions** ([`solve_positions`]): weighted least squares over the accepted
-//!    pair offsets (weight = confidence) with field 0 fixed at its stage position and a weak
-//!    pull ([`PRIOR_WEIGHT`]) of every other field towards its own stage position, so a field
-//!    with no accepted pair keeps its stage position. Residuals are reported per pair.
-//! 3. **Blending**: the mosaic grid is the bounding box (in level-0 voxels) of the placed
-//!    fields; it is written block row by block row through `create_sink` (OME-Zarr, NGFF
-//!    scale in µm, pyramid). Each output voxel is the feathered mean of the fields covering
-//!    it, each field weighted by the product over y and x of its distance (voxels) to the
-//!    nearest edge of its footprint (its voxels' extent, half a voxel beyond the outermost
-//!    centres, where the edge value is used) — a linear ramp across every overlap. A field's fractional position
-//!    is resampled by bilinear interpolation in y and x ([`Resample::Linear`]), or the
-//!    position rounded to the voxel ([`Resample::Nearest`]: no interpolation blur, but a
-//!    placement error of up to ½ voxel). Voxels no field covers are 0 and counted.
+//!    pair offsets (weight = confidence), field 0 fixed at its stage position and every other
+//!    field pulled weakly ([`PRIOR_WEIGHT`]) towards its own, so a field with no accepted
+//!    pair keeps its stage position. Residuals are reported per pair.
+//! 3. **Blending**: the mosaic grid is the bounding box (level-0 voxels) of the placed
+//!    fields' footprints; it is written block by block on the `chunk_yx` grid through
+//!    `create_sink` (OME-Zarr, NGFF scale in µm, pyramid; the stage position of its voxel
+//!    `[0, 0]` in the `qobm` attributes as `stitch_origin_um`). Each output voxel is the
+//!    feathered mean of the fields covering it, each weighted by the product over y and x of
+//!    its distance (voxels) to the nearest edge of its footprint — a linear ramp across
+//!    every overlap. A footprint is a field's voxels' extent, half a voxel beyond its
+//!    outermost voxel centres, where the edge value is used. Fractional positions are
+//!    resampled by bilinear interpolation in y and x ([`Resample::Linear`]), or rounded to
+//!    the voxel ([`Resample::Nearest`]: values copied unblurred, placement off by up to ½
+//!    voxel). Voxels no field covers are 0 and counted.
 //!
 //! Memory: per worker thread, one output block (`chunk_yx` × all planes) plus the part of
-//! each field that covers it; blocks are computed a thread-count at a time, block row by
-//! block row (a field chunk under several output blocks is decoded once for each). Progress per pair and per block row through [`Job`]; cancellable between them;
+//! each field under it; blocks are computed a thread-count at a time, block row by block
+//! row (a field chunk under several output blocks is decoded once for each). Progress per
+//! pair and per block row through [`Job`], cancellable between groups of blocks;
 //! [`StitchOptions::resume`] keeps the blocks an interrupted run of the same placement wrote.
 //!
 //! ```no_run
@@ -77,9 +83,9 @@ pub const PEAK_EXCLUSION_VOX: usize = 2;
 /// confidence 1.
 pub const PRIOR_WEIGHT: f64 = 1e-4;
 /// Most correlations of one pair (each re-centred on the integer shift found before).
-const REFINE_PASSES: usize = 3;
+pub const REFINE_PASSES: usize = 3;
 /// Planes read at a time for the z-projection.
-const Z_SLAB: usize = 8;
+pub const Z_SLAB: usize = 8;
 /// Tolerance (voxels) for a position to count as inside a field.
 const EDGE_EPS: f64 = 1e-6;
 
@@ -929,6 +935,12 @@ pub fn stitch_fields(
         return Err(invalid(
             &opts.out,
             format!("max_shift_um = {} must be ≥ 0", opts.max_shift_um),
+        ));
+    }
+    if !(0.0..=1.0).contains(&opts.min_confidence) {
+        return Err(invalid(
+            &opts.out,
+            format!("min_confidence = {} must be in 0..=1", opts.min_confidence),
         ));
     }
     let open = open_fields(fields, &opts.out)?;

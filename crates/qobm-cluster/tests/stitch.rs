@@ -166,20 +166,31 @@ struct Mosaic {
     _dir: tempfile::TempDir,
     root: PathBuf,
     fields: Vec<FieldImage>,
+    /// Each field's true position (global voxels).
+    truth: Vec<[f64; 2]>,
 }
 
-/// Six fields cut from `tex` at their true positions, each passed through `edit` (field
+/// Six fields cut from `tex` at their grid positions, each passed through `edit` (field
 /// index, data), with stage positions = truth + `err[i]` voxels.
-fn mosaic(
+fn mosaic(tex: &Texture, err: &[[f64; 2]; 6], edit: impl FnMut(usize, &mut Array3<f32>)) -> Mosaic {
+    mosaic_at(tex, &[[0.0; 2]; 6], err, edit)
+}
+
+/// As [`mosaic`], each field's true position off its grid position by `sub[i]` voxels.
+fn mosaic_at(
     tex: &Texture,
+    sub: &[[f64; 2]; 6],
     err: &[[f64; 2]; 6],
     mut edit: impl FnMut(usize, &mut Array3<f32>),
 ) -> Mosaic {
     let dir = tempfile::tempdir().unwrap();
     let root = dir.path().join("m.zarr");
     let mut fields = Vec::new();
+    let mut truth = Vec::new();
     for (i, e) in err.iter().enumerate() {
-        let p = true_pos(i);
+        let g = true_pos(i);
+        let p = [g[0] + sub[i][0], g[1] + sub[i][1]];
+        truth.push(p);
         let mut data = tex.sample(p, FIELD);
         edit(i, &mut data);
         let path = root.join(format!("fields/f{i}"));
@@ -194,6 +205,7 @@ fn mosaic(
         _dir: dir,
         root,
         fields,
+        truth,
     }
 }
 
@@ -245,7 +257,8 @@ const FRACTIONAL_ERR: [[f64; 2]; 6] = [
     [0.55, 3.7],
 ];
 
-fn check_registration(r: &StitchReport, err: &[[f64; 2]; 6]) -> f64 {
+fn check_registration(r: &StitchReport, m: &Mosaic, err: &[[f64; 2]; 6]) -> f64 {
+    let true_pos = |i: usize| m.truth[i];
     let mut worst = 0.0f64;
     for (i, e) in err.iter().enumerate() {
         let (p, t) = (placed(r, i), true_pos(i));
@@ -273,7 +286,7 @@ fn integer_stage_errors_are_recovered_and_the_mosaic_is_the_volume() {
     let tex = Texture::new(7, 800);
     let m = mosaic(&tex, &INTEGER_ERR, |_, _| {});
     let r = stitch_fields(&m.fields, &options(&m.root), &Job::silent()).unwrap();
-    let worst = check_registration(&r, &INTEGER_ERR);
+    let worst = check_registration(&r, &m, &INTEGER_ERR);
     let accepted = r
         .pairs
         .iter()
@@ -295,9 +308,19 @@ fn integer_stage_errors_are_recovered_and_the_mosaic_is_the_volume() {
 #[test]
 fn fractional_stage_errors_are_recovered_within_the_interpolation_bound() {
     let tex = Texture::new(11, 800);
-    let m = mosaic(&tex, &FRACTIONAL_ERR, |_, _| {});
+    // Fields at fractional true positions (field 0, the fixed one, on the grid) with
+    // fractional stage errors: the mosaic's voxels fall between the fields' voxels.
+    let sub = [
+        [0.0, 0.0],
+        [0.5, 0.25],
+        [0.3, -0.6],
+        [-0.45, 0.7],
+        [0.2, 0.5],
+        [-0.35, -0.15],
+    ];
+    let m = mosaic_at(&tex, &sub, &FRACTIONAL_ERR, |_, _| {});
     let r = stitch_fields(&m.fields, &options(&m.root), &Job::silent()).unwrap();
-    let worst = check_registration(&r, &FRACTIONAL_ERR);
+    let worst = check_registration(&r, &m, &FRACTIONAL_ERR);
     // Each mosaic voxel is a convex combination of fields interpolated bilinearly at a
     // position off by at most `worst`, so the pointwise bound of `error_bound` holds for the
     // mosaic; its L2 over the volume's L2 bounds the relative L2 (+1e-6 for float32).
@@ -495,6 +518,10 @@ fn bad_fields_are_named() {
     };
     let e = err(&[]);
     assert!(e.contains("empty"), "{e}");
+    let mut bad = o.clone();
+    bad.min_confidence = f64::NAN;
+    let e = stitch_fields(std::slice::from_ref(&good), &bad, &Job::silent()).unwrap_err();
+    assert!(e.to_string().contains("min_confidence"), "{e}");
     let missing = FieldImage {
         name: "lost".into(),
         path: root.join("fields/lost"),
