@@ -587,6 +587,11 @@ fn cancelled_stitch_resumes_from_its_written_blocks() {
         "a cancelled mosaic must not appear under its name"
     );
     o.resume = true;
+    // Another placement (rounded positions) must not reuse those blocks.
+    let mut other = o.clone();
+    other.resample = Resample::Nearest;
+    let e = stitch_fields(&m.fields, &other, &Job::silent()).unwrap_err();
+    assert!(e.to_string().contains("another output"), "{e}");
     let r = stitch_fields(&m.fields, &o, &Job::silent()).unwrap();
     assert_eq!((r.blocks_resumed, r.blocks_written), (2 * 7, 3 * 7));
     assert_eq!(read_level0(&r.out), want);
