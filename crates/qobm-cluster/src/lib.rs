@@ -12,14 +12,27 @@
 //!   fields/zarr.json     group
 //!   fields/<name>/       one OME-Zarr image per field (Δn), written by its task through
 //!                        qobm_core::blocks::create_sink: level 0 chunks = tile cores
-//!   tasks/               per-task state and journals
+//!   fields/.<name>.tmp-partial/  a field being written (its block journal
+//!                        `qobm-journal.jsonl` inside, with the chunk checksums)
+//!   tasks/task-N.jsonl   per-task state (started, field done, done, failed)
+//!   tasks/slurm-jobs     job ids `--submit` got from sbatch
+//!   logs/task-N.out      per-task log (Slurm's --output; run-local writes the same)
+//!   qobm-task.sbatch     the job array's batch script
 //!   mosaic/              the stitched OME-Zarr image with its pyramid (`stitch`)
 //! ```
 //!
+//! * [`mosaic`] — `mosaic.toml`.
+//! * [`plan`] — the plan, the store and the batch script.
+//! * [`task`] — one task: its fields reconstructed into their images, idempotently.
+//! * [`state`] — per-task state files and the status of every task.
 //! * [`stitch`] — registration of neighbouring fields by cross-correlation of their
 //!   overlaps and feathered blending into one image.
 
 pub mod error;
+pub mod mosaic;
+pub mod plan;
+pub mod state;
 pub mod stitch;
+pub mod task;
 
 pub use error::{ClusterError, Result};

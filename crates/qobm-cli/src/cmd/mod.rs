@@ -75,4 +75,6 @@ subcommands! {
     Reproduce => reproduce,
     /// Interactive prompt on the script engine (:help NAME shows a primitive, :quit leaves)
     Repl => repl,
+    /// A mosaic on a Slurm cluster or one workstation into one OME-Zarr store (plan, run-task, status, run-local)
+    Cluster => cluster,
 }
