@@ -274,3 +274,19 @@ fn reconstruct_field(
     dn.finish()?;
     Ok((r.tiles_written, r.tiles_skipped))
 }
+
+/// Level 0 of the OME-Zarr image at `image`, read back with zarrs: its shape `[z, y, x]`
+/// and its voxels in C order.
+pub fn read_level0(image: &Path) -> Result<(Vec<u64>, Vec<f32>)> {
+    let zerr = |e: &dyn std::fmt::Display| ClusterError::Invalid {
+        path: image.to_path_buf(),
+        reason: format!("zarr: {e}"),
+    };
+    let store =
+        std::sync::Arc::new(zarrs::filesystem::FilesystemStore::new(image).map_err(|e| zerr(&e))?);
+    let a = zarrs::array::Array::open(store, "/0").map_err(|e| zerr(&e))?;
+    let v: Vec<f32> = a
+        .retrieve_array_subset(&a.subset_all())
+        .map_err(|e| zerr(&e))?;
+    Ok((a.shape().to_vec(), v))
+}
