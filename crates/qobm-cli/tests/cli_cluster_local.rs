@@ -124,6 +124,11 @@ fn run_local_equals_standalone_reconstructions_and_resumes_after_sigkill() {
     assert!(e.contains("1 of 2 tasks failed: [0]"), "{e}");
     // The other task went on.
     assert!(matches!(events(&b, 1).last(), Some(Event::Done { .. })));
+    let st = ok(&q(&["cluster", "status", &bs]), "status after the kill");
+    assert!(
+        st.contains("2 tasks: 1 done, 0 running, 1 started") && st.contains("started"),
+        "without a queue the killed task shows as started: {st}"
+    );
     let before = field_states(&b, &task0);
     assert!(
         before

@@ -25,9 +25,15 @@ pub enum ClusterError {
     /// An error from qobm-core (files, sinks, cancellation).
     #[error(transparent)]
     Core(#[from] qobm_core::CoreError),
-    /// An error from qobm-recon (the reconstruction of a field).
+    /// An error from qobm-recon (the reconstruction of a field); boxed, as it is large.
     #[error(transparent)]
-    Recon(#[from] qobm_recon::ReconError),
+    Recon(Box<qobm_recon::ReconError>),
+}
+
+impl From<qobm_recon::ReconError> for ClusterError {
+    fn from(e: qobm_recon::ReconError) -> ClusterError {
+        ClusterError::Recon(Box::new(e))
+    }
 }
 
 /// Result with [`ClusterError`].

@@ -13,7 +13,7 @@ use crate::{ClusterError, Result};
 use qobm_core::acquisition::Acquisition;
 use qobm_core::tiff::StackReader;
 use qobm_recon::pipeline::Method;
-use qobm_recon::tile::{plan_tiling, TileLayout};
+use qobm_recon::tile::plan_tiling;
 
 /// The plan's `format`.
 pub const FORMAT: &str = "qobm-cluster/1";
@@ -238,12 +238,6 @@ pub fn make_plan(mosaic_dir: &Path, req: &PlanRequest) -> Result<Plan> {
     })
 }
 
-/// The tile layout of one field of `plan` (core pitch; overlap not included).
-pub fn field_layout(plan: &Plan) -> Result<TileLayout> {
-    let f = &plan.fields[0];
-    Ok(TileLayout::new(f.shape, plan.tile_core, [0, 0])?)
-}
-
 /// Quotes `s` for a POSIX shell.
 fn sh_quote(s: &str) -> String {
     format!("'{}'", s.replace('\'', r"'\''"))
@@ -388,4 +382,44 @@ pub fn create_store(store: &Path, plan: &Plan, sbatch: &str) -> Result<Created> 
         let _ = std::fs::remove_dir_all(&tmp);
     }
     r.map(|()| Created::New)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_batch_script_asks_for_the_plan_and_quotes_paths() {
+        let plan = Plan {
+            format: FORMAT.into(),
+            mosaic: "/m".into(),
+            fields: Vec::new(),
+            recon_args: Vec::new(),
+            recon: Value::Null,
+            tile_core: [64, 64],
+            budget_bytes: 1 << 30,
+            threads: 3,
+            tasks: vec![vec![0, 1], vec![2]],
+            slurm: SlurmRequest {
+                partition: Some("short".into()),
+                time: Some("1:00:00".into()),
+                cpus_per_task: 3,
+                mem_mib: 700,
+            },
+            qobm: Value::Null,
+        };
+        let s = sbatch_script(&plan, Path::new("/data/it's.zarr"), Path::new("/opt/qobm"));
+        for l in [
+            "#SBATCH --array=0-1\n",
+            "#SBATCH --requeue\n",
+            "#SBATCH --cpus-per-task=3\n",
+            "#SBATCH --mem=700M\n",
+            "#SBATCH --output=/data/it's.zarr/logs/task-%a.out\n",
+            "#SBATCH --partition=short\n",
+            "#SBATCH --time=1:00:00\n",
+            "exec '/opt/qobm' cluster run-task --store '/data/it'\\''s.zarr'\n",
+        ] {
+            assert!(s.contains(l), "{l:?} not in\n{s}");
+        }
+    }
 }

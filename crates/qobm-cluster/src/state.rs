@@ -165,11 +165,11 @@ pub fn read_events(store: &Path, task: usize) -> Result<Vec<Event>> {
 pub enum TaskState {
     /// Every field done.
     Done,
-    /// Started and not finished: running under Slurm (`squeue` says so), or — without a
-    /// queue to ask — started.
+    /// Started and not finished, and the queue says it is running.
     Running,
-    /// Started, not finished, and the queue says it is not running (waiting to be requeued
-    /// or killed).
+    /// Started and not finished, and no queue says it runs: without a queue to ask (a
+    /// `run-local` worker, or no `squeue`), or out of the queue (killed, waiting to be
+    /// requeued).
     Started,
     /// In the queue, not started yet.
     Pending,
@@ -255,9 +255,9 @@ pub fn status(store: &Path, plan: &Plan, queue: &Queue) -> Result<Vec<TaskStatus
                 Some(_) => TaskState::Pending,
                 None => TaskState::Remaining,
             },
-            _ => match (queue, q) {
-                (None, _) | (Some(_), Some("RUNNING")) => TaskState::Running,
-                (Some(_), Some("PENDING")) => TaskState::Pending,
+            _ => match q {
+                Some("RUNNING") => TaskState::Running,
+                Some("PENDING") => TaskState::Pending,
                 _ => TaskState::Started,
             },
         };

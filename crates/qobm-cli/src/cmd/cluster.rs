@@ -279,9 +279,9 @@ fn status(a: StatusArgs) -> anyhow::Result<()> {
     for s in &st {
         let what = match &s.state {
             TaskState::Done => "done".to_string(),
-            // Without a queue to ask, a task that started and did not finish is "started".
-            TaskState::Running if q.is_none() => "started".to_string(),
             TaskState::Running => "running".to_string(),
+            // Without a queue to ask, a task that started and did not finish is "started".
+            TaskState::Started if q.is_none() => "started".to_string(),
             TaskState::Started => "started (not in the queue)".to_string(),
             TaskState::Pending => "pending".to_string(),
             TaskState::Remaining => "remaining".to_string(),
