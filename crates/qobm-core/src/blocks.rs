@@ -40,7 +40,7 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
-use ndarray::{s, ArrayView3};
+use ndarray::{s, ArrayView3, ArrayViewMut3};
 
 use crate::{CoreError, Grid, Result, Volume};
 
@@ -59,6 +59,19 @@ pub trait BlockSink: Send {
     fn has_block(&self, origin: [usize; 3], shape: [usize; 3]) -> Result<bool> {
         let _ = (origin, shape);
         Ok(false)
+    }
+
+    /// Reads back into `out` the block at `origin` whose shape is `out`'s: a block written
+    /// by this run or journaled by an interrupted one (`--resume`), origin and shape exactly
+    /// as written. File sinks re-check its checksum while reading. A block never written
+    /// (or a sink that cannot read back) is an error naming the output and the block.
+    fn read_block(&self, origin: [usize; 3], out: ArrayViewMut3<'_, f32>) -> Result<()> {
+        let shape: [usize; 3] = out.dim().into();
+        Err(not_written(
+            "this sink cannot read blocks back",
+            origin,
+            shape,
+        ))
     }
 
     /// Completes the output and returns the paths it wrote (none for memory sinks).
@@ -83,11 +96,24 @@ pub fn check_block(grid: &Grid, origin: [usize; 3], shape: [usize; 3], what: &st
     Ok(())
 }
 
+/// The error of [`BlockSink::read_block`] for a block `what` (the output) does not hold.
+pub fn not_written(what: &str, origin: [usize; 3], shape: [usize; 3]) -> CoreError {
+    CoreError::invalid(
+        "block",
+        format!("{origin:?} + {shape:?}"),
+        format!(
+            "{what}: no block with this origin and shape was written, so none can be read back"
+        ),
+    )
+}
+
 /// A sink that assembles the volume in memory.
 #[derive(Debug)]
 pub struct MemSink {
     vol: Volume<f32>,
     written: u64,
+    /// Shape of each block written, by origin.
+    blocks: BTreeMap<[usize; 3], [usize; 3]>,
 }
 
 impl MemSink {
@@ -96,6 +122,7 @@ impl MemSink {
         MemSink {
             vol: Volume::zeros(grid),
             written: 0,
+            blocks: BTreeMap::new(),
         }
     }
 
@@ -132,6 +159,22 @@ impl BlockSink for MemSink {
             .slice_mut(s![z..z + shape[0], y..y + shape[1], x..x + shape[2]])
             .assign(&data);
         self.written += data.len() as u64;
+        self.blocks.insert(origin, shape);
+        Ok(())
+    }
+
+    fn read_block(&self, origin: [usize; 3], mut out: ArrayViewMut3<'_, f32>) -> Result<()> {
+        let shape: [usize; 3] = out.dim().into();
+        if self.blocks.get(&origin) != Some(&shape) {
+            return Err(not_written("MemSink", origin, shape));
+        }
+        let [z, y, x] = origin;
+        out.assign(
+            &self
+                .vol
+                .view()
+                .slice(s![z..z + shape[0], y..y + shape[1], x..x + shape[2]]),
+        );
         Ok(())
     }
 

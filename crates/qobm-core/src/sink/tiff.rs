@@ -18,12 +18,12 @@ use std::os::unix::fs::FileExt;
 use std::path::PathBuf;
 
 use ::tiff::encoder::{TiffEncoder, TiffKind};
-use ndarray::{ArrayView3, Axis};
+use ndarray::{ArrayView3, ArrayViewMut3, Axis};
 use sha2::{Digest, Sha256};
 
 use super::journal::{hex, Entry};
 use super::{finite_range, io, partial_path, Ledger};
-use crate::blocks::{BlockSink, SinkSpec};
+use crate::blocks::{not_written, BlockSink, SinkSpec};
 use crate::tiff::{padded_description, rational, to_io, PageTags, PixelFormat};
 use crate::{CoreError, Grid, Result};
 
@@ -269,6 +269,37 @@ impl BlockSink for TiffSink {
         }
         self.ledger.mark_verified(origin);
         Ok(true)
+    }
+
+    fn read_block(&self, origin: [usize; 3], mut out: ArrayViewMut3<'_, f32>) -> Result<()> {
+        let shape: [usize; 3] = out.dim().into();
+        let what = self.spec.path.display().to_string();
+        let Some(e) = self.ledger.journaled(origin, shape) else {
+            return Err(not_written(&what, origin, shape));
+        };
+        let mut h = Sha256::new();
+        let mut row = vec![0u8; shape[2] * 4];
+        for (dz, mut page) in out.axis_iter_mut(Axis(0)).enumerate() {
+            for (dy, mut line) in page.axis_iter_mut(Axis(0)).enumerate() {
+                let at = self.offset(origin[0] + dz, origin[1] + dy, origin[2]);
+                self.file
+                    .read_exact_at(&mut row, at)
+                    .map_err(io(&self.tmp))?;
+                h.update(&row);
+                for (d, b) in line.iter_mut().zip(row.chunks_exact(4)) {
+                    *d = f32::from_ne_bytes([b[0], b[1], b[2], b[3]]);
+                }
+            }
+        }
+        if hex(h) != e.sha256 {
+            return Err(CoreError::BadFile {
+                path: self.tmp.clone(),
+                reason: format!(
+                    "{what}: block {origin:?} no longer matches the checksum it was written with"
+                ),
+            });
+        }
+        Ok(())
     }
 
     fn finish(self: Box<Self>) -> Result<Vec<PathBuf>> {

@@ -23,7 +23,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use ndarray::{s, Array3, ArrayView3};
+use ndarray::{s, Array3, ArrayView3, ArrayViewMut3};
 use serde_json::{json, Map, Value};
 use sha2::{Digest, Sha256};
 use zarrs::array::codec::ZstdCodec;
@@ -33,7 +33,7 @@ use zarrs::group::GroupBuilder;
 
 use super::journal::{hex, Entry};
 use super::{finite_range, io, partial_path, Ledger};
-use crate::blocks::{BlockSink, SinkSpec};
+use crate::blocks::{not_written, BlockSink, SinkSpec};
 use crate::{CoreError, Grid, Result};
 
 /// Most pyramid levels written.
@@ -329,6 +329,43 @@ impl BlockSink for OmeZarrSink {
                 Ok(false)
             }
         }
+    }
+
+    /// Reads level 0 (the volume itself) after checking the block's chunk files, every
+    /// level, against the journal's checksum.
+    fn read_block(&self, origin: [usize; 3], mut out: ArrayViewMut3<'_, f32>) -> Result<()> {
+        let shape: [usize; 3] = out.dim().into();
+        let what = self.spec.path.display().to_string();
+        let Some(e) = self.ledger.journaled(origin, shape) else {
+            return Err(not_written(&what, origin, shape));
+        };
+        let chunks = self.chunks_of(origin, shape)?;
+        if self.hash_on_disk(&chunks)? != e.sha256 {
+            return Err(CoreError::BadFile {
+                path: self.tmp.clone(),
+                reason: format!(
+                    "{what}: the chunks of block {origin:?} no longer match the checksum they were written with"
+                ),
+            });
+        }
+        let lev = &self.levels[0];
+        let [cz, ch, cw] = lev.chunk;
+        for &(_, idx) in chunks.iter().filter(|(l, _)| *l == 0) {
+            let chunk: Vec<f32> = lev
+                .array
+                .retrieve_chunk_opt(&idx, &self.options)
+                .map_err(|e| zerr(&self.tmp, e))?;
+            let z0 = idx[0] as usize * cz;
+            let z1 = (z0 + cz).min(shape[0]);
+            let a = ndarray::ArrayView3::from_shape((cz, ch, cw), &chunk[..])
+                .map_err(|e| zerr(&self.tmp, e))?;
+            out.slice_mut(s![z0..z1, .., ..]).assign(&a.slice(s![
+                ..z1 - z0,
+                ..shape[1],
+                ..shape[2]
+            ]));
+        }
+        Ok(())
     }
 
     fn finish(self: Box<Self>) -> Result<Vec<PathBuf>> {
