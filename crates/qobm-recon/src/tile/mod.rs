@@ -25,6 +25,7 @@
 //! assert_eq!((t.core_origin, t.core_shape), ([256, 256], [44, 44]));
 //! ```
 
+pub mod mem;
 pub mod run;
 pub mod stats;
 

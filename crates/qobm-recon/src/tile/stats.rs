@@ -10,6 +10,7 @@
 use ndarray::{Array3, ArrayView3};
 
 use crate::{ReconError, Result};
+use qobm_core::blocks::BlockSink;
 use qobm_core::{Grid, Volume};
 
 /// Fine bins per plane.
@@ -80,6 +81,20 @@ impl StreamStats {
             self.bin(gz, v as f64);
         }
         Ok(())
+    }
+
+    /// Adds the block at `origin` with `shape` read back from `sink`
+    /// ([`BlockSink::read_block`]): a tile a resumed run skips enters the previews and the
+    /// entropy as if it had been solved again. Allocates the block (`shape` × 4 bytes).
+    pub fn add_from_sink(
+        &mut self,
+        sink: &dyn BlockSink,
+        origin: [usize; 3],
+        shape: [usize; 3],
+    ) -> Result<()> {
+        let mut block = Array3::<f32>::zeros(shape);
+        sink.read_block(origin, block.view_mut())?;
+        self.add(origin, block.view())
     }
 
     fn bin(&mut self, z: usize, v: f64) {
@@ -184,5 +199,98 @@ mod tests {
         let mut bad = a.slice(s![.., 0..2, 0..2]).to_owned();
         bad[[0, 1, 1]] = f32::NAN;
         assert!(st.add([0, 0, 0], bad.view()).is_err());
+    }
+
+    /// The blocks of a `[ny, nx]` field at pitch 32, raster order.
+    fn raster(ny: usize, nx: usize, nz: usize) -> Vec<([usize; 3], [usize; 3])> {
+        let mut v = Vec::new();
+        for y in (0..ny).step_by(32) {
+            for x in (0..nx).step_by(32) {
+                v.push(([0, y, x], [nz, 32.min(ny - y), 32.min(nx - x)]));
+            }
+        }
+        v
+    }
+
+    fn bits(a: &[f64]) -> Vec<u64> {
+        a.iter().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn tiles_read_back_from_a_sink_give_the_same_previews_and_entropy() {
+        use qobm_core::blocks::{create_sink, BlockSink, MemSink, OutputFormat, SinkSpec};
+        let (nz, ny, nx) = (3, 96, 80);
+        let g = Grid::new([nz, ny, nx], [0.5, 0.1, 0.1]).unwrap();
+        let a = Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
+            let r = ((y as f32 - 40.0).powi(2) + (x as f32 - 30.0).powi(2)).sqrt();
+            0.02 * (-r / (5.0 + z as f32)).exp() - 1e-3 * ((x * 7 + y * 3) % 11) as f32 / 11.0
+        });
+        let block =
+            |o: [usize; 3], sh: [usize; 3]| a.slice(s![.., o[1]..o[1] + sh[1], o[2]..o[2] + sh[2]]);
+        let order = raster(ny, nx, nz);
+        // The whole volume accumulated once, in raster order.
+        let mut whole = StreamStats::new(g, 40);
+        for &(o, sh) in &order {
+            whole.add(o, block(o, sh)).unwrap();
+        }
+        // An "earlier run" wrote every other block to a sink; the resumed run reads those
+        // back and adds the rest as it solves them, in the same order.
+        let dir = std::env::temp_dir().join(format!("qobm-stats-sink-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let spec = SinkSpec {
+            path: dir.join("dn.tif"),
+            grid: g,
+            format: OutputFormat::Tiff,
+            chunk_yx: [32, 32],
+            resume: false,
+            meta: Default::default(),
+        };
+        let mut sinks: Vec<Box<dyn BlockSink>> =
+            vec![Box::new(MemSink::new(g)), create_sink(&spec).unwrap()];
+        for sink in &mut sinks {
+            for &(o, sh) in order.iter().step_by(2) {
+                sink.write_block(o, block(o, sh)).unwrap();
+            }
+            let mut resumed = StreamStats::new(g, 40);
+            for (i, &(o, sh)) in order.iter().enumerate() {
+                if i % 2 == 0 {
+                    resumed.add_from_sink(sink.as_ref(), o, sh).unwrap();
+                } else {
+                    resumed.add(o, block(o, sh)).unwrap();
+                }
+            }
+            assert_eq!(bits(&resumed.entropy(256)), bits(&whole.entropy(256)));
+            assert_eq!(
+                resumed.preview().unwrap().view(),
+                whole.preview().unwrap().view()
+            );
+            // A block the sink never had is an error, not a silent gap in the previews.
+            let (o, sh) = order[1];
+            assert!(resumed.add_from_sink(sink.as_ref(), o, sh).is_err());
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+
+        // Another order (read-back tiles first, as a resume might add them): the preview
+        // cells lie inside one block (pitch 32 is a multiple of the factor 4), so it is
+        // bit-exact; the histogram's range grows differently, so the entropy agrees within
+        // a bound (measured 0, bound 1e-3 bits relative to the whole-volume value).
+        let mut other = StreamStats::new(g, 40);
+        let sink = &sinks[0];
+        for &(o, sh) in order.iter().step_by(2) {
+            other.add_from_sink(sink.as_ref(), o, sh).unwrap();
+        }
+        for &(o, sh) in order.iter().skip(1).step_by(2).rev() {
+            other.add(o, block(o, sh)).unwrap();
+        }
+        assert_eq!(
+            other.preview().unwrap().view(),
+            whole.preview().unwrap().view()
+        );
+        let want = entropy_per_plane(a.view(), 256);
+        for ((w, g), o) in whole.entropy(256).iter().zip(other.entropy(256)).zip(&want) {
+            eprintln!("entropy: raster {w} other order {g} whole volume {o}");
+            assert!((w - g).abs() <= 1e-3 * w, "{w} vs {g}");
+            assert!((w - o).abs() < 0.02 * o, "{w} vs the whole volume's {o}");
+        }
     }
 }
