@@ -10,6 +10,7 @@ use qobm_recon::pipeline::{
     acquisition_source, reconstruct_with, write_outputs, AzimuthSource, Method, ModelSourceError,
     ReconOptions,
 };
+use qobm_recon::tile::mem::{mem_tiled, MemSolver, MemTileRequest};
 use qobm_recon::tile::run::TileRequest;
 use qobm_recon::TikhonovPlan;
 use qobm_recon::{Alpha, Quantity, SubtractMode, SubtractOptions, TvOptions};
@@ -320,6 +321,45 @@ pub fn deconvolve_spec() -> PrimitiveSpec {
     )
     .option(OptionSpec::new("slice_um", OptType::Float, "stack2d: slice thickness Δz of seed Eq. 3 (effective_slice(otfs3d) gives the OTF-calibrated one)").unit("µm").gt(0.0))
     .option(OptionSpec::new("wavelength_um", OptType::Float, "stack2d: vacuum wavelength (phase → Δn)").unit("µm").gt(0.0))
+    .option(OptionSpec::new("max_memory", OptType::Any("bytes or \"8G\""), "memory budget of the solve: a number of bytes or a size such as 8G or 512M (K/M/G/T = powers of 1024); tikhonov and tv are tiled laterally when the untiled solve's predicted peak exceeds it (default: half of MemTotal)"))
+    .option(OptionSpec::new("tile", OptType::FloatList, "force lateral tiling with cores of [y, x] voxels (multiples of 64; tikhonov and tv)"))
+}
+
+/// The tiling request of `deconvolve`'s `max_memory` and `tile` options.
+fn deconvolve_tiling(o: &Opts) -> RhaiResult<MemTileRequest> {
+    let budget = match o.get("max_memory") {
+        None => qobm_recon::tile::default_budget(),
+        Some(v) if v.is_int() => u64::try_from(v.as_int().unwrap_or(0))
+            .ok()
+            .filter(|&b| b > 0)
+            .ok_or_else(|| script_err(format!("deconvolve: max_memory = {v} bytes must be > 0")))?,
+        Some(v) => match v.clone().into_string() {
+            Ok(t) => qobm_recon::tile::parse_size(&t).map_err(|e| rust_err(&e))?,
+            Err(t) => {
+                return Err(script_err(format!(
+                    "deconvolve: max_memory must be a number of bytes or a size such as \"8G\", got {t}"
+                )))
+            }
+        },
+    };
+    let core = match o.floats("tile") {
+        None if o.has("tile") => return Err(script_err("deconvolve: tile must be [y, x], two voxel counts")),
+        None => None,
+        Some(v) => match v[..] {
+            [y, x] if [y, x].iter().all(|c| c.fract() == 0.0 && *c >= 1.0 && *c < 1e9) => {
+                Some([y as usize, x as usize])
+            }
+            _ => {
+                return Err(script_err(format!(
+                    "deconvolve: tile = {v:?}: expected [y, x], two whole voxel counts (multiples of 64)"
+                )))
+            }
+        },
+    };
+    Ok(MemTileRequest {
+        core,
+        ..MemTileRequest::with_budget(budget)
+    })
 }
 
 /// The declaration of `reconstruct`'s options — also the flags of `qobm reconstruct`.
@@ -449,23 +489,62 @@ fn deconvolve(
             }
         );
     }
-    let views: Vec<_> = otfs.iter().map(|t| t.data.view()).collect();
-    let plan = TikhonovPlan::new(&views, grid.shape(), pad).map_err(|e| rust_err(&e))?;
     let data: Vec<_> = stacks.iter().map(|v| v.view()).collect();
     let job = ctx.job();
-    let (x, alpha_used) = if method == Method::Tv {
-        let opts = TvOptions {
-            voxel_um: grid.voxel_um(),
-            warm_alpha: alpha,
-            ..tv_options(&o)?
-        };
-        let r = qobm_recon::tv(&plan, &data, &opts, &job).map_err(|e| rust_err(&e))?;
-        (r.x, r.warm_alpha)
-    } else {
-        let (x, c) = plan.solve(&data, alpha, &job).map_err(|e| rust_err(&e))?;
-        (x, c.alpha)
+    let tv_opts = TvOptions {
+        voxel_um: grid.voxel_um(),
+        warm_alpha: alpha,
+        ..tv_options(&o)?
+    };
+    let solver = match method {
+        Method::Tv => MemSolver::Tv(tv_opts.clone()),
+        _ => MemSolver::Tikhonov,
+    };
+    let refs: Vec<&qobm_optics::Otf> = otfs.iter().map(|t| t.as_ref()).collect();
+    let req = deconvolve_tiling(&o)?;
+    let tiled = mem_tiled(
+        &data,
+        &refs,
+        grid.voxel_um(),
+        pad,
+        &solver,
+        alpha,
+        &req,
+        &job,
+    )
+    .map_err(|e| rust_err(&e))?;
+    let (x, alpha_used, tiling) = match tiled {
+        Some(t) => {
+            let l = &t.plan.layout;
+            let desc = format!(
+                "{}x{} core {:?} overlap {:?} tile {:?} expected peak {} bytes (untiled {}, budget {})",
+                l.counts()[0],
+                l.counts()[1],
+                l.core(),
+                l.overlap(),
+                l.tile_shape(),
+                t.plan.tile_bytes,
+                t.plan.untiled_bytes,
+                t.plan.budget
+            );
+            (t.x, t.alpha.0, Some(desc))
+        }
+        None => {
+            let views: Vec<_> = otfs.iter().map(|t| t.data.view()).collect();
+            let plan = TikhonovPlan::new(&views, grid.shape(), pad).map_err(|e| rust_err(&e))?;
+            if method == Method::Tv {
+                let r = qobm_recon::tv(&plan, &data, &tv_opts, &job).map_err(|e| rust_err(&e))?;
+                (r.x, r.warm_alpha, None)
+            } else {
+                let (x, c) = plan.solve(&data, alpha, &job).map_err(|e| rust_err(&e))?;
+                (x, c.alpha, None)
+            }
+        }
     };
     let mut v = Vol::new(grid, x).map_err(|e| rust_err(&e))?;
+    if let Some(t) = tiling {
+        v.set_meta("tiles", t);
+    }
     // The metadata the pipeline gives its Δn (pipeline::reconstruct_with), so a protocol
     // built from the primitives writes the same dn.tif as `qobm reconstruct`.
     let quantity = match otfs[0].target {
