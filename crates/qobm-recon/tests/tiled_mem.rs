@@ -117,6 +117,7 @@ fn a_tiny_budget_tiles_and_an_otf_that_cannot_be_carried_is_refused() {
             req,
             &job,
         )
+        .map_err(|e| e.to_string())
     };
     // Large budget: nothing to do (the caller solves untiled).
     assert!(solve(&refs, &MemTileRequest::with_budget(u64::MAX))
@@ -160,7 +161,7 @@ fn a_tiny_budget_tiles_and_an_otf_that_cannot_be_carried_is_refused() {
         .data
         .mapv_inplace(|_| C32::new(rng.gen::<f32>() - 0.5, rng.gen::<f32>() - 0.5));
     let bad: Vec<&Otf> = vec![&noise, &otfs[1]];
-    let err = solve(&bad, &req).unwrap_err().to_string();
+    let err = solve(&bad, &req).unwrap_err();
     assert!(
         err.contains("max_memory") && err.contains("cannot be carried"),
         "{err}"
