@@ -89,6 +89,80 @@ fn run_local_equals_standalone_reconstructions_and_resumes_after_sigkill() {
         }
     }
 
+    // Stitching. The sim rig's stage is exact (15 µm = 100 voxels a step): a pair the
+    // registration accepts must agree with the stage within a voxel (it measures the
+    // reconstructions, whose noise differs field to field), and where one field alone
+    // covers the mosaic (rows and columns 0..100 are field 0's only) the mosaic is that field.
+    let ss = a.display().to_string();
+    let sj: serde_json::Value = serde_json::from_str(&ok(
+        &q(&["-q", "cluster", "stitch", &ss, "--json"]),
+        "stitch",
+    ))
+    .unwrap();
+    assert_eq!(sj["shape"], serde_json::json!([8, 356, 456]), "{sj}");
+    assert_eq!(sj["uncovered_voxels"], 0, "{sj}");
+    let pairs = sj["pairs"].as_array().unwrap();
+    assert!(pairs.len() >= 7, "neighbouring pairs registered: {sj}");
+    let mut accepted = 0;
+    for pr in pairs {
+        let off: Vec<f64> = (0..2)
+            .map(|k| {
+                pr["measured_vox"][k].as_f64().unwrap() - pr["nominal_vox"][k].as_f64().unwrap()
+            })
+            .collect();
+        eprintln!(
+            "stitch pair {} – {}: {off:?} voxels off the stage, confidence {:.2}, {}",
+            pr["a"],
+            pr["b"],
+            pr["confidence"].as_f64().unwrap(),
+            pr["status"]
+        );
+        if pr["status"] == "accepted" {
+            accepted += 1;
+            assert!(
+                off.iter().all(|d| d.abs() < 1.0),
+                "an accepted registration is off the exact stage: {pr}"
+            );
+        }
+    }
+    assert!(
+        2 * accepted >= pairs.len(),
+        "fewer than half the pairs registered: {sj}"
+    );
+    for (i, f) in p.fields.iter().enumerate() {
+        for k in 0..2 {
+            let d = (sj["positions_um"][i][k].as_f64().unwrap() - f.stage_um[1 - k])
+                / f.voxel_um[1 + k];
+            assert!(
+                d.abs() < 1.0,
+                "field {} placed {d} voxels off the exact stage: {sj}",
+                f.name
+            );
+        }
+    }
+    let (ms, mv) = qobm_cluster::task::read_level0(&a.join("mosaic")).unwrap();
+    assert_eq!(ms, vec![8, 356, 456]);
+    let (_, f0) =
+        qobm_cluster::task::read_level0(&qobm_cluster::task::field_path(&a, &p.fields[0].name))
+            .unwrap();
+    let (mut num, mut den) = (0f64, 0f64);
+    for z in 0..8 {
+        for y in 0..100 {
+            for x in 0..100 {
+                let m = mv[(z * 356 + y) * 456 + x] as f64;
+                let f = f0[(z * 256 + y) * 256 + x] as f64;
+                num += (m - f).powi(2);
+                den += f * f;
+            }
+        }
+    }
+    let rel = (num / den).sqrt();
+    assert!(
+        rel < 1e-2,
+        "mosaic vs field 0 where it alone covers: relative L2 {rel:.2e}"
+    );
+    eprintln!("stitch: mosaic vs field 0 (its own region) relative L2 {rel:.2e}");
+
     // The same mosaic in 2 tasks of 3 fields; the worker of task 0 SIGKILLed midway.
     let b = tmp.path().join("b.zarr");
     ok(&plan(&m, &b, &["--fields-per-task", "3"]), "plan b");

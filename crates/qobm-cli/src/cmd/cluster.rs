@@ -1,6 +1,6 @@
-//! `qobm cluster plan | run-task | status | run-local`: a mosaic of fields reconstructed
-//! into one OME-Zarr store, by a Slurm job array or by child processes on one workstation
-//! (the store layout: [`qobm_cluster`]).
+//! `qobm cluster plan | run-task | status | run-local | stitch`: a mosaic of fields
+//! reconstructed into one OME-Zarr store, by a Slurm job array or by child processes on one
+//! workstation, then stitched into one image (the store layout: [`qobm_cluster`]).
 //!
 //! The reconstruction flags are `qobm reconstruct`'s, given after `--` to `plan` and
 //! stored in the plan; every task re-parses them, so a task on any node solves its fields
@@ -39,6 +39,30 @@ enum Cmd {
     Status(StatusArgs),
     /// Run every task of a plan as child processes on this machine
     RunLocal(RunLocalArgs),
+    /// Register neighbouring fields by their overlaps and blend them into STORE/mosaic
+    Stitch(StitchArgs),
+}
+
+/// `qobm cluster stitch`.
+#[derive(clap::Args, Debug)]
+struct StitchArgs {
+    /// The store (every field reconstructed).
+    store: PathBuf,
+    /// Place every field at its stage position (no cross-correlation of the overlaps).
+    #[arg(long)]
+    no_refine: bool,
+    /// Largest correction of a stage offset accepted (µm); larger ones keep the stage's.
+    #[arg(long, default_value_t = 20.0)]
+    max_shift_um: f64,
+    /// Lateral chunk Y,X of the mosaic image (voxels).
+    #[arg(long, value_parser = parse_yx, default_value = "256,256")]
+    chunk: [usize; 2],
+    /// Keep the blocks an interrupted stitch with the same placement wrote.
+    #[arg(long)]
+    resume: bool,
+    /// Print the report as JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 /// `qobm cluster plan`.
@@ -127,7 +151,100 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         Cmd::RunTask(a) => run_task(a, g),
         Cmd::Status(a) => status(a),
         Cmd::RunLocal(a) => run_local(a, g),
+        Cmd::Stitch(a) => stitch(a, g),
     }
+}
+
+/// `Y,X` (two positive integers).
+fn parse_yx(s: &str) -> Result<[usize; 2], String> {
+    let v: Vec<&str> = s.split(',').map(str::trim).collect();
+    let p = |x: &str| match x.parse::<usize>() {
+        Ok(n) if n > 0 => Ok(n),
+        _ => Err(format!("{x:?} is not a positive integer")),
+    };
+    match v.as_slice() {
+        [y, x] => Ok([p(y)?, p(x)?]),
+        _ => Err(format!("expected Y,X, got {s:?}")),
+    }
+}
+
+fn stitch(a: StitchArgs, g: &crate::Global) -> anyhow::Result<()> {
+    use qobm_cluster::stitch::{stitch_fields, FieldImage, PairStatus, StitchOptions};
+    let p = read_plan(&a.store)?;
+    let mut fields = Vec::with_capacity(p.fields.len());
+    for f in &p.fields {
+        let path = qobm_cluster::task::field_path(&a.store, &f.name);
+        if !path.is_dir() {
+            bail!(
+                "{}: field {:?} is not reconstructed yet (see `qobm cluster status {}`)",
+                path.display(),
+                f.name,
+                a.store.display()
+            );
+        }
+        // The stage gives [x, y] of the field's voxel [0, 0]; stitching works in [y, x].
+        fields.push(FieldImage {
+            name: f.name.clone(),
+            path,
+            origin_um: [f.stage_um[1], f.stage_um[0]],
+        });
+    }
+    let mut o = StitchOptions::for_store(&a.store);
+    o.refine = !a.no_refine;
+    o.max_shift_um = a.max_shift_um;
+    o.chunk_yx = a.chunk;
+    o.resume = a.resume;
+    let r = stitch_fields(&fields, &o, &g.job)?;
+    let status = |s: PairStatus| match s {
+        PairStatus::Accepted => "accepted",
+        PairStatus::LowConfidence => "low confidence (stage kept)",
+        PairStatus::BeyondMaxShift => "beyond --max-shift-um (stage kept)",
+    };
+    if a.json {
+        let pairs: Vec<_> = r
+            .pairs
+            .iter()
+            .map(|q| {
+                serde_json::json!({
+                    "a": p.fields[q.a].name, "b": p.fields[q.b].name,
+                    "nominal_vox": q.nominal_vox, "measured_vox": q.measured_vox,
+                    "confidence": q.confidence, "status": status(q.status),
+                    "residual_vox": q.residual_vox,
+                })
+            })
+            .collect();
+        let j = serde_json::json!({
+            "out": r.out, "shape": r.shape, "voxel_um": r.voxel_um, "origin_um": r.origin_um,
+            "positions_um": r.positions_um, "pairs": pairs,
+            "uncovered_voxels": r.uncovered_voxels, "blocks_written": r.blocks_written,
+            "blocks_resumed": r.blocks_resumed,
+        });
+        println!("{}", serde_json::to_string_pretty(&j)?);
+        return Ok(());
+    }
+    println!(
+        "{}: {:?} voxels of {:?} µm, {} blocks written, {} resumed, {} voxels uncovered",
+        r.out.display(),
+        r.shape,
+        r.voxel_um,
+        r.blocks_written,
+        r.blocks_resumed,
+        r.uncovered_voxels
+    );
+    for q in &r.pairs {
+        println!(
+            "  {} – {}: measured {:+.2},{:+.2} vox against the stage's {:+.2},{:+.2}, confidence {:.2}, {}",
+            p.fields[q.a].name,
+            p.fields[q.b].name,
+            q.measured_vox[0],
+            q.measured_vox[1],
+            q.nominal_vox[0],
+            q.nominal_vox[1],
+            q.confidence,
+            status(q.status)
+        );
+    }
+    Ok(())
 }
 
 fn plan(a: PlanArgs, g: &crate::Global) -> anyhow::Result<()> {

@@ -9,7 +9,9 @@ use std::time::{Duration, Instant};
 use qobm_cluster::state::Event;
 
 /// The reconstruction flags of every plan in the tests: 64 × 64 cores, 16 tiles a field.
-pub const RECON: [&str; 2] = ["--tile", "64,64"];
+/// α is fixed relative to the OTF's peak: on these 8-plane, one-pair fields GCV picks so small
+/// an α that Δn is noise (std 1.5) and neighbouring fields share no structure to register.
+pub const RECON: [&str; 4] = ["--tile", "64,64", "--alpha-rel", "0.05"];
 /// Tiles per field with [`RECON`] on a 256 × 256 field.
 pub const TILES: usize = 16;
 
@@ -42,7 +44,7 @@ pub fn fails(o: &Output, what: &str) -> String {
 }
 
 /// Acquires a 3 × 2 mosaic (stage steps of 15 µm, fields of 38.4 µm: 60 % overlap) of
-/// 8 × 256 × 256 fields on the sim rig into `dir/mosaic`.
+/// 8 × 256 × 256 fields of the tissue scene on the sim rig into `dir/mosaic`.
 pub fn mosaic(dir: &Path) -> PathBuf {
     let mut plan = String::from(
         "format = \"qobm-plan/1\"\nleds = [\"a\", \"c\"]\norder = \"led-major\"\nframes = 1\nsettle_ms = 0\n\
@@ -67,8 +69,12 @@ pub fn mosaic(dir: &Path) -> PathBuf {
             &pp.display().to_string(),
             "--out",
             &out.display().to_string(),
+            // The tissue scene: texture in every overlap, so stitching can register the
+            // fields (a lone bead leaves most overlaps empty).
             "--set",
-            "sample.scale=2.0",
+            "sample.scene=tissue",
+            "--set",
+            "sample.scale=1.3333333333",
             "--set",
             "camera.real_time=false",
         ]),
