@@ -4,7 +4,8 @@
 //! `run-local` of the same plan bit for bit, every field was completed once, the requeued
 //! task reused what it had verified, and `status` reports six fields done.
 //!
-//! Without Slurm this test fails (it never skips): run `.ci/slurm-up` first (as root).
+//! Without a running cluster the test starts one with `.ci/slurm-up` (as root) and stops it
+//! at the end; when it cannot, it fails saying why (it never skips).
 
 mod cli_cluster_util;
 
@@ -28,19 +29,59 @@ fn run(cmd: &str, args: &[&str]) -> (bool, String) {
     }
 }
 
-/// Panics unless a Slurm controller answers with a usable node.
-fn require_slurm() {
-    let hint = "this test needs a running Slurm cluster: run .ci/slurm-up (as root; it installs \
-                slurmctld, slurmd, slurm-client and munge and starts a one-node cluster), then \
-                .ci/slurm-down afterwards";
+/// Whether a Slurm controller answers with a usable node and sbatch is on PATH.
+fn slurm_usable() -> Result<(), String> {
     let (ok, out) = run("sinfo", &["-h", "-o", "%T"]);
-    assert!(ok, "{hint}\nsinfo: {out}");
+    if !ok {
+        return Err(format!("sinfo: {out}"));
+    }
+    if !out
+        .lines()
+        .any(|l| ["idle", "mix", "alloc"].iter().any(|s| l.starts_with(s)))
+    {
+        return Err(format!("no usable node: sinfo says {out:?}"));
+    }
+    if !run("sbatch", &["--version"]).0 {
+        return Err("no sbatch on PATH".into());
+    }
+    Ok(())
+}
+
+/// Stops the cluster this test started (`.ci/slurm-down`) when dropped; a cluster that was
+/// already running is left alone.
+struct Cluster {
+    started: bool,
+}
+
+impl Drop for Cluster {
+    fn drop(&mut self) {
+        if self.started {
+            let down = concat!(env!("CARGO_MANIFEST_DIR"), "/../../.ci/slurm-down");
+            let _ = Command::new(down).status();
+        }
+    }
+}
+
+/// A running Slurm cluster: the one already up, or a one-node cluster started with
+/// `.ci/slurm-up` (which installs Debian's slurm and munge when missing and needs root);
+/// panics saying why when neither works.
+fn require_slurm() -> Cluster {
+    if slurm_usable().is_ok() {
+        return Cluster { started: false };
+    }
+    let up = concat!(env!("CARGO_MANIFEST_DIR"), "/../../.ci/slurm-up");
+    let (ok, out) = run(up, &[]);
+    let cluster = Cluster { started: true };
     assert!(
-        out.lines()
-            .any(|l| ["idle", "mix", "alloc"].iter().any(|s| l.starts_with(s))),
-        "{hint}\nno usable node: sinfo says {out:?}"
+        ok,
+        "this test needs a Slurm cluster and could not start one with {up} (it must run as \
+         root: it installs slurmctld, slurmd, slurm-client and munge and starts a one-node \
+         cluster):\n{out}"
     );
-    assert!(run("sbatch", &["--version"]).0, "{hint}\nno sbatch on PATH");
+    if let Err(e) = slurm_usable() {
+        panic!("{up} ran but Slurm is not usable: {e}\n{out}");
+    }
+    cluster
 }
 
 /// The Slurm state of `job_task` (`""` once it left the queue).
@@ -53,7 +94,7 @@ fn slurm_state(job_task: &str) -> String {
 
 #[test]
 fn a_job_array_with_a_cancelled_and_requeued_task_equals_run_local() {
-    require_slurm();
+    let _cluster = require_slurm();
     let tmp = tempfile::tempdir().unwrap();
     let m = mosaic(tmp.path());
     let s = tmp.path().join("slurm.zarr");
