@@ -151,54 +151,20 @@ fn seam_ratio(x: ArrayView3<f32>, borders: &[usize], border: usize) -> f64 {
     (on / n_on as f64) / (off / n_off as f64)
 }
 
-/// Linear-taper blend of full tile solutions over the overlap (each voxel the weighted mean
-/// of the tiles covering it): seam option (b).
-fn blended(t: &mut Tiled, alpha: f64) -> Array3<f32> {
-    let l = t.plan().layout.clone();
-    let [nz, ny, nx] = l.field();
-    let ts = l.tile_shape();
-    let o = l.overlap();
-    let mut acc = Array3::<f64>::zeros((nz, ny, nx));
-    let mut wsum = Array3::<f64>::zeros((nz, ny, nx));
-    // weight along one axis: 1 in the core, a linear ramp over the core ± overlap
-    let w1 = |i: usize, n: usize, ov: usize| -> f64 {
-        let d = i.min(n - 1 - i) as f64 + 0.5;
-        (d / (2.0 * ov as f64)).min(1.0)
-    };
-    for idx in 0..l.count() {
-        let tile = l.tile(idx);
-        let (x, _) = t.solve_tile(idx, Alpha::Fixed(alpha)).unwrap();
-        for y in 0..ts[1] {
-            let gy = tile.tile_origin[0] + y as i64;
-            if gy < 0 || gy >= ny as i64 {
-                continue;
-            }
-            for xi in 0..ts[2] {
-                let gx = tile.tile_origin[1] + xi as i64;
-                if gx < 0 || gx >= nx as i64 {
-                    continue;
-                }
-                let w = w1(y, ts[1], o[0]) * w1(xi, ts[2], o[1]);
-                for z in 0..nz {
-                    acc[[z, gy as usize, gx as usize]] += w * x[[z, y, xi]] as f64;
-                    wsum[[z, gy as usize, gx as usize]] += w;
-                }
-            }
-        }
-    }
-    Zip::from(&acc)
-        .and(&wsum)
-        .map_collect(|&a, &w| (a / w) as f32)
-}
-
 fn tmp(name: &str) -> PathBuf {
     std::env::temp_dir().join(format!("qobm-tiled-{name}-{}", std::process::id()))
 }
 
+/// Tiled against the pipeline's untiled solve. The overlap comes from the estimator's
+/// data-weighted tail at [`qobm_recon::tile::DEFAULT_TOLERANCE`] and each tile is padded by
+/// at least the overlap; the bound is twice that tolerance: the untiled solve pads
+/// laterally by the PSF's extent only, so its own periodic images reach about one overlap
+/// into the field, and the two solutions differ by that wrap-around as well as by the
+/// tiles' truncation.
 #[test]
-fn tiled_tikhonov_matches_untiled_and_more_overlap_matches_better() {
-    let grid = Grid::new([16, 512, 512], VOXEL).unwrap();
-    let truth = bead_field(&grid, 160, 5);
+fn tiled_tikhonov_matches_untiled_and_less_overlap_matches_worse() {
+    let grid = Grid::new([32, 512, 512], VOXEL).unwrap();
+    let truth = bead_field(&grid, 320, 5);
     let dir = write_acquisition(&tmp("tik"), &truth);
     let job = Job::silent();
     let untiled = reconstruct(&dir, &base_opts(Method::Tikhonov, Alpha::Gcv), &job).unwrap();
@@ -208,44 +174,40 @@ fn tiled_tikhonov_matches_untiled_and_more_overlap_matches_better() {
     let tiled = reconstruct(&dir, &o, &job).unwrap();
     assert_eq!(tiled.dn.meta()["tiles"].split(' ').next(), Some("4x4"));
     let acq = Acquisition::read(&dir).unwrap();
-    let mut t = Tiled::prepare(&acq, &o, &forced(128), None, &job)
+    let t = Tiled::prepare(&acq, &o, &forced(128), None, &job)
         .unwrap()
         .unwrap();
     let ov = t.plan().layout.overlap()[0];
-    let r = t.plan().kernel_radius_px;
+    let (r_tail, r_energy) = t.overlap_radii();
     eprintln!(
-        "kernel radius {r:.1} px, overlap {ov}, tile {:?}",
+        "overlap radius: data-weighted tail {r_tail:.1} px, energy criterion {r_energy:.1} px; tile {:?}",
         t.plan().layout.tile_shape()
     );
-    assert!((32..192).contains(&ov), "{ov}");
-    let err_core = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
-    let blend = blended(&mut t, alpha);
-    let err_blend = rel_l2(blend.view(), untiled.dn.view(), ov);
+    assert!((32..256).contains(&ov), "{ov}");
+    let err = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
     let borders = [128, 256, 384];
     let seam_u = seam_ratio(untiled.dn.view(), &borders, ov);
-    let seam_core = seam_ratio(tiled.dn.view(), &borders, ov);
-    let seam_blend = seam_ratio(blend.view(), &borders, ov);
+    let seam_t = seam_ratio(tiled.dn.view(), &borders, ov);
     eprintln!(
-        "Tikhonov 16x512x512, cores 128, overlap {ov}: rel L2 tiled vs untiled {err_core:.2e} (core kept), \
-         {err_blend:.2e} (tapered blend); seam ratio untiled {seam_u:.4}, core {seam_core:.4}, blend {seam_blend:.4}"
+        "Tikhonov 32x512x512, cores 128, overlap {ov}: rel L2 tiled vs untiled {err:.2e}; \
+         seam ratio untiled {seam_u:.4}, tiled {seam_t:.4}"
     );
-    assert!(err_core <= 1e-2, "{err_core}");
-    assert!(err_blend <= 1.5e-2, "{err_blend}");
-    assert!(seam_core <= 1.1 * seam_u, "{seam_core} vs {seam_u}");
-    assert!(seam_blend <= 1.1 * seam_u, "{seam_blend} vs {seam_u}");
+    let tol = qobm_recon::tile::DEFAULT_TOLERANCE;
+    assert!(err <= 2.0 * tol, "{err}");
+    assert!(seam_t <= 1.1 * seam_u, "{seam_t} vs {seam_u}");
     // ri is n0 + dn, tile by tile
     let d = (tiled.ri.view()[[8, 200, 200]] - 1.4) - tiled.dn.view()[[8, 200, 200]];
     assert!(d.abs() < 1e-6);
-    // the error is truncation: half again the overlap lowers it
-    let more = ov * 3 / 2;
+    // the error is truncation: half the overlap raises it
+    let less = ov / 2;
     o.tiling = Some(TileRequest {
-        overlap: Some(more),
+        overlap: Some(less),
         ..forced(128)
     });
-    let wider = reconstruct(&dir, &o, &job).unwrap();
-    let err_more = rel_l2(wider.dn.view(), untiled.dn.view(), ov);
-    eprintln!("overlap {more}: rel L2 {err_more:.2e}");
-    assert!(err_more < 0.8 * err_core, "{err_more} vs {err_core}");
+    let narrow = reconstruct(&dir, &o, &job).unwrap();
+    let err_less = rel_l2(narrow.dn.view(), untiled.dn.view(), ov);
+    eprintln!("overlap {less}: rel L2 {err_less:.2e}");
+    assert!(err_less > 1.5 * err, "{err_less} vs {err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -237,6 +237,22 @@ pub fn solve_shape(
     ))
 }
 
+/// Zero voxels added laterally to a tile of `tile` (`[nz, ty, tx]`) before its FFTs: at
+/// least `overlap` (so the periodic images of the tile's own data lie at least twice the
+/// overlap from its core, beyond the estimator's reach) and at least the PSF's padding
+/// ([`solve_shape`]), rounded up so `ty` + pad is 2·3·5-smooth.
+pub fn tile_pad_xy(
+    tile: [usize; 3],
+    voxel_um: [f64; 3],
+    optics: &Optics,
+    pad_z: Option<usize>,
+    overlap: usize,
+) -> Result<usize> {
+    let auto = solve_shape(tile, voxel_um, optics, pad_z)?;
+    let need = (auto[1] - tile[1]).max(auto[2] - tile[2]).max(overlap);
+    Ok(fft::next_smooth(tile[1] + need) - tile[1])
+}
+
 /// `MemTotal` of /proc/meminfo in bytes, if readable.
 pub fn mem_total_bytes() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/meminfo").ok()?;
@@ -352,6 +368,97 @@ pub fn kernel_radius_px(plan: &TikhonovPlan, alpha: f64, voxel_yx_um: [f64; 2], 
     energy_radius_map(&plan.kernel_energy(alpha), voxel_yx_um, 1.0 - tol * tol)
 }
 
+/// The overlap (voxels) after which a tile core's relative L2 truncation error, estimated
+/// on `data` (a region of the field the plan solves at `alpha`), is at most `tol`; and that
+/// estimate.
+///
+/// A tile solves x_T = Σ_k K_k ⊛ (d_k · 1_T), the untiled solve x = Σ_k K_k ⊛ d_k, with K_k
+/// the impulse response of pair k's estimator: in a core at distance ≥ R from the tile's
+/// edge the difference is made of data farther than R only, so it is at most of the size
+/// of e_R = Σ_k (K_k · 1_{|r|>R}) ⊛ d_k (which counts every datum beyond R, not only those
+/// outside the tile). The estimate is ‖e_R‖₂ / ‖x‖₂ on `data`'s zero-padded grid, R found
+/// by bisection (voxels of x).
+///
+/// Why not an energy fraction ([`kernel_radius_px`]): ‖K_{>R}‖₂ / ‖K‖₂ is the relative
+/// error for white data only (E‖e‖² = σ² ‖K_{>R}‖²); smooth objects give correlated
+/// data, which weight the tail's low frequencies — where the estimator reaches farthest.
+/// Why not a worst-case bound: Young's inequality ‖e‖ ≤ Σ_k ‖K_k,>R‖₁ ‖d_k‖ holds for any
+/// data but is loose by the kernel's oscillation (an L1 norm of a sign-changing tail).
+/// Costs two 3D transforms per pair for the kernels, one per pair for the data, and per
+/// bisection step one per pair plus one inverse.
+pub fn kernel_tail_radius_px(
+    plan: &TikhonovPlan,
+    alpha: f64,
+    data: &[ndarray::ArrayView3<f32>],
+    voxel_yx_um: [f64; 2],
+    tol: f64,
+) -> Result<(f64, f64)> {
+    let quiet = qobm_core::progress::Job::silent();
+    let pad = plan.pad_shape();
+    let sq = |a: &Array3<f32>| a.iter().map(|&v| (v as f64).powi(2)).sum::<f64>();
+    let x2 = sq(&plan.solve_padded(&plan.spectra(data, &quiet)?, alpha));
+    if x2 == 0.0 {
+        return Ok((0.0, 0.0));
+    }
+    let dhat: Vec<Array3<C32>> = data
+        .iter()
+        .map(|d| fft::rfft3(fft::pad(*d, pad, fft::PadMode::Zero).view()))
+        .collect();
+    let [nz, ny, nx] = plan.data_shape();
+    let mut kern = Vec::with_capacity(data.len());
+    for k in 0..data.len() {
+        let mut imp: Vec<Array3<f32>> = (0..data.len())
+            .map(|_| Array3::<f32>::zeros((nz, ny, nx)))
+            .collect();
+        imp[k][[0, 0, 0]] = 1.0;
+        let views: Vec<_> = imp.iter().map(|a| a.view()).collect();
+        kern.push(plan.solve_padded(&plan.spectra(&views, &quiet)?, alpha));
+    }
+    let (py, px) = (pad[1], pad[2]);
+    let dist = |y: usize, x: usize| {
+        let sy = y.min(py - y) as f64 * voxel_yx_um[0];
+        let sx = x.min(px - x) as f64 * voxel_yx_um[1];
+        (sy * sy + sx * sx).sqrt() / voxel_yx_um[1]
+    };
+    // relative error estimate with every datum beyond r voxels
+    let rel = |r: f64| -> f64 {
+        let mut acc: Option<Array3<C32>> = None;
+        for (kk, dh) in kern.iter().zip(&dhat) {
+            let mut t = kk.clone();
+            t.indexed_iter_mut().for_each(|((_, y, x), v)| {
+                if dist(y, x) <= r {
+                    *v = 0.0;
+                }
+            });
+            let mut th = fft::rfft3(t.view());
+            ndarray::Zip::from(&mut th)
+                .and(dh)
+                .for_each(|a, &b| *a *= b);
+            match &mut acc {
+                None => acc = Some(th),
+                Some(s) => *s += &th,
+            }
+        }
+        acc.map_or(0.0, |s| (sq(&fft::irfft3(s, px)) / x2).sqrt())
+    };
+    let (mut lo, mut hi) = (0usize, py.min(px) / 2);
+    let mut at_hi = rel(hi as f64);
+    if at_hi > tol {
+        return Ok((hi as f64, at_hi));
+    }
+    while hi - lo > 1 {
+        let mid = (lo + hi) / 2;
+        let e = rel(mid as f64);
+        if e <= tol {
+            hi = mid;
+            at_hi = e;
+        } else {
+            lo = mid;
+        }
+    }
+    Ok((hi as f64, at_hi))
+}
+
 /// What [`plan_tiling`] decided.
 #[derive(Debug, Clone)]
 pub struct TilingPlan {
@@ -389,7 +496,15 @@ pub fn plan_tiling(
     let ov = overlap;
     let tile_bytes = |l: &TileLayout| -> Result<u64> {
         let t = l.tile_shape();
-        Ok(model.bytes(t, solve_shape(t, voxel_um, optics, pad_z)?))
+        let z = solve_shape(t, voxel_um, optics, pad_z)?[0];
+        let p = tile_pad_xy(
+            t,
+            voxel_um,
+            optics,
+            pad_z,
+            l.overlap()[0].max(l.overlap()[1]),
+        )?;
+        Ok(model.bytes(t, [z, t[1] + p, t[2] + p]))
     };
     let layout = match force_core {
         Some(c) => {

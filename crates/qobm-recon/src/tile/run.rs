@@ -80,6 +80,7 @@ pub struct Tiled<'a> {
     resume: bool,
     alpha: (f64, f64),
     otf_seconds: f64,
+    radii: (f64, f64),
 }
 
 impl std::fmt::Debug for Tiled<'_> {
@@ -219,6 +220,7 @@ impl<'a> Tiled<'a> {
             resume: req.resume,
             alpha: (0.0, 0.0),
             otf_seconds: 0.0,
+            radii: (0.0, 0.0),
         };
         let (alpha, radius, probe) = me.probe(req, model, job)?;
         let overlap = req.overlap.unwrap_or(radius.ceil() as usize);
@@ -235,6 +237,14 @@ impl<'a> Tiled<'a> {
             ));
         }
         let l = &plan.layout;
+        let ov = l.overlap()[0].max(l.overlap()[1]);
+        let pad_xy = super::tile_pad_xy(
+            l.tile_shape(),
+            acq.voxel_um,
+            &acq.optics,
+            opts.otf_pad_z,
+            ov,
+        )?;
         tracing::info!(
             tile_shape = ?l.tile_shape(),
             core = ?l.core(),
@@ -244,6 +254,7 @@ impl<'a> Tiled<'a> {
             probe = ?probe,
             alpha = alpha.0,
             alpha_rel = alpha.1,
+            pad_xy,
             expected_peak_bytes = plan.tile_bytes,
             untiled_peak_bytes = plan.untiled_bytes,
             budget_bytes = plan.budget,
@@ -251,7 +262,7 @@ impl<'a> Tiled<'a> {
         );
         let tg = Grid::new(l.tile_shape(), acq.voxel_um)?;
         let (src, source) = tile_source(acq, &me.field, &tg, model, job)?;
-        let solver = me.build_solver(&tg, &src, job)?;
+        let solver = me.build_solver(&tg, &src, Some(pad_xy), job)?;
         me.plan = plan;
         me.solver = solver;
         me.source = source;
@@ -261,7 +272,13 @@ impl<'a> Tiled<'a> {
     }
 
     /// The OTFs of every pair on `grid` from `src`, as the method's solver.
-    fn build_solver(&self, grid: &Grid, src: &Source, job: &Job) -> Result<Solver> {
+    fn build_solver(
+        &self,
+        grid: &Grid,
+        src: &Source,
+        pad_xy: Option<usize>,
+        job: &Job,
+    ) -> Result<Solver> {
         let (acq, opts, tg, src) = (self.acq, self.opts, grid, src);
         let az: Vec<f64> = self
             .pairs
@@ -292,7 +309,16 @@ impl<'a> Tiled<'a> {
                 tg.shape(),
                 opts.pad,
                 |k| {
-                    let t = pair_otf(tg, &acq.optics, src, az[k], opts.otf_pad_z, None, opts, job)?;
+                    let t = pair_otf(
+                        tg,
+                        &acq.optics,
+                        src,
+                        az[k],
+                        opts.otf_pad_z,
+                        pad_xy,
+                        opts,
+                        job,
+                    )?;
                     Ok(ndarray::CowArray::from(t.data))
                 },
             )?),
@@ -307,6 +333,13 @@ impl<'a> Tiled<'a> {
     /// α every tile is solved with (|T|² units) and α / max Σ|T|² of the probe's plan.
     pub fn alpha(&self) -> (f64, f64) {
         self.alpha
+    }
+
+    /// The overlap radii the probe measured (voxels): the L1-tail bound's
+    /// ([`super::kernel_tail_radius_px`], the one used) and the energy criterion's
+    /// ([`super::kernel_radius_px`], for comparison); zeros when the overlap was forced.
+    pub fn overlap_radii(&self) -> (f64, f64) {
+        self.radii
     }
 
     /// The field's grid.
@@ -435,17 +468,29 @@ impl<'a> Tiled<'a> {
         let (y0, x0) = ((ny - shape[1]) / 2, (nx - shape[2]) / 2);
         let pg = Grid::new(shape, v)?;
         let (src, _) = tile_source(self.acq, &self.field, &pg, model, job)?;
-        let solver = self.build_solver(&pg, &src, job)?;
+        let solver = self.build_solver(&pg, &src, None, job)?;
         job.check()?;
         let (d, _) =
             self.region_differences(y0..y0 + shape[1], x0..x0 + shape[2], shape, [0, 0])?;
         let views: Vec<ArrayView3<f32>> = d.iter().map(|a| a.view()).collect();
         let quiet = Job::silent();
-        let (plan, alpha) = match solver {
+        let vyx = [v[1], v[2]];
+        let (plan, alpha, tail) = match solver {
             Solver::Plan(plan) => {
                 let sp = plan.spectra(&views, &quiet)?;
                 let c = plan.choose_alpha(&sp, self.opts.alpha)?;
-                (plan, (c.alpha, c.alpha_rel))
+                drop(sp);
+                let tail = match req.overlap {
+                    Some(_) => None,
+                    None => Some(super::kernel_tail_radius_px(
+                        &plan,
+                        c.alpha,
+                        &views,
+                        vyx,
+                        req.tolerance,
+                    )?),
+                };
+                (plan, (c.alpha, c.alpha_rel), tail)
             }
             Solver::Stack2d { otf, slice_um } => {
                 let o: Vec<_> = otf.iter().map(|a| a.view()).collect();
@@ -458,7 +503,7 @@ impl<'a> Tiled<'a> {
                     &quiet,
                 )?;
                 // stack2d is a 3D Tikhonov solve whose OTF does not depend on q_z: its reach is
-                // that of a one-plane plan of the 2D OTFs
+                // that of a one-plane plan of the 2D OTFs, on the middle plane's data
                 let t: Vec<Array3<C32>> = otf
                     .iter()
                     .map(|a| a.clone().insert_axis(ndarray::Axis(0)))
@@ -466,14 +511,36 @@ impl<'a> Tiled<'a> {
                 let tv: Vec<_> = t.iter().map(|a| a.view()).collect();
                 let p =
                     TikhonovPlan::new(&tv, [1, shape[1], shape[2]], qobm_core::fft::PadMode::Zero)?;
-                (p, (c.alpha, c.alpha_rel))
+                let a = c.alpha;
+                let mid: Vec<_> = views
+                    .iter()
+                    .map(|d| d.slice(s![nz / 2..nz / 2 + 1, .., ..]))
+                    .collect();
+                let tail = match req.overlap {
+                    Some(_) => None,
+                    None => Some(super::kernel_tail_radius_px(
+                        &p,
+                        a,
+                        &mid,
+                        vyx,
+                        req.tolerance,
+                    )?),
+                };
+                (p, (c.alpha, c.alpha_rel), tail)
             }
         };
-        let radius = match req.overlap {
-            Some(o) => o as f64,
-            None => {
-                let r = super::kernel_radius_px(&plan, alpha.0, [v[1], v[2]], req.tolerance);
+        let radius = match (req.overlap, tail) {
+            (Some(o), _) => o as f64,
+            (None, None) => 0.0,
+            (None, Some((r, bound))) => {
+                let re = super::kernel_radius_px(&plan, alpha.0, vyx, req.tolerance);
                 let reach = plan.pad_shape()[1].min(plan.pad_shape()[2]) as f64 / 3.0;
+                tracing::info!(
+                    tail_radius_px = r,
+                    energy_radius_px = re,
+                    tail_error_estimate = bound,
+                    "tiling: overlap from the estimator's data-weighted tail (the energy criterion's radius beside it)"
+                );
                 if r > reach {
                     tracing::warn!(
                         radius_px = r,
@@ -481,6 +548,7 @@ impl<'a> Tiled<'a> {
                         "tiling: the estimator reaches beyond a third of the probe grid; the overlap may be too small for the tolerance"
                     );
                 }
+                self.radii = (r, re);
                 r
             }
         };
