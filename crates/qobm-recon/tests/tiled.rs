@@ -11,6 +11,7 @@ use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use qobm_core::acquisition::{Acquisition, AcquisitionWriter};
+use qobm_core::blocks::MemSink;
 use qobm_core::progress::Job;
 use qobm_core::tiff::PixelFormat;
 use qobm_core::{Grid, Optics, Volume};
@@ -171,12 +172,15 @@ fn tiled_tikhonov_matches_untiled_and_less_overlap_matches_worse() {
     let alpha = untiled.alpha.0;
     let mut o = base_opts(Method::Tikhonov, Alpha::Fixed(alpha));
     o.tiling = Some(forced(128));
-    let tiled = reconstruct(&dir, &o, &job).unwrap();
-    assert_eq!(tiled.dn.meta()["tiles"].split(' ').next(), Some("4x4"));
     let acq = Acquisition::read(&dir).unwrap();
-    let t = Tiled::prepare(&acq, &o, &forced(128), None, &job)
+    let mut t = Tiled::prepare(&acq, &o, &forced(128), None, &job)
         .unwrap()
         .unwrap();
+    assert_eq!(t.plan().layout.counts(), [4, 4]);
+    let (mut dn, mut ri) = (MemSink::new(grid), MemSink::new(grid));
+    let res = t.run(&mut dn, &mut ri, None, &job).unwrap();
+    let tiled_dn = dn.into_volume().unwrap();
+    let tiled_ri = ri.into_volume().unwrap();
     let ov = t.plan().layout.overlap()[0];
     let (r_tail, r_energy) = t.overlap_radii();
     eprintln!(
@@ -184,19 +188,23 @@ fn tiled_tikhonov_matches_untiled_and_less_overlap_matches_worse() {
         t.plan().layout.tile_shape()
     );
     assert!((32..256).contains(&ov), "{ov}");
-    let err = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
+    let err = rel_l2(tiled_dn.view(), untiled.dn.view(), ov);
+    // the run's seam metric against the same ratio of the untiled volume (whole field)
     let borders = [128, 256, 384];
-    let seam_u = seam_ratio(untiled.dn.view(), &borders, ov);
-    let seam_t = seam_ratio(tiled.dn.view(), &borders, ov);
+    let seam_u = seam_ratio(untiled.dn.view(), &borders, 0);
+    let seam_t = res.seam_ratio.unwrap();
+    let seam_direct = seam_ratio(tiled_dn.view(), &borders, 0);
     eprintln!(
         "Tikhonov 32x512x512, cores 128, overlap {ov}: rel L2 tiled vs untiled {err:.2e}; \
-         seam ratio untiled {seam_u:.4}, tiled {seam_t:.4}"
+         seam ratio untiled {seam_u:.4}, tiled {seam_t:.4} (recomputed {seam_direct:.4})"
     );
+    // (seam_ratio leaves out the pairs of the first row and column: close, not equal)
+    assert!((seam_t - seam_direct).abs() < 2e-3 * seam_direct);
     let tol = qobm_recon::tile::DEFAULT_TOLERANCE;
     assert!(err <= 2.0 * tol, "{err}");
     assert!(seam_t <= 1.1 * seam_u, "{seam_t} vs {seam_u}");
     // ri is n0 + dn, tile by tile
-    let d = (tiled.ri.view()[[8, 200, 200]] - 1.4) - tiled.dn.view()[[8, 200, 200]];
+    let d = (tiled_ri.view()[[8, 200, 200]] - 1.4) - tiled_dn.view()[[8, 200, 200]];
     assert!(d.abs() < 1e-6);
     // the error is truncation: half the overlap raises it
     let less = ov / 2;

@@ -142,17 +142,23 @@ fn read_once(dir: &Path) -> anyhow::Result<f64> {
 
 /// Runs the benchmark.
 pub fn run(a: Args, g: &crate::Global) -> anyhow::Result<()> {
+    let tmp = a.dir.is_none();
+    let dir = match &a.dir {
+        Some(d) => d.clone(),
+        None => tempfile_dir()?,
+    };
+    let r = bench(&a, &dir, g);
+    // the acquisition (GBs) goes whatever happened, unless asked to keep it
+    if !a.keep && (tmp || r.is_ok()) {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    r
+}
+
+fn bench(a: &Args, dir: &Path, g: &crate::Global) -> anyhow::Result<()> {
     if a.field == 0 || !a.field.is_multiple_of(CELL) || a.planes == 0 {
         anyhow::bail!("--field must be a positive multiple of {CELL} and --planes positive");
     }
-    let tmp;
-    let dir = match &a.dir {
-        Some(d) => d.clone(),
-        None => {
-            tmp = tempfile_dir()?;
-            tmp.clone()
-        }
-    };
     let acq = dir.join("acq");
     let optics = Optics::new(0.72, 1.4, 0.7)?;
     let t = Instant::now();
@@ -180,6 +186,7 @@ pub fn run(a: Args, g: &crate::Global) -> anyhow::Result<()> {
     );
     let methods: &[Method] = if a.tv { &[Method::Tikhonov, Method::Tv] } else { &[Method::Tikhonov] };
     let mut tile_shape = None;
+    let mut prov_overlap = None;
     let mut rows = Vec::new();
     for &m in methods {
         let opts = ReconOptions {
@@ -204,14 +211,19 @@ pub fn run(a: Args, g: &crate::Global) -> anyhow::Result<()> {
         let peak = crate::cmd::reconstruct::peak_rss_kb().unwrap_or(0);
         let prov: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.dir.join("provenance.json"))?)?;
+        prov_overlap = prov["tiling"]["overlap_yx"][0].as_u64().map(|v| v as usize);
         tile_shape = prov["tiling"]["tile_shape_zyx"]
             .as_array()
             .map(|v| v.iter().filter_map(|x| x.as_u64()).map(|x| x as usize).collect::<Vec<_>>());
-        rows.push((m, wall, peak, r.timings.clone(), prov["tiling"].clone()));
+        rows.push((m, wall, peak, r.timings.clone(), prov["tiling"].clone(), r.seam_ratio));
     }
     // one complex 3D FFT of a padded tile
     let ts = tile_shape.context("no tile shape in the provenance")?;
-    let pad = qobm_recon::tile::solve_shape([ts[0], ts[1], ts[2]], VOXEL, &optics, Some(0))?;
+    let ts = [ts[0], ts[1], ts[2]];
+    let z = qobm_recon::tile::solve_shape(ts, VOXEL, &optics, Some(0))?[0];
+    let ov = prov_overlap.unwrap_or(0);
+    let p = qobm_recon::tile::tile_pad_xy(ts, VOXEL, &optics, Some(0), ov)?;
+    let pad = [z, ts[1] + p, ts[2] + p];
     let mut buf = Array3::<C32>::from_elem((pad[0], pad[1], pad[2]), C32::new(1.0, 0.5));
     fft::fft3(&mut buf, Direction::Forward);
     let t = Instant::now();
@@ -219,19 +231,17 @@ pub fn run(a: Args, g: &crate::Global) -> anyhow::Result<()> {
     let t_fft = t.elapsed().as_secs_f64();
     drop(buf);
     println!("one complex 3D FFT of a padded tile {pad:?}: {t_fft:.2} s");
-    for (m, wall, peak, timings, tiling) in rows {
+    for (m, wall, peak, timings, tiling, seam) in rows {
         let st: Vec<String> = timings.iter().map(|(k, v)| format!("{k} {v:.1} s")).collect();
         println!(
-            "{m:?}: wall {wall:.1} s ({}), peak RSS {:.2} GiB, {:.2} M voxels/s, {:.1} tile FFTs, {:.1} input reads; tiling {tiling}",
+            "{m:?}: wall {wall:.1} s ({}), peak RSS {:.2} GiB, {:.2} M voxels/s, {:.1} tile FFTs, {:.1} input reads, seam ratio {}; tiling {tiling}",
             st.join(", "),
             peak as f64 / (1u64 << 20) as f64,
             voxels / wall / 1e6,
             wall / t_fft,
             wall / t_read,
+            seam.map_or("-".to_string(), |v| format!("{v:.4}")),
         );
-    }
-    if !a.keep {
-        std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
     }
     Ok(())
 }

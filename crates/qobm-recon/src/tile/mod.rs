@@ -186,6 +186,87 @@ impl TileLayout {
     }
 }
 
+/// The seam metric of a tiled volume, accumulated tile by tile: the mean |jump| between
+/// the two voxels on either side of a core boundary (last voxel of one core, first of its
+/// neighbour, along y or x, every plane) divided by the mean |jump| between lateral
+/// neighbours inside the cores. A volume without seams gives ≈ 1; a step at the borders
+/// raises it. Keeps each core's four edge lines (4 · nz · core voxels per tile).
+#[derive(Debug, Clone)]
+pub struct SeamMeter {
+    layout: TileLayout,
+    /// Per tile: first row, last row (`[nz, cx]`), first column, last column (`[nz, cy]`).
+    edges: Vec<Option<[Array2<f32>; 4]>>,
+    inside: (f64, u64),
+}
+
+impl SeamMeter {
+    /// A meter for the tiles of `layout`.
+    pub fn new(layout: &TileLayout) -> SeamMeter {
+        SeamMeter {
+            layout: layout.clone(),
+            edges: vec![None; layout.count()],
+            inside: (0.0, 0),
+        }
+    }
+
+    /// Adds tile `index`'s core (`[nz, core_y, core_x]`).
+    pub fn add(&mut self, index: usize, core: ndarray::ArrayView3<f32>) -> Result<()> {
+        let t = self.layout.tile(index);
+        let (nz, cy, cx) = core.dim();
+        if [cy, cx] != t.core_shape || nz != self.layout.field()[0] {
+            return Err(ReconError::ShapeMismatch {
+                context: format!("seam metric: core of tile {index}"),
+                expected: vec![self.layout.field()[0], t.core_shape[0], t.core_shape[1]],
+                got: vec![nz, cy, cx],
+            });
+        }
+        let (mut s, mut n) = (0f64, 0u64);
+        for (ax, len) in [(1, cy), (2, cx)] {
+            if len > 1 {
+                let a = core.slice_axis(ndarray::Axis(ax), (1..len).into());
+                let b = core.slice_axis(ndarray::Axis(ax), (0..len - 1).into());
+                ndarray::Zip::from(a)
+                    .and(b)
+                    .for_each(|&p, &q| s += (p - q).abs() as f64);
+                n += a.len() as u64;
+            }
+        }
+        self.inside.0 += s;
+        self.inside.1 += n;
+        let line = |ax: usize, i: usize| core.index_axis(ndarray::Axis(ax), i).to_owned();
+        self.edges[index] = Some([line(1, 0), line(1, cy - 1), line(2, 0), line(2, cx - 1)]);
+        Ok(())
+    }
+
+    /// The ratio over the borders between tiles both added; `None` without such a border
+    /// (one tile, or no neighbours added) or when the inside is constant.
+    pub fn ratio(&self) -> Option<f64> {
+        let [ny, nx] = self.layout.counts();
+        let (mut s, mut n) = (0f64, 0u64);
+        let mut jump = |a: &Array2<f32>, b: &Array2<f32>| {
+            ndarray::Zip::from(a)
+                .and(b)
+                .for_each(|&p, &q| s += (p - q).abs() as f64);
+            n += a.len() as u64;
+        };
+        for iy in 0..ny {
+            for ix in 0..nx {
+                let Some(e) = &self.edges[iy * nx + ix] else {
+                    continue;
+                };
+                if let Some(Some(r)) = (ix + 1 < nx).then(|| &self.edges[iy * nx + ix + 1]) {
+                    jump(&e[3], &r[2]);
+                }
+                if let Some(Some(d)) = (iy + 1 < ny).then(|| &self.edges[(iy + 1) * nx + ix]) {
+                    jump(&e[1], &d[0]);
+                }
+            }
+        }
+        let (si, ni) = self.inside;
+        (n > 0 && ni > 0 && si > 0.0).then(|| (s / n as f64) / (si / ni as f64))
+    }
+}
+
 /// Peak memory of a solve as bytes per padded voxel of the solve's grid plus bytes per
 /// data voxel, per method. Values from `qobm reconstruct`'s measured peak RSS (Tikhonov
 /// 26.4 B per padded voxel, TV 55 B: BENCHMARKS "`qobm reconstruct` end to end: peak
@@ -477,8 +558,9 @@ pub struct TilingPlan {
 /// Chooses the tiling of a `field` solve: untiled when its predicted peak fits `budget`
 /// and no `force_core` is given; otherwise the largest square core (a multiple of
 /// [`CORE_ALIGN`]) whose tile fits, or `force_core`, with `overlap` voxels on each side
-/// (from [`kernel_radius_px`]). Errors when even a
-/// [`CORE_ALIGN`] core does not fit the budget, or a forced core is not a multiple of it.
+/// (from [`kernel_tail_radius_px`]; each tile padded by [`tile_pad_xy`]). Errors when even
+/// a [`CORE_ALIGN`] core does not fit the budget, when a forced core is not a multiple of
+/// it, or when a forced core's tile does not fit the budget.
 #[allow(clippy::too_many_arguments)]
 pub fn plan_tiling(
     field: [usize; 3],
@@ -515,7 +597,19 @@ pub fn plan_tiling(
                     format!("tile cores must be positive multiples of {CORE_ALIGN} voxels"),
                 ));
             }
-            TileLayout::new(field, c, [ov, ov])?
+            let l = TileLayout::new(field, c, [ov, ov])?;
+            let need = tile_bytes(&l)?;
+            if l.is_tiled() && need > budget {
+                return Err(ReconError::invalid(
+                    "tile",
+                    format!("{},{}", c[0], c[1]),
+                    format!(
+                        "a tile of {:?} ({ov} voxels of overlap) is predicted to need {need} bytes, more than the memory budget of {budget} (method {method:?}): choose smaller cores or raise --max-memory",
+                        l.tile_shape()
+                    ),
+                ));
+            }
+            l
         }
         None if untiled <= budget => TileLayout::new(field, [field[1], field[2]], [0, 0])?,
         None => {

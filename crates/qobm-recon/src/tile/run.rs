@@ -12,7 +12,7 @@ use std::time::Instant;
 use ndarray::{s, Array2, Array3, ArrayView3};
 
 use super::stats::StreamStats;
-use super::{plan_tiling, TileLayout, TilingPlan};
+use super::{plan_tiling, SeamMeter, TileLayout, TilingPlan};
 use crate::pipeline::{acquisition_source, opposed_pairs, Method, ModelSource, ReconOptions};
 use crate::tikhonov::{Alpha, TikhonovPlan};
 use crate::tv::{tv, Constraint, TvOptions};
@@ -106,6 +106,9 @@ pub struct TiledResult {
     pub tiles_written: usize,
     /// Tiles skipped because the sinks had them (`resume`).
     pub tiles_skipped: usize,
+    /// The seam metric ([`super::SeamMeter`]) over the borders between tiles written in this
+    /// run; `None` when there is no such border.
+    pub seam_ratio: Option<f64>,
 }
 
 /// The source on the tile grid: a `source.tif` is read on the field's grid (its pitch is the
@@ -616,6 +619,7 @@ impl<'a> Tiled<'a> {
         let mut iterations = 0;
         let (mut written, mut skipped, mut masked) = (0usize, 0usize, 0u64);
         let start = Instant::now();
+        let mut seams = SeamMeter::new(&layout);
         job.start("tiles", layout.count() as u64);
         for (n, idx) in (0..layout.count()).enumerate() {
             job.check()?;
@@ -650,6 +654,7 @@ impl<'a> Tiled<'a> {
                 ])
                 .to_owned();
             drop(x);
+            seams.add(idx, core.view())?;
             let g = Grid::new(cshape, self.field.voxel_um())?;
             let dv = Volume::new(g, core)?;
             if warnings.is_empty() {
@@ -679,6 +684,11 @@ impl<'a> Tiled<'a> {
             );
         }
         job.finish();
+        let seam_ratio = seams.ratio();
+        tracing::info!(
+            seam_ratio,
+            "seam metric: mean |jump| across tile borders / mean |jump| inside the cores"
+        );
         if masked > 0 {
             warnings.push(format!(
                 "{masked} pixels with a + b <= 0 masked (counted per tile read: overlap pixels once per tile reading them)"
@@ -702,6 +712,7 @@ impl<'a> Tiled<'a> {
             source: self.source.clone(),
             tiles_written: written,
             tiles_skipped: skipped,
+            seam_ratio,
         })
     }
 }
