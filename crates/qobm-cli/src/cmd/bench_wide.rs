@@ -40,6 +40,9 @@ pub struct Args {
     /// Memory budget (e.g. 12G; default half of MemTotal).
     #[arg(long)]
     pub max_memory: Option<String>,
+    /// Largest side (voxels) of the central region α and the overlap are measured on.
+    #[arg(long, default_value_t = qobm_recon::tile::run::PROBE_MAX)]
+    pub probe: usize,
     /// Also reconstruct with TV (defaults) and report its time and peak.
     #[arg(long)]
     pub tv: bool,
@@ -195,6 +198,7 @@ fn bench(a: &Args, dir: &Path, g: &crate::Global) -> anyhow::Result<()> {
         };
         let req = TileRequest {
             core: Some(core),
+            probe_max: a.probe,
             ..TileRequest::with_budget(budget)
         };
         let out = TiledOutput {

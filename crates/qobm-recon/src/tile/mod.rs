@@ -458,7 +458,7 @@ pub fn kernel_radius_px(plan: &TikhonovPlan, alpha: f64, voxel_yx_um: [f64; 2], 
 /// edge the difference is made of data farther than R only, so it is at most of the size
 /// of e_R = Σ_k (K_k · 1_{|r|>R}) ⊛ d_k (which counts every datum beyond R, not only those
 /// outside the tile). The estimate is ‖e_R‖₂ / ‖x‖₂ on `data`'s zero-padded grid, R found
-/// by bisection (voxels of x).
+/// by bisection (voxels of x, to 1/64 of R).
 ///
 /// Why not an energy fraction ([`kernel_radius_px`]): ‖K_{>R}‖₂ / ‖K‖₂ is the relative
 /// error for white data only (E‖e‖² = σ² ‖K_{>R}‖²); smooth objects give correlated
@@ -527,7 +527,8 @@ pub fn kernel_tail_radius_px(
     if at_hi > tol {
         return Ok((hi as f64, at_hi));
     }
-    while hi - lo > 1 {
+    // to 1/64 of the radius: the overlap needs no finer step, each step costs 3 transforms
+    while hi - lo > (hi / 64).max(1) {
         let mid = (lo + hi) / 2;
         let e = rel(mid as f64);
         if e <= tol {
