@@ -247,6 +247,10 @@ fn alpha_on_the_central_region_agrees_with_alpha_on_the_whole_field() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// TV is bounded at 2.5e-2, not the tolerance: its overlap comes from the Tikhonov
+/// estimator at the warm-start α, but TV-ADMM is nonlinear (its shrinkage couples every
+/// voxel to every other through the iterations), so no kernel reach bounds a tile's
+/// truncation; tiles and the untiled solve run the same iterations (tol = 0) and ρ.
 #[test]
 fn tiled_tv_and_stack2d_match_untiled() {
     let grid = Grid::new([16, 384, 384], VOXEL).unwrap();

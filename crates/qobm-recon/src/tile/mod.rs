@@ -559,7 +559,7 @@ pub struct TilingPlan {
 /// Chooses the tiling of a `field` solve: untiled when its predicted peak fits `budget`
 /// and no `force_core` is given; otherwise the largest square core (a multiple of
 /// [`CORE_ALIGN`]) whose tile fits, or `force_core`, with `overlap` voxels on each side
-/// (from [`kernel_tail_radius_px`]; each tile padded by [`tile_pad_xy`]). Errors when even
+/// (from [`kernel_tail_radius_px`]; each Tikhonov tile padded by [`tile_pad_xy`]). Errors when even
 /// a [`CORE_ALIGN`] core does not fit the budget, when a forced core is not a multiple of
 /// it, or when a forced core's tile does not fit the budget.
 #[allow(clippy::too_many_arguments)]
@@ -579,7 +579,10 @@ pub fn plan_tiling(
     let ov = overlap;
     let tile_bytes = |l: &TileLayout| -> Result<u64> {
         let t = l.tile_shape();
-        let z = solve_shape(t, voxel_um, optics, pad_z)?[0];
+        let auto = solve_shape(t, voxel_um, optics, pad_z)?;
+        if method != Method::Tikhonov {
+            return Ok(model.bytes(t, auto));
+        }
         let p = tile_pad_xy(
             t,
             voxel_um,
@@ -587,7 +590,7 @@ pub fn plan_tiling(
             pad_z,
             l.overlap()[0].max(l.overlap()[1]),
         )?;
-        Ok(model.bytes(t, [z, t[1] + p, t[2] + p]))
+        Ok(model.bytes(t, [auto[0], t[1] + p, t[2] + p]))
     };
     let layout = match force_core {
         Some(c) => {

@@ -265,7 +265,11 @@ impl<'a> Tiled<'a> {
         );
         let tg = Grid::new(l.tile_shape(), acq.voxel_um)?;
         let (src, source) = tile_source(acq, &me.field, &tg, model, job)?;
-        let solver = me.build_solver(&tg, &src, Some(pad_xy), job)?;
+        // Tikhonov is linear: padding by the overlap removes the tile's own wrap-around.
+        // TV solves on the padded grid too (the zeros join its gradient penalty), so it keeps
+        // the untiled solve's PSF padding, as tiles matched it better so.
+        let pad = (opts.method == Method::Tikhonov).then_some(pad_xy);
+        let solver = me.build_solver(&tg, &src, pad, job)?;
         me.plan = plan;
         me.solver = solver;
         me.source = source;
