@@ -40,6 +40,9 @@ pub struct Args {
     /// Memory budget (e.g. 12G; default half of MemTotal).
     #[arg(long)]
     pub max_memory: Option<String>,
+    /// Force this overlap (voxels per side) instead of the estimator's data-weighted reach.
+    #[arg(long)]
+    pub overlap: Option<usize>,
     /// Largest side (voxels) of the central region α and the overlap are measured on.
     #[arg(long, default_value_t = qobm_recon::tile::run::PROBE_MAX)]
     pub probe: usize,
@@ -199,6 +202,7 @@ fn bench(a: &Args, dir: &Path, g: &crate::Global) -> anyhow::Result<()> {
         let req = TileRequest {
             core: Some(core),
             probe_max: a.probe,
+            overlap: a.overlap,
             ..TileRequest::with_budget(budget)
         };
         let out = TiledOutput {
