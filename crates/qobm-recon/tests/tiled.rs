@@ -11,6 +11,7 @@ use rand::{Rng, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use qobm_core::acquisition::{Acquisition, AcquisitionWriter};
+use qobm_core::blocks::MemSink;
 use qobm_core::progress::Job;
 use qobm_core::tiff::PixelFormat;
 use qobm_core::{Grid, Optics, Volume};
@@ -151,101 +152,70 @@ fn seam_ratio(x: ArrayView3<f32>, borders: &[usize], border: usize) -> f64 {
     (on / n_on as f64) / (off / n_off as f64)
 }
 
-/// Linear-taper blend of full tile solutions over the overlap (each voxel the weighted mean
-/// of the tiles covering it): seam option (b).
-fn blended(t: &mut Tiled, alpha: f64) -> Array3<f32> {
-    let l = t.plan().layout.clone();
-    let [nz, ny, nx] = l.field();
-    let ts = l.tile_shape();
-    let o = l.overlap();
-    let mut acc = Array3::<f64>::zeros((nz, ny, nx));
-    let mut wsum = Array3::<f64>::zeros((nz, ny, nx));
-    // weight along one axis: 1 in the core, a linear ramp over the core ± overlap
-    let w1 = |i: usize, n: usize, ov: usize| -> f64 {
-        let d = i.min(n - 1 - i) as f64 + 0.5;
-        (d / (2.0 * ov as f64)).min(1.0)
-    };
-    for idx in 0..l.count() {
-        let tile = l.tile(idx);
-        let (x, _) = t.solve_tile(idx, Alpha::Fixed(alpha)).unwrap();
-        for y in 0..ts[1] {
-            let gy = tile.tile_origin[0] + y as i64;
-            if gy < 0 || gy >= ny as i64 {
-                continue;
-            }
-            for xi in 0..ts[2] {
-                let gx = tile.tile_origin[1] + xi as i64;
-                if gx < 0 || gx >= nx as i64 {
-                    continue;
-                }
-                let w = w1(y, ts[1], o[0]) * w1(xi, ts[2], o[1]);
-                for z in 0..nz {
-                    acc[[z, gy as usize, gx as usize]] += w * x[[z, y, xi]] as f64;
-                    wsum[[z, gy as usize, gx as usize]] += w;
-                }
-            }
-        }
-    }
-    Zip::from(&acc)
-        .and(&wsum)
-        .map_collect(|&a, &w| (a / w) as f32)
-}
-
 fn tmp(name: &str) -> PathBuf {
     std::env::temp_dir().join(format!("qobm-tiled-{name}-{}", std::process::id()))
 }
 
+/// Tiled against the pipeline's untiled solve. The overlap comes from the estimator's
+/// data-weighted tail at [`qobm_recon::tile::DEFAULT_TOLERANCE`] and each tile is padded by
+/// at least the overlap; the bound is twice that tolerance: the untiled solve pads
+/// laterally by the PSF's extent only, so its own periodic images reach about one overlap
+/// into the field, and the two solutions differ by that wrap-around as well as by the
+/// tiles' truncation.
 #[test]
-fn tiled_tikhonov_matches_untiled_and_more_overlap_matches_better() {
-    let grid = Grid::new([16, 512, 512], VOXEL).unwrap();
-    let truth = bead_field(&grid, 160, 5);
+fn tiled_tikhonov_matches_untiled_and_less_overlap_matches_worse() {
+    let grid = Grid::new([32, 512, 512], VOXEL).unwrap();
+    let truth = bead_field(&grid, 320, 5);
     let dir = write_acquisition(&tmp("tik"), &truth);
     let job = Job::silent();
     let untiled = reconstruct(&dir, &base_opts(Method::Tikhonov, Alpha::Gcv), &job).unwrap();
     let alpha = untiled.alpha.0;
     let mut o = base_opts(Method::Tikhonov, Alpha::Fixed(alpha));
     o.tiling = Some(forced(128));
-    let tiled = reconstruct(&dir, &o, &job).unwrap();
-    assert_eq!(tiled.dn.meta()["tiles"].split(' ').next(), Some("4x4"));
     let acq = Acquisition::read(&dir).unwrap();
     let mut t = Tiled::prepare(&acq, &o, &forced(128), None, &job)
         .unwrap()
         .unwrap();
+    assert_eq!(t.plan().layout.counts(), [4, 4]);
+    let (mut dn, mut ri) = (MemSink::new(grid), MemSink::new(grid));
+    let res = t.run(&mut dn, &mut ri, None, &job).unwrap();
+    let tiled_dn = dn.into_volume().unwrap();
+    let tiled_ri = ri.into_volume().unwrap();
     let ov = t.plan().layout.overlap()[0];
-    let r = t.plan().kernel_radius_px;
+    let (r_tail, r_energy) = t.overlap_radii();
     eprintln!(
-        "kernel radius {r:.1} px, overlap {ov}, tile {:?}",
+        "overlap radius: data-weighted tail {r_tail:.1} px, energy criterion {r_energy:.1} px; tile {:?}",
         t.plan().layout.tile_shape()
     );
-    assert!((32..192).contains(&ov), "{ov}");
-    let err_core = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
-    let blend = blended(&mut t, alpha);
-    let err_blend = rel_l2(blend.view(), untiled.dn.view(), ov);
+    assert!((32..256).contains(&ov), "{ov}");
+    let err = rel_l2(tiled_dn.view(), untiled.dn.view(), ov);
+    // the run's seam metric against the same ratio of the untiled volume (whole field)
     let borders = [128, 256, 384];
-    let seam_u = seam_ratio(untiled.dn.view(), &borders, ov);
-    let seam_core = seam_ratio(tiled.dn.view(), &borders, ov);
-    let seam_blend = seam_ratio(blend.view(), &borders, ov);
+    let seam_u = seam_ratio(untiled.dn.view(), &borders, 0);
+    let seam_t = res.seam_ratio.unwrap();
+    let seam_direct = seam_ratio(tiled_dn.view(), &borders, 0);
     eprintln!(
-        "Tikhonov 16x512x512, cores 128, overlap {ov}: rel L2 tiled vs untiled {err_core:.2e} (core kept), \
-         {err_blend:.2e} (tapered blend); seam ratio untiled {seam_u:.4}, core {seam_core:.4}, blend {seam_blend:.4}"
+        "Tikhonov 32x512x512, cores 128, overlap {ov}: rel L2 tiled vs untiled {err:.2e}; \
+         seam ratio untiled {seam_u:.4}, tiled {seam_t:.4} (recomputed {seam_direct:.4})"
     );
-    assert!(err_core <= 1e-2, "{err_core}");
-    assert!(err_blend <= 1.5e-2, "{err_blend}");
-    assert!(seam_core <= 1.1 * seam_u, "{seam_core} vs {seam_u}");
-    assert!(seam_blend <= 1.1 * seam_u, "{seam_blend} vs {seam_u}");
+    // (seam_ratio leaves out the pairs of the first row and column: close, not equal)
+    assert!((seam_t - seam_direct).abs() < 2e-3 * seam_direct);
+    let tol = qobm_recon::tile::DEFAULT_TOLERANCE;
+    assert!(err <= 2.0 * tol, "{err}");
+    assert!(seam_t <= 1.1 * seam_u, "{seam_t} vs {seam_u}");
     // ri is n0 + dn, tile by tile
-    let d = (tiled.ri.view()[[8, 200, 200]] - 1.4) - tiled.dn.view()[[8, 200, 200]];
+    let d = (tiled_ri.view()[[8, 200, 200]] - 1.4) - tiled_dn.view()[[8, 200, 200]];
     assert!(d.abs() < 1e-6);
-    // the error is truncation: half again the overlap lowers it
-    let more = ov * 3 / 2;
+    // the error is truncation: half the overlap raises it
+    let less = ov / 2;
     o.tiling = Some(TileRequest {
-        overlap: Some(more),
+        overlap: Some(less),
         ..forced(128)
     });
-    let wider = reconstruct(&dir, &o, &job).unwrap();
-    let err_more = rel_l2(wider.dn.view(), untiled.dn.view(), ov);
-    eprintln!("overlap {more}: rel L2 {err_more:.2e}");
-    assert!(err_more < 0.8 * err_core, "{err_more} vs {err_core}");
+    let narrow = reconstruct(&dir, &o, &job).unwrap();
+    let err_less = rel_l2(narrow.dn.view(), untiled.dn.view(), ov);
+    eprintln!("overlap {less}: rel L2 {err_less:.2e}");
+    assert!(err_less > 1.5 * err, "{err_less} vs {err}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -277,6 +247,10 @@ fn alpha_on_the_central_region_agrees_with_alpha_on_the_whole_field() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// TV is bounded at 2.5e-2, not the tolerance: its overlap comes from the Tikhonov
+/// estimator at the warm-start α, but TV-ADMM is nonlinear (its shrinkage couples every
+/// voxel to every other through the iterations), so no kernel reach bounds a tile's
+/// truncation; tiles and the untiled solve run the same iterations (tol = 0) and ρ.
 #[test]
 fn tiled_tv_and_stack2d_match_untiled() {
     let grid = Grid::new([16, 384, 384], VOXEL).unwrap();

@@ -187,6 +187,87 @@ impl TileLayout {
     }
 }
 
+/// The seam metric of a tiled volume, accumulated tile by tile: the mean |jump| between
+/// the two voxels on either side of a core boundary (last voxel of one core, first of its
+/// neighbour, along y or x, every plane) divided by the mean |jump| between lateral
+/// neighbours inside the cores. A volume without seams gives ≈ 1; a step at the borders
+/// raises it. Keeps each core's four edge lines (4 · nz · core voxels per tile).
+#[derive(Debug, Clone)]
+pub struct SeamMeter {
+    layout: TileLayout,
+    /// Per tile: first row, last row (`[nz, cx]`), first column, last column (`[nz, cy]`).
+    edges: Vec<Option<[Array2<f32>; 4]>>,
+    inside: (f64, u64),
+}
+
+impl SeamMeter {
+    /// A meter for the tiles of `layout`.
+    pub fn new(layout: &TileLayout) -> SeamMeter {
+        SeamMeter {
+            layout: layout.clone(),
+            edges: vec![None; layout.count()],
+            inside: (0.0, 0),
+        }
+    }
+
+    /// Adds tile `index`'s core (`[nz, core_y, core_x]`).
+    pub fn add(&mut self, index: usize, core: ndarray::ArrayView3<f32>) -> Result<()> {
+        let t = self.layout.tile(index);
+        let (nz, cy, cx) = core.dim();
+        if [cy, cx] != t.core_shape || nz != self.layout.field()[0] {
+            return Err(ReconError::ShapeMismatch {
+                context: format!("seam metric: core of tile {index}"),
+                expected: vec![self.layout.field()[0], t.core_shape[0], t.core_shape[1]],
+                got: vec![nz, cy, cx],
+            });
+        }
+        let (mut s, mut n) = (0f64, 0u64);
+        for (ax, len) in [(1, cy), (2, cx)] {
+            if len > 1 {
+                let a = core.slice_axis(ndarray::Axis(ax), (1..len).into());
+                let b = core.slice_axis(ndarray::Axis(ax), (0..len - 1).into());
+                ndarray::Zip::from(a)
+                    .and(b)
+                    .for_each(|&p, &q| s += (p - q).abs() as f64);
+                n += a.len() as u64;
+            }
+        }
+        self.inside.0 += s;
+        self.inside.1 += n;
+        let line = |ax: usize, i: usize| core.index_axis(ndarray::Axis(ax), i).to_owned();
+        self.edges[index] = Some([line(1, 0), line(1, cy - 1), line(2, 0), line(2, cx - 1)]);
+        Ok(())
+    }
+
+    /// The ratio over the borders between tiles both added; `None` without such a border
+    /// (one tile, or no neighbours added) or when the inside is constant.
+    pub fn ratio(&self) -> Option<f64> {
+        let [ny, nx] = self.layout.counts();
+        let (mut s, mut n) = (0f64, 0u64);
+        let mut jump = |a: &Array2<f32>, b: &Array2<f32>| {
+            ndarray::Zip::from(a)
+                .and(b)
+                .for_each(|&p, &q| s += (p - q).abs() as f64);
+            n += a.len() as u64;
+        };
+        for iy in 0..ny {
+            for ix in 0..nx {
+                let Some(e) = &self.edges[iy * nx + ix] else {
+                    continue;
+                };
+                if let Some(Some(r)) = (ix + 1 < nx).then(|| &self.edges[iy * nx + ix + 1]) {
+                    jump(&e[3], &r[2]);
+                }
+                if let Some(Some(d)) = (iy + 1 < ny).then(|| &self.edges[(iy + 1) * nx + ix]) {
+                    jump(&e[1], &d[0]);
+                }
+            }
+        }
+        let (si, ni) = self.inside;
+        (n > 0 && ni > 0 && si > 0.0).then(|| (s / n as f64) / (si / ni as f64))
+    }
+}
+
 /// Peak memory of a solve as bytes per padded voxel of the solve's grid plus bytes per
 /// data voxel, per method. Values from `qobm reconstruct`'s measured peak RSS (Tikhonov
 /// 26.4 B per padded voxel, TV 55 B: BENCHMARKS "`qobm reconstruct` end to end: peak
@@ -236,6 +317,22 @@ pub fn solve_shape(
             ..Default::default()
         },
     ))
+}
+
+/// Zero voxels added laterally to a tile of `tile` (`[nz, ty, tx]`) before its FFTs: at
+/// least `overlap` (so the periodic images of the tile's own data lie at least twice the
+/// overlap from its core, beyond the estimator's reach) and at least the PSF's padding
+/// ([`solve_shape`]), rounded up so `ty` + pad is 2·3·5-smooth.
+pub fn tile_pad_xy(
+    tile: [usize; 3],
+    voxel_um: [f64; 3],
+    optics: &Optics,
+    pad_z: Option<usize>,
+    overlap: usize,
+) -> Result<usize> {
+    let auto = solve_shape(tile, voxel_um, optics, pad_z)?;
+    let need = (auto[1] - tile[1]).max(auto[2] - tile[2]).max(overlap);
+    Ok(fft::next_smooth(tile[1] + need) - tile[1])
 }
 
 /// `MemTotal` of /proc/meminfo in bytes, if readable.
@@ -353,6 +450,98 @@ pub fn kernel_radius_px(plan: &TikhonovPlan, alpha: f64, voxel_yx_um: [f64; 2], 
     energy_radius_map(&plan.kernel_energy(alpha), voxel_yx_um, 1.0 - tol * tol)
 }
 
+/// The overlap (voxels) after which a tile core's relative L2 truncation error, estimated
+/// on `data` (a region of the field the plan solves at `alpha`), is at most `tol`; and that
+/// estimate.
+///
+/// A tile solves x_T = Σ_k K_k ⊛ (d_k · 1_T), the untiled solve x = Σ_k K_k ⊛ d_k, with K_k
+/// the impulse response of pair k's estimator: in a core at distance ≥ R from the tile's
+/// edge the difference is made of data farther than R only, so it is at most of the size
+/// of e_R = Σ_k (K_k · 1_{|r|>R}) ⊛ d_k (which counts every datum beyond R, not only those
+/// outside the tile). The estimate is ‖e_R‖₂ / ‖x‖₂ on `data`'s zero-padded grid, R found
+/// by bisection (voxels of x, to 1/64 of R).
+///
+/// Why not an energy fraction ([`kernel_radius_px`]): ‖K_{>R}‖₂ / ‖K‖₂ is the relative
+/// error for white data only (E‖e‖² = σ² ‖K_{>R}‖²); smooth objects give correlated
+/// data, which weight the tail's low frequencies — where the estimator reaches farthest.
+/// Why not a worst-case bound: Young's inequality ‖e‖ ≤ Σ_k ‖K_k,>R‖₁ ‖d_k‖ holds for any
+/// data but is loose by the kernel's oscillation (an L1 norm of a sign-changing tail).
+/// Costs two 3D transforms per pair for the kernels, one per pair for the data, and per
+/// bisection step one per pair plus one inverse.
+pub fn kernel_tail_radius_px(
+    plan: &TikhonovPlan,
+    alpha: f64,
+    data: &[ndarray::ArrayView3<f32>],
+    voxel_yx_um: [f64; 2],
+    tol: f64,
+) -> Result<(f64, f64)> {
+    let quiet = qobm_core::progress::Job::silent();
+    let pad = plan.pad_shape();
+    let sq = |a: &Array3<f32>| a.iter().map(|&v| (v as f64).powi(2)).sum::<f64>();
+    let x2 = sq(&plan.solve_padded(&plan.spectra(data, &quiet)?, alpha));
+    if x2 == 0.0 {
+        return Ok((0.0, 0.0));
+    }
+    let dhat: Vec<Array3<C32>> = data
+        .iter()
+        .map(|d| fft::rfft3(fft::pad(*d, pad, fft::PadMode::Zero).view()))
+        .collect();
+    let [nz, ny, nx] = plan.data_shape();
+    let mut kern = Vec::with_capacity(data.len());
+    for k in 0..data.len() {
+        let mut imp: Vec<Array3<f32>> = (0..data.len())
+            .map(|_| Array3::<f32>::zeros((nz, ny, nx)))
+            .collect();
+        imp[k][[0, 0, 0]] = 1.0;
+        let views: Vec<_> = imp.iter().map(|a| a.view()).collect();
+        kern.push(plan.solve_padded(&plan.spectra(&views, &quiet)?, alpha));
+    }
+    let (py, px) = (pad[1], pad[2]);
+    let dist = |y: usize, x: usize| {
+        let sy = y.min(py - y) as f64 * voxel_yx_um[0];
+        let sx = x.min(px - x) as f64 * voxel_yx_um[1];
+        (sy * sy + sx * sx).sqrt() / voxel_yx_um[1]
+    };
+    // relative error estimate with every datum beyond r voxels
+    let rel = |r: f64| -> f64 {
+        let mut acc: Option<Array3<C32>> = None;
+        for (kk, dh) in kern.iter().zip(&dhat) {
+            let mut t = kk.clone();
+            t.indexed_iter_mut().for_each(|((_, y, x), v)| {
+                if dist(y, x) <= r {
+                    *v = 0.0;
+                }
+            });
+            let mut th = fft::rfft3(t.view());
+            ndarray::Zip::from(&mut th)
+                .and(dh)
+                .for_each(|a, &b| *a *= b);
+            match &mut acc {
+                None => acc = Some(th),
+                Some(s) => *s += &th,
+            }
+        }
+        acc.map_or(0.0, |s| (sq(&fft::irfft3(s, px)) / x2).sqrt())
+    };
+    let (mut lo, mut hi) = (0usize, py.min(px) / 2);
+    let mut at_hi = rel(hi as f64);
+    if at_hi > tol {
+        return Ok((hi as f64, at_hi));
+    }
+    // to 1/64 of the radius: the overlap needs no finer step, each step costs 3 transforms
+    while hi - lo > (hi / 64).max(1) {
+        let mid = (lo + hi) / 2;
+        let e = rel(mid as f64);
+        if e <= tol {
+            hi = mid;
+            at_hi = e;
+        } else {
+            lo = mid;
+        }
+    }
+    Ok((hi as f64, at_hi))
+}
+
 /// What [`plan_tiling`] decided.
 #[derive(Debug, Clone)]
 pub struct TilingPlan {
@@ -371,8 +560,9 @@ pub struct TilingPlan {
 /// Chooses the tiling of a `field` solve: untiled when its predicted peak fits `budget`
 /// and no `force_core` is given; otherwise the largest square core (a multiple of
 /// [`CORE_ALIGN`]) whose tile fits, or `force_core`, with `overlap` voxels on each side
-/// (from [`kernel_radius_px`]). Errors when even a
-/// [`CORE_ALIGN`] core does not fit the budget, or a forced core is not a multiple of it.
+/// (from [`kernel_tail_radius_px`]; each Tikhonov tile padded by [`tile_pad_xy`]). Errors when even
+/// a [`CORE_ALIGN`] core does not fit the budget, when a forced core is not a multiple of
+/// it, or when a forced core's tile does not fit the budget.
 #[allow(clippy::too_many_arguments)]
 pub fn plan_tiling(
     field: [usize; 3],
@@ -390,7 +580,18 @@ pub fn plan_tiling(
     let ov = overlap;
     let tile_bytes = |l: &TileLayout| -> Result<u64> {
         let t = l.tile_shape();
-        Ok(model.bytes(t, solve_shape(t, voxel_um, optics, pad_z)?))
+        let auto = solve_shape(t, voxel_um, optics, pad_z)?;
+        if method != Method::Tikhonov {
+            return Ok(model.bytes(t, auto));
+        }
+        let p = tile_pad_xy(
+            t,
+            voxel_um,
+            optics,
+            pad_z,
+            l.overlap()[0].max(l.overlap()[1]),
+        )?;
+        Ok(model.bytes(t, [auto[0], t[1] + p, t[2] + p]))
     };
     let layout = match force_core {
         Some(c) => {
@@ -401,7 +602,19 @@ pub fn plan_tiling(
                     format!("tile cores must be positive multiples of {CORE_ALIGN} voxels"),
                 ));
             }
-            TileLayout::new(field, c, [ov, ov])?
+            let l = TileLayout::new(field, c, [ov, ov])?;
+            let need = tile_bytes(&l)?;
+            if l.is_tiled() && need > budget {
+                return Err(ReconError::invalid(
+                    "tile",
+                    format!("{},{}", c[0], c[1]),
+                    format!(
+                        "a tile of {:?} ({ov} voxels of overlap) is predicted to need {need} bytes, more than the memory budget of {budget} (method {method:?}): choose smaller cores or raise --max-memory",
+                        l.tile_shape()
+                    ),
+                ));
+            }
+            l
         }
         None if untiled <= budget => TileLayout::new(field, [field[1], field[2]], [0, 0])?,
         None => {
