@@ -633,6 +633,14 @@ impl<'a> Tiled<'a> {
             let have =
                 self.resume && dn.has_block(origin, cshape)? && ri.has_block(origin, cshape)?;
             if have {
+                // A resumed tile is read back, so the previews, the entropy and the seam
+                // metric cover it as if it had been solved again.
+                let mut core = Array3::<f32>::zeros(cshape);
+                dn.read_block(origin, core.view_mut())?;
+                seams.add(idx, core.view())?;
+                if let Some(s) = stats.as_deref_mut() {
+                    s.add(origin, core.view())?;
+                }
                 skipped += 1;
                 job.inc(1);
                 continue;
@@ -696,11 +704,6 @@ impl<'a> Tiled<'a> {
         if masked > 0 {
             warnings.push(format!(
                 "{masked} pixels with a + b <= 0 masked (counted per tile read: overlap pixels once per tile reading them)"
-            ));
-        }
-        if skipped > 0 && stats.is_some() {
-            warnings.push(format!(
-                "{skipped} tiles resumed from an earlier run: previews and entropy leave them out"
             ));
         }
         Ok(TiledResult {
