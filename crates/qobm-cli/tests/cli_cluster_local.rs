@@ -9,6 +9,7 @@ mod pyenv;
 
 use cli_cluster_util::*;
 use qobm_cluster::state::Event;
+use std::path::Path;
 use std::process::{Command, Stdio};
 
 #[test]
@@ -323,4 +324,85 @@ fn bad_input_is_refused_naming_what_is_wrong() {
         st.contains("2 tasks: 0 done") && st.contains("2 remaining"),
         "{st}"
     );
+}
+
+#[test]
+fn a_protocol_plan_puts_each_fields_protocol_output_in_the_store() {
+    let tmp = tempfile::tempdir().unwrap();
+    let m = mosaic(tmp.path());
+    let proto = tmp.path().join("reconstruct.rhai");
+    std::fs::copy(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../protocols/reconstruct.rhai"),
+        &proto,
+    )
+    .unwrap();
+    let (ps, s) = (proto.display().to_string(), tmp.path().join("p.zarr"));
+    let ss = s.display().to_string();
+    let extra = ["--protocol", ps.as_str(), "--set", "alpha_rel=0.05"];
+    ok(&plan(&m, &s, &extra), "plan with a protocol");
+    ok(
+        &q(&["-q", "cluster", "run-local", &ss, "--jobs", "2"]),
+        "run-local of the protocol plan",
+    );
+    let st = ok(&q(&["cluster", "status", &ss]), "status");
+    assert!(st.contains("6 tasks: 6 done"), "{st}");
+    // protocols/reconstruct.rhai is `qobm reconstruct` step by step: every field image is a
+    // standalone (untiled) reconstruction's dn.tif, read with the TIFF reader.
+    let p = qobm_cluster::plan::read_plan(&s).unwrap();
+    for (i, f) in p.fields.iter().enumerate() {
+        let out = tmp.path().join(format!("standalone-{i}"));
+        let (d, o) = (f.dir.display().to_string(), out.display().to_string());
+        ok(
+            &q(&["-q", "reconstruct", &d, "--out", &o, "--alpha-rel", "0.05"]),
+            "standalone reconstruct",
+        );
+        let want = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
+        let (shape, got) =
+            qobm_cluster::task::read_level0(&qobm_cluster::task::field_path(&s, &f.name)).unwrap();
+        assert_eq!(shape, vec![8, 256, 256]);
+        let want: Vec<f32> = want.view().iter().copied().collect();
+        assert!(
+            bits(&got) == bits(&want),
+            "{}: the store's image is not the protocol's dn.tif",
+            f.name
+        );
+    }
+    assert!(
+        !s.join("tasks")
+            .join("work")
+            .join(&p.fields[0].name)
+            .exists(),
+        "the work folder is removed once the field is in the store"
+    );
+
+    // acq and out are the task's; a protocol changed after planning is refused; a failing
+    // protocol fails its task naming the protocol and the field.
+    let e = fails(
+        &plan(
+            &m,
+            &tmp.path().join("x.zarr"),
+            &["--protocol", &ps, "--set", "out=/tmp/x"],
+        ),
+        "--set out",
+    );
+    assert!(e.contains("each task sets acq"), "{e}");
+    let bad = tmp.path().join("bad.rhai");
+    std::fs::write(&bad, "let x = 1;\n").unwrap();
+    let (bs, b) = (bad.display().to_string(), tmp.path().join("b.zarr"));
+    ok(
+        &plan(&m, &b, &["--protocol", &bs]),
+        "plan with a script that saves nothing",
+    );
+    let b_s = b.display().to_string();
+    let e = fails(
+        &q(&["cluster", "run-task", "--store", &b_s, "--task", "0"]),
+        "no dn.tif",
+    );
+    assert!(e.contains("bad.rhai") && e.contains("wrote no"), "{e}");
+    std::fs::write(&bad, "throw \"no such field\";\n").unwrap();
+    let e = fails(
+        &q(&["cluster", "run-task", "--store", &b_s, "--task", "1"]),
+        "changed",
+    );
+    assert!(e.contains("changed since the plan"), "{e}");
 }

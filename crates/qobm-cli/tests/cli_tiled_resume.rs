@@ -125,7 +125,7 @@ fn a_killed_tiled_run_resumes_to_the_same_outputs() {
     };
     assert_eq!(written + skipped, 64, "{text}");
     assert!(
-        skipped >= 1 && skipped < 64 && skipped + 1 >= n.saturating_sub(1),
+        (1..64).contains(&skipped) && skipped + 1 >= n.saturating_sub(1),
         "{skipped} tiles skipped with {n} journal lines at the kill: {text}"
     );
     eprintln!("killed with {n} journal lines; the resumed run skipped {skipped} of 64 tiles");

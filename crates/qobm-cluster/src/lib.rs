@@ -16,6 +16,7 @@
 //!                        `qobm-journal.jsonl` inside, with the chunk checksums)
 //!   tasks/task-N.jsonl   per-task state (started, field done, done, failed)
 //!   tasks/slurm-jobs     job ids `--submit` got from sbatch
+//!   tasks/work/<name>/   a protocol plan's output for a field until it is in the store
 //!   logs/task-N.out      per-task log (Slurm's --output; run-local writes the same)
 //!   qobm-task.sbatch     the job array's batch script
 //!   mosaic/              the stitched OME-Zarr image with its pyramid (`stitch`)

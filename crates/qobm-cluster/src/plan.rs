@@ -83,6 +83,22 @@ pub struct Plan {
     pub slurm: SlurmRequest,
     /// The qobm version and commit that planned it.
     pub qobm: Value,
+    /// A Rhai protocol every field is processed by instead of the built-in tiled
+    /// reconstruction (`qobm cluster plan --protocol`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub protocol: Option<ProtocolPlan>,
+}
+
+/// A protocol run on every field: `qobm run PATH --set acq=FIELD --set out=WORK --set K=V...`;
+/// its `WORK/dn.tif` becomes the field's image.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProtocolPlan {
+    /// The script (absolute).
+    pub path: PathBuf,
+    /// SHA-256 (hex) of its text when planned: a task refuses a script that changed since.
+    pub sha256: String,
+    /// Further `--set` values (`KEY=VALUE`), after `acq` and `out`.
+    pub set: Vec<String>,
 }
 
 /// What [`make_plan`] needs beyond the mosaic.
@@ -110,6 +126,8 @@ pub struct PlanRequest {
     pub time: Option<String>,
     /// `{"version": ..., "commit": ...}` of the planning binary.
     pub qobm: Value,
+    /// The protocol every field is processed by, if not the built-in reconstruction.
+    pub protocol: Option<ProtocolPlan>,
 }
 
 fn bad(path: &Path, reason: impl Into<String>) -> ClusterError {
@@ -217,7 +235,13 @@ pub fn make_plan(mosaic_dir: &Path, req: &PlanRequest) -> Result<Plan> {
         .chunks(req.fields_per_task)
         .map(<[usize]>::to_vec)
         .collect();
-    let mem_mib = tiling.tile_bytes.div_ceil(1 << 20) + MEM_BASE_MIB;
+    // A protocol holds its field whole (the steps of `qobm reconstruct` in memory).
+    let peak = if req.protocol.is_some() {
+        tiling.untiled_bytes.max(tiling.tile_bytes)
+    } else {
+        tiling.tile_bytes
+    };
+    let mem_mib = peak.div_ceil(1 << 20) + MEM_BASE_MIB;
     Ok(Plan {
         format: FORMAT.into(),
         mosaic: mosaic.dir,
@@ -235,6 +259,7 @@ pub fn make_plan(mosaic_dir: &Path, req: &PlanRequest) -> Result<Plan> {
             mem_mib,
         },
         qobm: req.qobm.clone(),
+        protocol: req.protocol.clone(),
     })
 }
 
@@ -407,6 +432,7 @@ mod tests {
                 mem_mib: 700,
             },
             qobm: Value::Null,
+            protocol: None,
         };
         let s = sbatch_script(&plan, Path::new("/data/it's.zarr"), Path::new("/opt/qobm"));
         for l in [

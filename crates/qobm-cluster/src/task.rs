@@ -127,6 +127,24 @@ pub fn run_task(
     model: Option<ModelSource<'_>>,
     job: &Job,
 ) -> Result<Vec<FieldOutcome>> {
+    let mut req = req.clone();
+    req.resume = true;
+    run_task_with(store, plan, task, job, &mut |i| {
+        reconstruct_field(store, plan, i, opts, &req, model, job)
+    })
+}
+
+/// [`run_task`] with another way of producing a field's image: `produce(i)` writes field
+/// `i`'s image ([`field_path`]), resuming what an interrupted run verified, and returns
+/// (blocks written, blocks resumed). The skipping, digests and state events are
+/// [`run_task`]'s.
+pub fn run_task_with(
+    store: &Path,
+    plan: &Plan,
+    task: usize,
+    job: &Job,
+    produce: &mut dyn FnMut(usize) -> Result<(usize, usize)>,
+) -> Result<Vec<FieldOutcome>> {
     let fields = plan.tasks.get(task).ok_or_else(|| ClusterError::Invalid {
         path: store.to_path_buf(),
         reason: format!(
@@ -151,8 +169,6 @@ pub fn run_task(
         slurm_restart_count: env("SLURM_RESTART_COUNT").and_then(|s| s.parse().ok()),
         time_unix_s: now_unix_s(),
     })?;
-    let mut req = req.clone();
-    req.resume = true;
     let mut run = || -> Result<Vec<FieldOutcome>> {
         let mut out = Vec::with_capacity(fields.len());
         for &i in fields {
@@ -182,7 +198,7 @@ pub fn run_task(
                 continue;
             }
             let t0 = Instant::now();
-            let r = reconstruct_field(store, plan, i, opts, &req, model, job)?;
+            let r = produce(i)?;
             let sha = field_digest(&image)?;
             tracing::info!(field = %f.name, tiles_written = r.0, tiles_resumed = r.1, "field done");
             state.append(&Event::FieldDone {
@@ -273,6 +289,83 @@ fn reconstruct_field(
     job.check()?;
     dn.finish()?;
     Ok((r.tiles_written, r.tiles_skipped))
+}
+
+/// Writes `dn` (a Δn TIFF of field `i`'s shape, e.g. a protocol's `dn.tif`) into field
+/// `i`'s image block by block on the plan's tile core, reading only each block's rows and
+/// columns; blocks an interrupted import verified are kept. Returns (blocks written, blocks
+/// resumed).
+pub fn import_field(
+    store: &Path,
+    plan: &Plan,
+    i: usize,
+    dn: &Path,
+    job: &Job,
+) -> Result<(usize, usize)> {
+    let f = &plan.fields[i];
+    let mut r = qobm_core::tiff::StackReader::open(dn)?;
+    let shape = r.header().shape;
+    if shape != f.shape {
+        return Err(ClusterError::Invalid {
+            path: dn.to_path_buf(),
+            reason: format!(
+                "{shape:?} voxels; field {:?} of the plan is {:?} (the protocol must keep the field's grid)",
+                f.name, f.shape
+            ),
+        });
+    }
+    let grid = Grid::new(f.shape, f.voxel_um)?;
+    let [nz, ny, nx] = f.shape;
+    let core = plan.tile_core;
+    let spec = SinkSpec {
+        path: field_path(store, &f.name),
+        grid,
+        format: OutputFormat::OmeZarr,
+        chunk_yx: [core[0].min(ny), core[1].min(nx)],
+        resume: true,
+        meta: [("quantity", "dn"), ("method", "protocol")]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect(),
+    };
+    let mut sink = create_sink(&spec)?;
+    let (mut written, mut resumed) = (0, 0);
+    for y0 in (0..ny).step_by(spec.chunk_yx[0]) {
+        for x0 in (0..nx).step_by(spec.chunk_yx[1]) {
+            job.check()?;
+            let (h, w) = (spec.chunk_yx[0].min(ny - y0), spec.chunk_yx[1].min(nx - x0));
+            if sink.has_block([0, y0, x0], [nz, h, w])? {
+                resumed += 1;
+                continue;
+            }
+            let mut block = ndarray::Array3::<f32>::zeros((nz, h, w));
+            for z in 0..nz {
+                let plane = block
+                    .index_axis_mut(ndarray::Axis(0), z)
+                    .into_slice()
+                    .ok_or_else(|| ClusterError::Invalid {
+                        path: dn.to_path_buf(),
+                        reason: "internal: a block plane is not contiguous".into(),
+                    })?;
+                r.read_region_into::<f32>(0, z, y0..y0 + h, x0..x0 + w, plane)?;
+            }
+            if let Some((k, v)) = block.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                let (z, rest) = (k / (h * w), k % (h * w));
+                return Err(ClusterError::Invalid {
+                    path: dn.to_path_buf(),
+                    reason: format!(
+                        "non-finite Δn {v} at z = {z}, y = {}, x = {}",
+                        y0 + rest / w,
+                        x0 + rest % w
+                    ),
+                });
+            }
+            sink.write_block([0, y0, x0], block.view())?;
+            written += 1;
+        }
+    }
+    sink.finish()?;
+    Ok((written, resumed))
 }
 
 /// Level 0 of the OME-Zarr image at `image`, read back with zarrs: its shape `[z, y, x]`

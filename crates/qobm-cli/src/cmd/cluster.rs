@@ -13,9 +13,12 @@ use std::time::Duration;
 
 use anyhow::{bail, Context};
 use clap::Parser;
-use qobm_cluster::plan::{create_store, make_plan, read_plan, sbatch_script, Created, PlanRequest, SBATCH};
+use qobm_cluster::plan::{
+    create_store, make_plan, read_plan, sbatch_script, Created, PlanRequest, ProtocolPlan, SBATCH,
+};
 use qobm_cluster::state::{self, TaskState};
 use qobm_recon::pipeline::ReconOptions;
+use qobm_recon::provenance::sha256_hex;
 use qobm_recon::tile::run::TileRequest;
 use qobm_script::prims::recon::{mc_model_source, recon_options};
 
@@ -88,6 +91,15 @@ struct PlanArgs {
     /// Submit the job array with sbatch and print its job id.
     #[arg(long)]
     submit: bool,
+    /// Process every field with this Rhai protocol instead of the built-in tiled
+    /// reconstruction: `qobm run FILE --set acq=FIELD --set out=WORK [--set ...]`, its
+    /// `WORK/dn.tif` then written into the field's image (the reconstruction flags after
+    /// `--` then only size the image's chunks and the memory request).
+    #[arg(long, value_name = "FILE")]
+    protocol: Option<PathBuf>,
+    /// A constant for the protocol (`KEY=VALUE`, repeatable; `acq` and `out` are the task's).
+    #[arg(long = "set", value_name = "KEY=VALUE", requires = "protocol")]
+    set: Vec<String>,
     /// `qobm reconstruct`'s flags (after `--`), e.g. `-- --method tikhonov --tile 64,64`.
     #[arg(last = true)]
     recon: Vec<String>,
@@ -274,6 +286,7 @@ fn plan(a: PlanArgs, g: &crate::Global) -> anyhow::Result<()> {
         partition: a.partition.clone(),
         time: a.time.clone(),
         qobm: serde_json::json!({"version": env!("CARGO_PKG_VERSION"), "commit": crate::GIT_COMMIT}),
+        protocol: a.protocol.as_ref().map(|f| protocol_plan(f, &a.set)).transpose()?,
     };
     let p = make_plan(&a.mosaic_dir, &request)?;
     let store = std::path::absolute(&a.out).with_context(|| format!("{}", a.out.display()))?;
@@ -322,6 +335,86 @@ fn plan(a: PlanArgs, g: &crate::Global) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The protocol of `plan --protocol FILE --set ...`: its absolute path and text digest.
+fn protocol_plan(file: &Path, set: &[String]) -> anyhow::Result<ProtocolPlan> {
+    let path = std::path::absolute(file).with_context(|| format!("{}", file.display()))?;
+    let text = std::fs::read(&path).with_context(|| format!("--protocol {}", path.display()))?;
+    for kv in set {
+        match kv.split_once('=') {
+            Some((k, _)) if k == "acq" || k == "out" => {
+                bail!("--set {kv}: each task sets acq (the field) and out (its work folder)")
+            }
+            Some((k, _)) if !k.trim().is_empty() => {}
+            _ => bail!("--set {kv:?}: expected KEY=VALUE"),
+        }
+    }
+    Ok(ProtocolPlan {
+        path,
+        sha256: sha256_hex(&text),
+        set: set.to_vec(),
+    })
+}
+
+/// Field `i` of the plan through its protocol: `qobm run` in a child process (the plan's
+/// thread count) writing `tasks/work/<field>`, unless an interrupted run left its complete
+/// `dn.tif` there; then `dn.tif` into the field's image, and the work folder removed.
+fn protocol_field(
+    store: &Path,
+    p: &qobm_cluster::plan::Plan,
+    proto: &ProtocolPlan,
+    i: usize,
+    job: &qobm_core::progress::Job,
+) -> qobm_cluster::Result<(usize, usize)> {
+    let f = &p.fields[i];
+    let work = store.join("tasks").join("work").join(&f.name);
+    let dn = work.join("dn.tif");
+    let fail = |reason: String| qobm_cluster::ClusterError::Invalid {
+        path: proto.path.clone(),
+        reason: format!("field {:?}: {reason}", f.name),
+    };
+    if !dn.is_file() {
+        let exe = std::env::current_exe().map_err(|e| fail(format!("the qobm binary: {e}")))?;
+        let mut cmd = Command::new(exe);
+        cmd.arg("-q")
+            .arg("run")
+            .arg(&proto.path)
+            .arg("--set")
+            .arg(format!("acq={}", f.dir.display()))
+            .arg("--set")
+            .arg(format!("out={}", work.display()));
+        for kv in &proto.set {
+            cmd.arg("--set").arg(kv);
+        }
+        let o = cmd
+            .env("RAYON_NUM_THREADS", p.threads.to_string())
+            .stdin(Stdio::null())
+            .output()
+            .map_err(|e| fail(format!("starting qobm run: {e}")))?;
+        if !o.status.success() {
+            let err = String::from_utf8_lossy(&o.stderr);
+            let last: Vec<&str> = err.lines().rev().take(3).collect();
+            let last: Vec<&str> = last.into_iter().rev().collect();
+            return Err(fail(format!(
+                "the protocol failed ({}): {}",
+                o.status,
+                last.join(" | ")
+            )));
+        }
+        if !dn.is_file() {
+            return Err(fail(format!(
+                "the protocol ran but wrote no {} (it must save Δn as dn.tif in `out`)",
+                dn.display()
+            )));
+        }
+    }
+    job.check()?;
+    let r = qobm_cluster::task::import_field(store, p, i, &dn, job)?;
+    if let Err(e) = std::fs::remove_dir_all(&work) {
+        tracing::warn!(dir = %work.display(), "removing the protocol's work folder: {e}");
+    }
+    Ok(r)
+}
+
 fn run_task(a: RunTaskArgs, g: &crate::Global) -> anyhow::Result<()> {
     let task = match a.task {
         Some(t) => t,
@@ -345,8 +438,24 @@ fn run_task(a: RunTaskArgs, g: &crate::Global) -> anyhow::Result<()> {
         .num_threads(p.threads)
         .build()
         .context("starting the task's threads")?;
-    let out = pool.install(|| {
-        qobm_cluster::task::run_task(&a.store, &p, task, &opts, &req, Some(&mc_model_source), &g.job)
+    if let Some(proto) = &p.protocol {
+        let text = std::fs::read(&proto.path)
+            .with_context(|| format!("the plan's protocol {}", proto.path.display()))?;
+        if sha256_hex(&text) != proto.sha256 {
+            bail!(
+                "{}: the protocol changed since the plan was made (SHA-256 {} planned): plan again into a new store",
+                proto.path.display(),
+                proto.sha256
+            );
+        }
+    }
+    let out = pool.install(|| match &p.protocol {
+        None => {
+            qobm_cluster::task::run_task(&a.store, &p, task, &opts, &req, Some(&mc_model_source), &g.job)
+        }
+        Some(proto) => qobm_cluster::task::run_task_with(&a.store, &p, task, &g.job, &mut |i| {
+            protocol_field(&a.store, &p, proto, i, &g.job)
+        }),
     })
     .with_context(|| format!("task {task} of {}", a.store.display()))?;
     if !g.quiet {
