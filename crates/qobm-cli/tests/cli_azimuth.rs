@@ -15,7 +15,12 @@ use qobm_sim::simulate::{named_scene_scaled, simulate, write_acquisition, Model,
 
 /// A simulated weak bead under LEDs at 30/120/210/300° whose manifest says 10/100/190/280°.
 fn rotated_acquisition(dir: &std::path::Path) -> qobm_sim::simulate::SimResult {
-    let sc = named_scene_scaled("weak-bead", 0.5).unwrap();
+    rotated_acquisition_scaled(dir, 0.5)
+}
+
+/// [`rotated_acquisition`] of the weak bead scaled by `scale`.
+fn rotated_acquisition_scaled(dir: &std::path::Path, scale: f64) -> qobm_sim::simulate::SimResult {
+    let sc = named_scene_scaled("weak-bead", scale).unwrap();
     let o = SimOptions {
         model: Model::Born,
         azimuths_deg: vec![30.0, 120.0, 210.0, 300.0],
@@ -92,6 +97,72 @@ fn reconstruct_warns_about_a_wrong_manifest_and_estimate_fixes_it() {
     }
     eprintln!(
         "projected path error: manifest {:.1} %, estimate {:.1} %",
+        100.0 * path_err[0],
+        100.0 * path_err[1]
+    );
+    assert!(
+        path_err[1] < 0.1 && path_err[1] < 0.3 * path_err[0],
+        "{path_err:?}"
+    );
+}
+
+#[test]
+fn a_tiled_run_estimates_the_azimuths_on_its_probe_and_uses_them() {
+    let tmp = tempfile::tempdir().unwrap();
+    let acq = tmp.path().join("acq");
+    let r = rotated_acquisition_scaled(&acq, 1.0);
+    let g = *r.truth.grid();
+    assert!(
+        g.shape()[1] > 64,
+        "the field is wider than one tile: {:?}",
+        g.shape()
+    );
+    let bead = Bead {
+        center_um: qobm_sim::phantom::center_of(&g),
+        radius_um: 1.5,
+        dn: 0.01,
+    };
+    let want = projected_opl(r.truth.view(), &g, &bead);
+    let mut path_err = Vec::new();
+    for mode in ["manifest", "estimate"] {
+        let out = tmp.path().join(mode);
+        let o = qobm(&[
+            "reconstruct",
+            &acq.display().to_string(),
+            "--out",
+            &out.display().to_string(),
+            "--tile",
+            "64,64",
+            "--azimuth",
+            mode,
+        ]);
+        assert_eq!(code(&o), 0, "{mode}: {}", stderr(&o));
+        assert!(stdout(&o).contains("tiled:"), "{mode}: {}", stdout(&o));
+        let p = provenance(&out);
+        assert!(
+            p["warnings"].to_string().contains("manifest azimuth"),
+            "{mode}: the tiled run warns too: {}",
+            p["warnings"]
+        );
+        let az = p["azimuths"]
+            .as_array()
+            .expect("azimuths in the tiled provenance");
+        assert_eq!(az.len(), 2);
+        for a in az {
+            let (m, e, s, u) = (
+                a["manifest_deg"].as_f64().unwrap(),
+                a["estimate_deg"].as_f64().unwrap(),
+                a["sigma_deg"].as_f64().unwrap(),
+                a["used_deg"].as_f64().unwrap(),
+            );
+            assert!(wrap_deg(e - (m + 20.0)).abs() <= 3.0 * s, "{a}");
+            assert_eq!(u, if mode == "estimate" { e } else { m }, "{a}");
+        }
+        let dn = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
+        path_err.push((projected_opl(dn.view(), &g, &bead) - want).abs() / want);
+    }
+    eprintln!(
+        "tiled: projected path error: manifest {:.1} %, estimate {:.1} %",
         100.0 * path_err[0],
         100.0 * path_err[1]
     );

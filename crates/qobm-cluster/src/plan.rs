@@ -50,7 +50,9 @@ pub struct SlurmRequest {
     pub time: Option<String>,
     /// `--cpus-per-task` (= the plan's threads).
     pub cpus_per_task: usize,
-    /// `--mem` (MiB): the memory model's peak of one tile plus [`MEM_BASE_MIB`].
+    /// `--mem` (MiB): the per-task budget the tiles are sized to fit (`--max-memory`,
+    /// pinned at planning; for a protocol at least the memory model's untiled peak) plus
+    /// [`MEM_BASE_MIB`].
     pub mem_mib: u64,
 }
 
@@ -235,11 +237,13 @@ pub fn make_plan(mosaic_dir: &Path, req: &PlanRequest) -> Result<Plan> {
         .chunks(req.fields_per_task)
         .map(<[usize]>::to_vec)
         .collect();
-    // A protocol holds its field whole (the steps of `qobm reconstruct` in memory).
+    // A task's tiles are sized on its own field's probe (the overlap is measured on the
+    // data, so it is not known here) to fit the budget: the budget bounds its peak. A
+    // protocol holds its field whole (the steps of `qobm reconstruct` in memory).
     let peak = if req.protocol.is_some() {
-        tiling.untiled_bytes.max(tiling.tile_bytes)
+        req.budget.max(tiling.untiled_bytes)
     } else {
-        tiling.tile_bytes
+        req.budget
     };
     let mem_mib = peak.div_ceil(1 << 20) + MEM_BASE_MIB;
     Ok(Plan {

@@ -456,11 +456,25 @@ pub fn manifest_azimuths(acq: &Acquisition) -> Result<Vec<PairAzimuth>> {
         .collect())
 }
 
+/// Each pair's manifest, estimated and used azimuth as the provenance records them.
+pub(crate) fn azimuths_json(azimuths: &[PairAzimuth]) -> serde_json::Value {
+    serde_json::json!(azimuths
+        .iter()
+        .map(|p| serde_json::json!({
+            "leds": [p.leds.0, p.leds.1],
+            "manifest_deg": p.manifest_deg,
+            "estimate_deg": p.estimate.as_ref().map(|e| e.azimuth_deg),
+            "sigma_deg": p.estimate.as_ref().map(|e| e.sigma_deg),
+            "used_deg": p.used_deg,
+        }))
+        .collect::<Vec<_>>())
+}
+
 /// Estimates one pair's azimuth, compares it with the manifest's and picks the one
 /// `opts.azimuth` asks for; returns it with the warnings. A failed estimate is a warning
 /// with the manifest's azimuth, or the error itself when the estimate was asked for.
 #[allow(clippy::too_many_arguments)]
-fn pair_azimuth(
+pub(crate) fn pair_azimuth(
     a: &Volume<f32>,
     b: &Volume<f32>,
     d: &Volume<f32>,
@@ -615,20 +629,7 @@ pub fn write_outputs(
         serde_json::json!({"shape_zyx": rec.dn.shape(), "voxel_um_zyx": rec.dn.grid().voxel_um()}),
     );
     prov.extra("warnings", serde_json::json!(rec.warnings));
-    prov.extra(
-        "azimuths",
-        serde_json::json!(rec
-            .azimuths
-            .iter()
-            .map(|p| serde_json::json!({
-                "leds": [p.leds.0, p.leds.1],
-                "manifest_deg": p.manifest_deg,
-                "estimate_deg": p.estimate.as_ref().map(|e| e.azimuth_deg),
-                "sigma_deg": p.estimate.as_ref().map(|e| e.sigma_deg),
-                "used_deg": p.used_deg,
-            }))
-            .collect::<Vec<_>>()),
-    );
+    prov.extra("azimuths", azimuths_json(&rec.azimuths));
     prov.extra(
         "profiles",
         serde_json::json!({

@@ -11,7 +11,15 @@ use qobm_cluster::state::Event;
 /// The reconstruction flags of every plan in the tests: 64 × 64 cores, 16 tiles a field.
 /// α is fixed relative to the OTF's peak: on these 8-plane, one-pair fields GCV picks so small
 /// an α that Δn is noise (std 1.5) and neighbouring fields share no structure to register.
-pub const RECON: [&str; 4] = ["--tile", "64,64", "--alpha-rel", "0.05"];
+/// The budget (each task's Slurm `--mem`) is small so the one-node cluster runs every task at once.
+pub const RECON: [&str; 6] = [
+    "--tile",
+    "64,64",
+    "--alpha-rel",
+    "0.05",
+    "--max-memory",
+    "1G",
+];
 /// Tiles per field with [`RECON`] on a 256 × 256 field.
 pub const TILES: usize = 16;
 

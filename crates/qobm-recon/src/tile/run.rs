@@ -13,7 +13,10 @@ use ndarray::{s, Array2, Array3, ArrayView3};
 
 use super::stats::StreamStats;
 use super::{plan_tiling, SeamMeter, TileLayout, TilingPlan};
-use crate::pipeline::{acquisition_source, opposed_pairs, Method, ModelSource, ReconOptions};
+use crate::pipeline::{
+    acquisition_source, manifest_azimuths, opposed_pairs, pair_azimuth, Method, ModelSource,
+    PairAzimuth, ReconOptions,
+};
 use crate::tikhonov::{Alpha, TikhonovPlan};
 use crate::tv::{tv, Constraint, TvOptions};
 use crate::{
@@ -81,6 +84,10 @@ pub struct Tiled<'a> {
     alpha: (f64, f64),
     otf_seconds: f64,
     radii: (f64, f64),
+    /// Each pair's manifest, estimated (on the probe region) and used azimuth.
+    azimuths: Vec<PairAzimuth>,
+    /// Warnings of the azimuth estimates.
+    az_warnings: Vec<String>,
 }
 
 impl std::fmt::Debug for Tiled<'_> {
@@ -224,20 +231,14 @@ impl<'a> Tiled<'a> {
             alpha: (0.0, 0.0),
             otf_seconds: 0.0,
             radii: (0.0, 0.0),
+            azimuths: manifest_azimuths(acq)?,
+            az_warnings: Vec::new(),
         };
         let (alpha, radius, probe) = me.probe(req, model, job)?;
         let overlap = req.overlap.unwrap_or(radius.ceil() as usize);
         let plan = plan_for(req.core, overlap, radius)?;
         if !plan.layout.is_tiled() {
             return Ok(None);
-        }
-        if opts.azimuth == crate::pipeline::AzimuthSource::Estimate {
-            // The estimate needs each pair's whole difference stack, which a tiled run never holds.
-            return Err(ReconError::invalid(
-                "azimuth",
-                "estimate",
-                "a tiled reconstruction builds its OTFs from the manifest's azimuths; estimate them on a crop first (estimate_azimuth) and write them into the manifest",
-            ));
         }
         let l = &plan.layout;
         let ov = l.overlap()[0].max(l.overlap()[1]);
@@ -287,11 +288,7 @@ impl<'a> Tiled<'a> {
         job: &Job,
     ) -> Result<Solver> {
         let (acq, opts, tg, src) = (self.acq, self.opts, grid, src);
-        let az: Vec<f64> = self
-            .pairs
-            .iter()
-            .map(|&(i, _)| acq.leds[i].azimuth_deg)
-            .collect();
+        let az: Vec<f64> = self.azimuths.iter().map(|p| p.used_deg).collect();
         Ok(match opts.method {
             Method::Stack2d => {
                 let otf = az
@@ -448,6 +445,52 @@ impl<'a> Tiled<'a> {
         Ok((out, masked))
     }
 
+    /// Estimates every pair's azimuth on field rows × cols (the probe region) as the untiled
+    /// pipeline does on the whole field, and keeps the one `opts.azimuth` asks for (the
+    /// manifest's unless `estimate`), warning beyond [`crate::azimuth::AZIMUTH_WARN_DEG`].
+    fn estimate_azimuths(
+        &mut self,
+        rows: Range<usize>,
+        cols: Range<usize>,
+        job: &Job,
+    ) -> Result<()> {
+        let flat = self.flat_region(&rows, &cols)?;
+        let mut azimuths = Vec::with_capacity(self.pairs.len());
+        let mut warnings = Vec::new();
+        for k in 0..self.pairs.len() {
+            job.check()?;
+            let (i, j) = self.pairs[k];
+            let a = self.read_region(i, &rows, &cols)?;
+            let b = self.read_region(j, &rows, &cols)?;
+            let so = SubtractOptions {
+                flat: flat.clone(),
+                ..Default::default()
+            };
+            let d = subtract(&a, &b, &so)?;
+            let leds = (self.acq.leds[i].name.clone(), self.acq.leds[j].name.clone());
+            let (pa, w) = pair_azimuth(
+                &a,
+                &b,
+                &d,
+                self.acq.leds[i].azimuth_deg,
+                leds,
+                &self.acq.optics,
+                self.opts,
+                job,
+            )?;
+            azimuths.push(pa);
+            warnings.extend(w);
+        }
+        self.azimuths = azimuths;
+        self.az_warnings = warnings;
+        Ok(())
+    }
+
+    /// Each pair's manifest, estimated (on the probe region) and used azimuth.
+    pub fn azimuths(&self) -> &[PairAzimuth] {
+        &self.azimuths
+    }
+
     /// α and the estimator's reach (voxels) measured on the field's central region (at most
     /// [`PROBE_MAX`] a side, and what fits the budget), solved as the untiled pipeline would
     /// solve a field of that size. Returns (α, α relative), the radius and the probe shape.
@@ -474,6 +517,7 @@ impl<'a> Tiled<'a> {
         let shape = [nz, ny.min(side), nx.min(side)];
         let (y0, x0) = ((ny - shape[1]) / 2, (nx - shape[2]) / 2);
         let pg = Grid::new(shape, v)?;
+        self.estimate_azimuths(y0..y0 + shape[1], x0..x0 + shape[2], job)?;
         let (src, _) = tile_source(self.acq, &self.field, &pg, model, job)?;
         let solver = self.build_solver(&pg, &src, None, job)?;
         job.check()?;
@@ -706,6 +750,7 @@ impl<'a> Tiled<'a> {
                 "{masked} pixels with a + b <= 0 masked (counted per tile read: overlap pixels once per tile reading them)"
             ));
         }
+        warnings.extend(self.az_warnings.iter().cloned());
         Ok(TiledResult {
             alpha: self.alpha,
             iterations,
@@ -765,7 +810,7 @@ pub fn reconstruct_in_memory(
         timings: r.timings,
         source: r.source,
         optics: acq.optics,
-        azimuths: crate::pipeline::manifest_azimuths(acq)?,
+        azimuths: t.azimuths().to_vec(),
     }))
 }
 
@@ -901,6 +946,7 @@ pub fn reconstruct_to_dir(
         serde_json::json!({"shape_zyx": grid.shape(), "voxel_um_zyx": grid.voxel_um()}),
     );
     prov.extra("warnings", serde_json::json!(r.warnings));
+    prov.extra("azimuths", crate::pipeline::azimuths_json(t.azimuths()));
     let pp = out.dir.join("provenance.json");
     prov.write(&pp)?;
     files.push(pp);
