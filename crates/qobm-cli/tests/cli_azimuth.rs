@@ -47,6 +47,25 @@ fn provenance(out: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(out.join("provenance.json")).unwrap()).unwrap()
 }
 
+/// Each pair's estimate in the provenance is within 3σ of the truth (the manifest's + 20°),
+/// and the azimuth used is the estimate with `--azimuth estimate`, else the manifest's.
+fn check_azimuths(p: &serde_json::Value, mode: &str) {
+    let az = p["azimuths"]
+        .as_array()
+        .expect("azimuths in the provenance");
+    assert_eq!(az.len(), 2);
+    for a in az {
+        let (m, e, s, u) = (
+            a["manifest_deg"].as_f64().unwrap(),
+            a["estimate_deg"].as_f64().unwrap(),
+            a["sigma_deg"].as_f64().unwrap(),
+            a["used_deg"].as_f64().unwrap(),
+        );
+        assert!(wrap_deg(e - (m + 20.0)).abs() <= 3.0 * s, "{a}");
+        assert_eq!(u, if mode == "estimate" { e } else { m }, "{a}");
+    }
+}
+
 #[test]
 fn reconstruct_warns_about_a_wrong_manifest_and_estimate_fixes_it() {
     let tmp = tempfile::tempdir().unwrap();
@@ -79,18 +98,7 @@ fn reconstruct_warns_about_a_wrong_manifest_and_estimate_fixes_it() {
                 && warnings.contains(&format!("> {AZIMUTH_WARN_DEG}°")),
             "{mode}: {warnings}"
         );
-        let az = p["azimuths"].as_array().expect("azimuths in provenance");
-        assert_eq!(az.len(), 2);
-        for a in az {
-            let (m, e, s, u) = (
-                a["manifest_deg"].as_f64().unwrap(),
-                a["estimate_deg"].as_f64().unwrap(),
-                a["sigma_deg"].as_f64().unwrap(),
-                a["used_deg"].as_f64().unwrap(),
-            );
-            assert!(wrap_deg(e - (m + 20.0)).abs() <= 3.0 * s, "{a}");
-            assert_eq!(u, if mode == "estimate" { e } else { m }, "{a}");
-        }
+        check_azimuths(&p, mode);
         assert_eq!(p["parameters"]["azimuth"], mode, "{}", p["parameters"]);
         let dn = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
         path_err.push((projected_opl(dn.view(), &g, &bead) - want).abs() / want);
@@ -144,20 +152,7 @@ fn a_tiled_run_estimates_the_azimuths_on_its_probe_and_uses_them() {
             "{mode}: the tiled run warns too: {}",
             p["warnings"]
         );
-        let az = p["azimuths"]
-            .as_array()
-            .expect("azimuths in the tiled provenance");
-        assert_eq!(az.len(), 2);
-        for a in az {
-            let (m, e, s, u) = (
-                a["manifest_deg"].as_f64().unwrap(),
-                a["estimate_deg"].as_f64().unwrap(),
-                a["sigma_deg"].as_f64().unwrap(),
-                a["used_deg"].as_f64().unwrap(),
-            );
-            assert!(wrap_deg(e - (m + 20.0)).abs() <= 3.0 * s, "{a}");
-            assert_eq!(u, if mode == "estimate" { e } else { m }, "{a}");
-        }
+        check_azimuths(&p, mode);
         let dn = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
         path_err.push((projected_opl(dn.view(), &g, &bead) - want).abs() / want);
     }

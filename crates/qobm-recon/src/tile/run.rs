@@ -424,14 +424,7 @@ impl<'a> Tiled<'a> {
         let mut out = Vec::with_capacity(self.pairs.len());
         let mut masked = 0;
         for k in 0..self.pairs.len() {
-            let (i, j) = self.pairs[k];
-            let a = self.read_region(i, &rows, &cols)?;
-            let b = self.read_region(j, &rows, &cols)?;
-            let so = SubtractOptions {
-                flat: flat.clone(),
-                ..Default::default()
-            };
-            let d = subtract(&a, &b, &so)?;
+            let (_, _, d) = self.pair_region(k, &rows, &cols, &flat)?;
             masked += d
                 .meta()
                 .get("masked_pixels")
@@ -445,28 +438,43 @@ impl<'a> Tiled<'a> {
         Ok((out, masked))
     }
 
+    /// Pair `k`'s stacks over field rows × cols and their normalised difference.
+    fn pair_region(
+        &mut self,
+        k: usize,
+        rows: &Range<usize>,
+        cols: &Range<usize>,
+        flat: &Option<Volume<f32>>,
+    ) -> Result<(Volume<f32>, Volume<f32>, Volume<f32>)> {
+        let (i, j) = self.pairs[k];
+        let a = self.read_region(i, rows, cols)?;
+        let b = self.read_region(j, rows, cols)?;
+        let so = SubtractOptions {
+            flat: flat.clone(),
+            ..Default::default()
+        };
+        let d = subtract(&a, &b, &so)?;
+        Ok((a, b, d))
+    }
+
     /// Estimates every pair's azimuth on field rows × cols (the probe region) as the untiled
     /// pipeline does on the whole field, and keeps the one `opts.azimuth` asks for (the
     /// manifest's unless `estimate`), warning beyond [`crate::azimuth::AZIMUTH_WARN_DEG`].
+    /// Returns the pairs' differences over the region, for the probe's solve.
     fn estimate_azimuths(
         &mut self,
         rows: Range<usize>,
         cols: Range<usize>,
         job: &Job,
-    ) -> Result<()> {
+    ) -> Result<Vec<Array3<f32>>> {
         let flat = self.flat_region(&rows, &cols)?;
         let mut azimuths = Vec::with_capacity(self.pairs.len());
         let mut warnings = Vec::new();
+        let mut diffs = Vec::with_capacity(self.pairs.len());
         for k in 0..self.pairs.len() {
             job.check()?;
             let (i, j) = self.pairs[k];
-            let a = self.read_region(i, &rows, &cols)?;
-            let b = self.read_region(j, &rows, &cols)?;
-            let so = SubtractOptions {
-                flat: flat.clone(),
-                ..Default::default()
-            };
-            let d = subtract(&a, &b, &so)?;
+            let (a, b, d) = self.pair_region(k, &rows, &cols, &flat)?;
             let leds = (self.acq.leds[i].name.clone(), self.acq.leds[j].name.clone());
             let (pa, w) = pair_azimuth(
                 &a,
@@ -480,10 +488,11 @@ impl<'a> Tiled<'a> {
             )?;
             azimuths.push(pa);
             warnings.extend(w);
+            diffs.push(d.into_array());
         }
         self.azimuths = azimuths;
         self.az_warnings = warnings;
-        Ok(())
+        Ok(diffs)
     }
 
     /// Each pair's manifest, estimated (on the probe region) and used azimuth.
@@ -517,12 +526,11 @@ impl<'a> Tiled<'a> {
         let shape = [nz, ny.min(side), nx.min(side)];
         let (y0, x0) = ((ny - shape[1]) / 2, (nx - shape[2]) / 2);
         let pg = Grid::new(shape, v)?;
-        self.estimate_azimuths(y0..y0 + shape[1], x0..x0 + shape[2], job)?;
+        // One read of the probe region serves the azimuth estimates and the probe's solve.
+        let d = self.estimate_azimuths(y0..y0 + shape[1], x0..x0 + shape[2], job)?;
         let (src, _) = tile_source(self.acq, &self.field, &pg, model, job)?;
         let solver = self.build_solver(&pg, &src, None, job)?;
         job.check()?;
-        let (d, _) =
-            self.region_differences(y0..y0 + shape[1], x0..x0 + shape[2], shape, [0, 0])?;
         let views: Vec<ArrayView3<f32>> = d.iter().map(|a| a.view()).collect();
         let quiet = Job::silent();
         let vyx = [v[1], v[2]];
