@@ -166,6 +166,14 @@ fn pair_otf(
 /// Largest side (voxels) of the central probe region α and the overlap are measured on.
 pub const PROBE_MAX: usize = 1024;
 
+/// Logs (tracing, info) the seconds one sub-stage of the "otf" stage took since `t`, and
+/// returns them.
+fn stage_done(stage: &str, t: Instant) -> f64 {
+    let seconds = t.elapsed().as_secs_f64();
+    tracing::info!(stage, seconds, "tiled otf stage: sub-stage done");
+    seconds
+}
+
 impl<'a> Tiled<'a> {
     /// Plans the tiling of the acquisition `acq` for `opts` and `req`. Returns `None` when the
     /// untiled solve fits the budget and no core is forced (the caller runs the untiled
@@ -265,31 +273,37 @@ impl<'a> Tiled<'a> {
             "tiled reconstruction"
         );
         let tg = Grid::new(l.tile_shape(), acq.voxel_um)?;
+        let t = Instant::now();
         let (src, source) = tile_source(acq, &me.field, &tg, model, job)?;
+        stage_done("tile source", t);
         // Tikhonov is linear: padding by the overlap removes the tile's own wrap-around.
         // TV solves on the padded grid too (the zeros join its gradient penalty), so it keeps
         // the untiled solve's PSF padding, as tiles matched it better so.
         let pad = (opts.method == Method::Tikhonov).then_some(pad_xy);
-        let solver = me.build_solver(&tg, &src, pad, job)?;
+        let solver = me.build_solver(&tg, &src, pad, "tile", job)?;
         me.plan = plan;
         me.solver = solver;
         me.source = source;
         me.alpha = alpha;
-        me.otf_seconds = t0.elapsed().as_secs_f64();
+        me.otf_seconds = stage_done("otf (total)", t0);
         Ok(Some(me))
     }
 
-    /// The OTFs of every pair on `grid` from `src`, as the method's solver.
+    /// The OTFs of every pair on `grid` from `src`, as the method's solver; `what` names the
+    /// grid ("probe", "tile") in the sub-stage timings it logs.
     fn build_solver(
         &self,
         grid: &Grid,
         src: &Source,
         pad_xy: Option<usize>,
+        what: &str,
         job: &Job,
     ) -> Result<Solver> {
+        let t = Instant::now();
+        let mut otf_s = 0.0;
         let (acq, opts, tg, src) = (self.acq, self.opts, grid, src);
         let az: Vec<f64> = self.azimuths.iter().map(|p| p.used_deg).collect();
-        Ok(match opts.method {
+        let solver = match opts.method {
             Method::Stack2d => {
                 let otf = az
                     .iter()
@@ -313,6 +327,7 @@ impl<'a> Tiled<'a> {
                 tg.shape(),
                 opts.pad,
                 |k| {
+                    let t0 = Instant::now();
                     let t = pair_otf(
                         tg,
                         &acq.optics,
@@ -323,10 +338,23 @@ impl<'a> Tiled<'a> {
                         opts,
                         job,
                     )?;
+                    otf_s += t0.elapsed().as_secs_f64();
                     Ok(ndarray::CowArray::from(t.data))
                 },
             )?),
-        })
+        };
+        let total = t.elapsed().as_secs_f64();
+        tracing::info!(
+            stage = format!("{what} OTFs"),
+            seconds = otf_s,
+            "tiled otf stage: sub-stage done"
+        );
+        tracing::info!(
+            stage = format!("{what} plan (half spectra, sum |T|^2)"),
+            seconds = total - otf_s,
+            "tiled otf stage: sub-stage done"
+        );
+        Ok(solver)
     }
 
     /// The tiling chosen.
@@ -471,10 +499,14 @@ impl<'a> Tiled<'a> {
         let mut azimuths = Vec::with_capacity(self.pairs.len());
         let mut warnings = Vec::new();
         let mut diffs = Vec::with_capacity(self.pairs.len());
+        let (mut read_s, mut est_s) = (0.0, 0.0);
         for k in 0..self.pairs.len() {
             job.check()?;
             let (i, j) = self.pairs[k];
+            let t = Instant::now();
             let (a, b, d) = self.pair_region(k, &rows, &cols, &flat)?;
+            read_s += t.elapsed().as_secs_f64();
+            let t = Instant::now();
             let leds = (self.acq.leds[i].name.clone(), self.acq.leds[j].name.clone());
             let (pa, w) = pair_azimuth(
                 &a,
@@ -486,10 +518,21 @@ impl<'a> Tiled<'a> {
                 self.opts,
                 job,
             )?;
+            est_s += t.elapsed().as_secs_f64();
             azimuths.push(pa);
             warnings.extend(w);
             diffs.push(d.into_array());
         }
+        tracing::info!(
+            stage = "probe read + subtract",
+            seconds = read_s,
+            "tiled otf stage: sub-stage done"
+        );
+        tracing::info!(
+            stage = "azimuth estimates",
+            seconds = est_s,
+            "tiled otf stage: sub-stage done"
+        );
         self.azimuths = azimuths;
         self.az_warnings = warnings;
         Ok(diffs)
@@ -528,17 +571,24 @@ impl<'a> Tiled<'a> {
         let pg = Grid::new(shape, v)?;
         // One read of the probe region serves the azimuth estimates and the probe's solve.
         let d = self.estimate_azimuths(y0..y0 + shape[1], x0..x0 + shape[2], job)?;
+        let t = Instant::now();
         let (src, _) = tile_source(self.acq, &self.field, &pg, model, job)?;
-        let solver = self.build_solver(&pg, &src, None, job)?;
+        stage_done("probe source", t);
+        let solver = self.build_solver(&pg, &src, None, "probe", job)?;
         job.check()?;
         let views: Vec<ArrayView3<f32>> = d.iter().map(|a| a.view()).collect();
         let quiet = Job::silent();
         let vyx = [v[1], v[2]];
         let (plan, alpha, tail) = match solver {
             Solver::Plan(plan) => {
+                let t = Instant::now();
                 let sp = plan.spectra(&views, &quiet)?;
+                stage_done("probe spectra", t);
+                let t = Instant::now();
                 let c = plan.choose_alpha(&sp, self.opts.alpha)?;
+                stage_done("probe alpha", t);
                 drop(sp);
+                let t = Instant::now();
                 let tail = match req.overlap {
                     Some(_) => None,
                     None => Some(super::kernel_tail_radius_px(
@@ -549,6 +599,7 @@ impl<'a> Tiled<'a> {
                         req.tolerance,
                     )?),
                 };
+                stage_done("probe tail radius", t);
                 (plan, (c.alpha, c.alpha_rel), tail)
             }
             Solver::Stack2d { otf, slice_um } => {
@@ -592,7 +643,9 @@ impl<'a> Tiled<'a> {
             (Some(o), _) => o as f64,
             (None, None) => 0.0,
             (None, Some((r, bound))) => {
+                let t = Instant::now();
                 let re = super::kernel_radius_px(&plan, alpha.0, vyx, req.tolerance);
+                stage_done("probe energy radius", t);
                 let reach = plan.pad_shape()[1].min(plan.pad_shape()[2]) as f64 / 3.0;
                 tracing::info!(
                     tail_radius_px = r,
