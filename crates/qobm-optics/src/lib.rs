@@ -35,11 +35,15 @@ mod otf;
 mod pupil;
 mod source;
 
-pub use cache::{otf3d_cached, OtfCache, OTF_CODE_VERSION};
+pub use cache::{
+    otf3d_cached, otf3d_half_cached, OtfCache, DEFAULT_MAX_ENTRY_BYTES, DEFAULT_MAX_TOTAL_BYTES,
+    ENV_MAX_ENTRY, ENV_MAX_TOTAL, OTF_CODE_VERSION,
+};
 pub use error::{OpticsError, Result};
 pub use focal::{focal_shift, FocalShift};
 pub use otf::{
-    depth_of_field_um, otf2d, otf2d_born, otf3d, padded_shape, Method, Otf, OtfOptions, Target,
+    depth_of_field_um, otf2d, otf2d_born, otf3d, otf3d_half, padded_shape, HalfOtf, Method, Otf,
+    OtfOptions, Target,
 };
 pub use pupil::Pupil;
 pub use source::{pair, Illumination, LobeShape, Source, SourcePoint, DEFAULT_LOBE};

@@ -393,13 +393,96 @@ pub fn otf3d(
     opts: &OtfOptions,
     job: &Job,
 ) -> Result<Otf> {
+    let (data, head) = otf3d_columns(grid, optics, illum, opts, None, job)?;
+    Ok(head.with_data(data))
+}
+
+/// The half spectrum of a 3D OTF: T on the columns `q_x` index `0..px/2 + 1` of the padded
+/// grid (the rest follows by Hermitian symmetry, T(−q) = conj T(q)), as real-to-complex
+/// transforms use it.
+#[derive(Debug, Clone)]
+pub struct HalfOtf {
+    /// T(q_z, q_y, q_x) for q_x index `..px/2 + 1`, FFT order, shape `[pz, py, px/2 + 1]`.
+    pub data: Array3<C32>,
+    /// The padded (full) shape `[pz, py, px]`.
+    pub pad: [usize; 3],
+    /// The rest of the OTF's description; its `data` is empty (shape `[0, 0, 0]`).
+    pub head: Otf,
+}
+
+impl HalfOtf {
+    /// The half spectrum of a full OTF (a copy of its columns `..px/2 + 1`).
+    pub fn from_full(otf: &Otf) -> HalfOtf {
+        let ph = otf.pad[2] / 2 + 1;
+        HalfOtf {
+            data: otf
+                .data
+                .slice(ndarray::s![.., .., ..ph])
+                .as_standard_layout()
+                .into_owned(),
+            pad: otf.pad,
+            head: otf.head(),
+        }
+    }
+}
+
+/// As [`otf3d`], but builds only the half spectrum ([`HalfOtf`]): bit for bit the columns
+/// `..px/2 + 1` of [`otf3d`]'s result, while the full padded OTF (8 bytes per padded voxel)
+/// is never allocated and only the support columns inside the half are transformed along
+/// z. Allocates the half spectrum plus O(Nz · support / 2).
+pub fn otf3d_half(
+    grid: &Grid,
+    optics: &Optics,
+    illum: &Illumination,
+    opts: &OtfOptions,
+    job: &Job,
+) -> Result<HalfOtf> {
+    let pad = padded_shape(grid, optics, opts);
+    let (data, head) = otf3d_columns(grid, optics, illum, opts, Some(pad[2] / 2 + 1), job)?;
+    Ok(HalfOtf { data, pad, head })
+}
+
+impl Otf {
+    /// This OTF's description with empty data.
+    fn head(&self) -> Otf {
+        Otf {
+            grid: self.grid.clone(),
+            data: Array3::zeros((0, 0, 0)),
+            target: self.target,
+            pad: self.pad,
+            input_shape: self.input_shape,
+            method: self.method,
+            pair: self.pair,
+            i0: self.i0,
+        }
+    }
+
+    fn with_data(self, data: Array3<C32>) -> Otf {
+        Otf { data, ..self }
+    }
+}
+
+/// [`otf3d`] on the q_x columns `..width` of the padded grid (`None`: all): the support is
+/// restricted to those columns before anything is evaluated, and every kept value is
+/// computed with the same operations in the same order as for the full grid. Returns the
+/// data and the OTF's description (empty data).
+fn otf3d_columns(
+    grid: &Grid,
+    optics: &Optics,
+    illum: &Illumination,
+    opts: &OtfOptions,
+    width: Option<usize>,
+    job: &Job,
+) -> Result<(Array3<C32>, Otf)> {
     check_sources(grid, illum);
     let pad = padded_shape(grid, optics, opts);
     let pgrid = grid.with_shape(pad)?;
-    let lat = Lattice::new(&pgrid, optics);
+    let mut lat = Lattice::new(&pgrid, optics);
     let (src, i0) = source_on_lattice(&lat, illum, &pgrid)?;
     let pair = matches!(illum, Illumination::Pair(..));
-    let mut data = Array3::<C32>::zeros((pad[0], pad[1], pad[2]));
+    let nxw = width.unwrap_or(pad[2]).min(pad[2]);
+    lat.support.retain(|s| s.ix < nxw);
+    let mut data = Array3::<C32>::zeros((pad[0], pad[1], nxw));
     if i0 <= 0.0 {
         tracing::warn!(
             "otf3d: no source weight inside the pupil (NA {}): the OTF is zero",
@@ -418,16 +501,17 @@ pub fn otf3d(
             Method::Reference => reference(&lat, &src, pad[0], dz, factor, &mut data, job)?,
         }
     }
-    Ok(Otf {
+    let head = Otf {
         grid: pgrid,
-        data,
+        data: Array3::zeros((0, 0, 0)),
         target: opts.target,
         pad,
         input_shape: grid.shape(),
         method: opts.method,
         pair,
         i0,
-    })
+    };
+    Ok((data, head))
 }
 
 /// Plans and buffers of the serial 2D box FFTs (one per rayon task).

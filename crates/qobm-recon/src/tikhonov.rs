@@ -100,24 +100,80 @@ pub const FLOOR_REL: f64 = 1e-12;
 /// The half spectrum (`[.., .., ..px/2+1]`) of OTF `k`, after checking it is finite and
 /// warning (tracing) when it is not Hermitian.
 fn half_spectrum(k: usize, t: ArrayView3<C32>) -> Result<Array3<C32>> {
-    if let Some(((z, y, x), v)) = t
-        .indexed_iter()
-        .find(|(_, v)| !(v.re.is_finite() && v.im.is_finite()))
-    {
-        return Err(ReconError::NonFinite {
+    check_finite_otf(k, t)?;
+    let dev = hermitian_deviation(&t);
+    warn_not_hermitian(k, dev);
+    let ph = t.shape()[2] / 2 + 1;
+    let (pz, py, _) = t.dim();
+    let mut h = zeroed::<C32>((pz, py, ph));
+    h.outer_iter_mut()
+        .into_par_iter()
+        .zip(t.outer_iter().into_par_iter())
+        .for_each(|(mut o, p)| o.assign(&p.slice(s![.., ..ph])));
+    Ok(h)
+}
+
+/// The first NaN/Inf of OTF `k` in C order, as an error (planes scanned in parallel).
+fn check_finite_otf(k: usize, t: ArrayView3<C32>) -> Result<()> {
+    let bad = t
+        .outer_iter()
+        .into_par_iter()
+        .enumerate()
+        .filter_map(|(z, p)| {
+            p.indexed_iter()
+                .find(|(_, v)| !(v.re.is_finite() && v.im.is_finite()))
+                .map(|((y, x), v)| (z, y, x, v.re))
+        })
+        .min_by_key(|&(z, y, x, _)| (z, y, x));
+    match bad {
+        Some((plane, y, x, value)) => Err(ReconError::NonFinite {
             source_name: format!("OTF {k}"),
-            plane: z,
+            plane,
             y,
             x,
-            value: v.re,
-        });
+            value,
+        }),
+        None => Ok(()),
     }
-    let dev = hermitian_deviation(&t);
+}
+
+fn warn_not_hermitian(k: usize, dev: f64) {
     if dev > 1e-3 {
         tracing::warn!("OTF {k} is not Hermitian (max |T(q) - T*(-q)| / max|T| = {dev:.2e}); its Hermitian part is used");
     }
-    let ph = t.shape()[2] / 2 + 1;
-    Ok(t.slice(s![.., .., ..ph]).as_standard_layout().into_owned())
+}
+
+/// max |T(q) − conj T(−q)| / max |T| over the planes q_x = 0 and (even `px`) q_x = px/2 of a
+/// half spectrum `[pz, py, px/2 + 1]`: the only columns whose mirror lies inside the half.
+fn half_hermitian_deviation(h: &ArrayView3<C32>, px: usize) -> f64 {
+    let (pz, py, ph) = h.dim();
+    let mut cols = vec![0];
+    if px.is_multiple_of(2) && ph > 1 {
+        cols.push(ph - 1);
+    }
+    let (dev, mx) = (0..pz)
+        .into_par_iter()
+        .map(|z| {
+            let zm = (pz - z) % pz;
+            let (mut dev, mut mx) = (0f64, 0f64);
+            for &x in &cols {
+                for y in 0..py {
+                    let a = h[[z, y, x]];
+                    let b = h[[zm, (py - y) % py, x]].conj();
+                    dev = dev.max((a - b).norm() as f64);
+                }
+            }
+            for v in h.index_axis(Axis(0), z) {
+                mx = mx.max(v.norm() as f64);
+            }
+            (dev, mx)
+        })
+        .reduce(|| (0.0, 0.0), |a, b| (a.0.max(b.0), a.1.max(b.1)));
+    if mx > 0.0 {
+        dev / mx
+    } else {
+        0.0
+    }
 }
 
 impl TikhonovPlan {
@@ -173,20 +229,76 @@ impl TikhonovPlan {
             }
             half.push(half_spectrum(i, t.view())?);
         }
-        let mut sarr = Array3::<f32>::zeros((pad_shape[0], pad_shape[1], pad_shape[2] / 2 + 1));
-        {
+        Self::from_halves(half, data_shape, pad_shape, pad_mode)
+    }
+
+    /// As [`TikhonovPlan::from_fn`], but `next(k)` gives OTF `k`'s half spectrum
+    /// (`[pz, py, px/2 + 1]` of the padded shape `pad_shape`, as
+    /// `qobm_optics::otf3d_half` builds it) and the plan keeps it as is: no full spectrum
+    /// exists. Checks every half is finite and warns (tracing) when its self-mirrored planes
+    /// (q_x = 0, and q_x = px/2 for even px) are not Hermitian; equals [`TikhonovPlan::new`]
+    /// of the full OTFs bit for bit.
+    pub fn from_half_fn(
+        k: usize,
+        data_shape: [usize; 3],
+        pad_shape: [usize; 3],
+        pad_mode: PadMode,
+        mut next: impl FnMut(usize) -> Result<Array3<C32>>,
+    ) -> Result<Self> {
+        if k == 0 {
+            return Err(ReconError::invalid("otfs", 0, "at least one OTF is needed"));
+        }
+        if (0..3).any(|a| data_shape[a] > pad_shape[a] || data_shape[a] == 0) {
+            return Err(ReconError::ShapeMismatch {
+                context: "Tikhonov: data larger than the OTF's padded grid".into(),
+                expected: pad_shape.to_vec(),
+                got: data_shape.to_vec(),
+            });
+        }
+        let want = [pad_shape[0], pad_shape[1], pad_shape[2] / 2 + 1];
+        let mut half = Vec::with_capacity(k);
+        for i in 0..k {
+            let h = next(i)?.as_standard_layout().into_owned();
+            if shape3(&h.view()) != want {
+                return Err(ReconError::ShapeMismatch {
+                    context: format!(
+                        "Tikhonov: half spectrum of OTF {i} (padded shape {pad_shape:?})"
+                    ),
+                    expected: want.to_vec(),
+                    got: h.shape().to_vec(),
+                });
+            }
+            check_finite_otf(i, h.view())?;
+            warn_not_hermitian(i, half_hermitian_deviation(&h.view(), pad_shape[2]));
+            half.push(h);
+        }
+        Self::from_halves(half, data_shape, pad_shape, pad_mode)
+    }
+
+    /// The plan of K checked half spectra: Σ|T|² and its maximum.
+    fn from_halves(
+        half: Vec<Array3<C32>>,
+        data_shape: [usize; 3],
+        pad_shape: [usize; 3],
+        pad_mode: PadMode,
+    ) -> Result<Self> {
+        let mut sarr = zeroed::<f32>((pad_shape[0], pad_shape[1], pad_shape[2] / 2 + 1));
+        let s_max = {
             let hs: Vec<&[C32]> = half.iter().map(|h| h.as_slice().unwrap_or(&[])).collect();
             std_slice(&mut sarr)
                 .par_chunks_mut(CHUNK)
                 .enumerate()
-                .for_each(|(c, ch)| {
+                .map(|(c, ch)| {
+                    let mut m = 0f32;
                     for (j, o) in ch.iter_mut().enumerate() {
                         let i = c * CHUNK + j;
                         *o = hs.iter().map(|h| h[i].norm_sqr() as f64).sum::<f64>() as f32;
+                        m = m.max(*o);
                     }
-                });
-        }
-        let s_max = sarr.iter().fold(0f32, |m, &v| m.max(v)) as f64;
+                    m
+                })
+                .reduce(|| 0f32, f32::max) as f64
+        };
         if s_max <= 0.0 {
             return Err(ReconError::invalid(
                 "otfs",

@@ -181,6 +181,11 @@ pub fn i0(grid: &Grid, optics: &Optics, w: &Array2<f64>) -> f64 {
 
 /// Runs `f` with a tracing subscriber that captures WARN+ output; returns (result, log).
 pub fn capture_warnings<R>(f: impl FnOnce() -> R) -> (R, String) {
+    capture_logs(tracing::Level::WARN, f)
+}
+
+/// Runs `f` with a subscriber recording events at `level` and above; returns the log text.
+pub fn capture_logs<R>(level: tracing::Level, f: impl FnOnce() -> R) -> (R, String) {
     use std::sync::{Arc, Mutex};
     #[derive(Clone, Default)]
     struct Buf(Arc<Mutex<Vec<u8>>>);
@@ -196,7 +201,7 @@ pub fn capture_warnings<R>(f: impl FnOnce() -> R) -> (R, String) {
     let buf = Buf::default();
     let b2 = buf.clone();
     let sub = tracing_subscriber::fmt()
-        .with_max_level(tracing::Level::WARN)
+        .with_max_level(level)
         .with_ansi(false)
         .with_writer(move || b2.clone())
         .finish();

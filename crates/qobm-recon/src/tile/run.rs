@@ -27,7 +27,7 @@ use qobm_core::blocks::{create_sink, BlockSink, MemSink, OutputFormat, SinkSpec}
 use qobm_core::progress::Job;
 use qobm_core::tiff::StackReader;
 use qobm_core::{Grid, Optics, Volume, C32};
-use qobm_optics::{otf2d, otf3d_cached, pair, OtfOptions, Source, Target};
+use qobm_optics::{otf2d, otf3d_cached, otf3d_half_cached, pair, OtfOptions, Source, Target};
 
 /// What the caller asks of the tiling.
 #[derive(Debug, Clone, PartialEq)]
@@ -135,7 +135,10 @@ fn tile_source(
     acquisition_source(acq, tile, model, job)
 }
 
-/// The Δn OTF of the opposed pair at azimuth `az` on `grid`, through the cache.
+/// The Δn OTF of the opposed pair at azimuth `az` on `grid`, through the cache: the full
+/// OTF, or (`half`) only its half spectrum as [`otf3d_half_cached`] builds it (the full OTF
+/// never exists when its entry is over the cache's size limit). Returns the half spectrum
+/// or the full data, and the padded shape.
 #[allow(clippy::too_many_arguments)]
 fn pair_otf(
     grid: &Grid,
@@ -144,23 +147,24 @@ fn pair_otf(
     az: f64,
     pad_z: Option<usize>,
     pad_xy: Option<usize>,
+    half: bool,
     opts: &ReconOptions,
     job: &Job,
-) -> Result<qobm_optics::Otf> {
+) -> Result<(Array3<C32>, [usize; 3])> {
     let o = OtfOptions {
         target: Target::Dn,
         pad_z,
         pad_xy,
         ..Default::default()
     };
-    Ok(otf3d_cached(
-        grid,
-        optics,
-        &pair(source, az),
-        &o,
-        opts.cache.as_ref(),
-        job,
-    )?)
+    let (il, cache) = (pair(source, az), opts.cache.as_ref());
+    Ok(if half {
+        let h = otf3d_half_cached(grid, optics, &il, &o, cache, job)?;
+        (h.data, h.pad)
+    } else {
+        let t = otf3d_cached(grid, optics, &il, &o, cache, job)?;
+        (t.data, t.pad)
+    })
 }
 
 /// Largest side (voxels) of the central probe region α and the overlap are measured on.
@@ -314,17 +318,28 @@ impl<'a> Tiled<'a> {
                     None => {
                         let t3 = az
                             .iter()
-                            .map(|&a| pair_otf(tg, &acq.optics, src, a, Some(0), None, opts, job))
+                            .map(|&a| {
+                                pair_otf(tg, &acq.optics, src, a, Some(0), None, false, opts, job)
+                            })
                             .collect::<Result<Vec<_>>>()?;
-                        let v: Vec<_> = t3.iter().map(|o| o.data.view()).collect();
+                        let v: Vec<_> = t3.iter().map(|o| o.0.view()).collect();
                         crate::stack2d::effective_slice_um(&v, acq.voxel_um[0])?
                     }
                 };
                 Solver::Stack2d { otf, slice_um }
             }
-            Method::Tikhonov | Method::Tv => Solver::Plan(TikhonovPlan::from_fn(
+            Method::Tikhonov | Method::Tv => Solver::Plan(TikhonovPlan::from_half_fn(
                 az.len(),
                 tg.shape(),
+                qobm_optics::padded_shape(
+                    tg,
+                    &acq.optics,
+                    &OtfOptions {
+                        pad_z: opts.otf_pad_z,
+                        pad_xy,
+                        ..Default::default()
+                    },
+                ),
                 opts.pad,
                 |k| {
                     let t0 = Instant::now();
@@ -335,11 +350,12 @@ impl<'a> Tiled<'a> {
                         az[k],
                         opts.otf_pad_z,
                         pad_xy,
+                        true,
                         opts,
                         job,
                     )?;
                     otf_s += t0.elapsed().as_secs_f64();
-                    Ok(ndarray::CowArray::from(t.data))
+                    Ok(t.0)
                 },
             )?),
         };

@@ -1,0 +1,99 @@
+//! `otf3d_half` builds, bit for bit, the columns `..px/2 + 1` of `otf3d` — for even and odd
+//! axes, pairs and single sources, both methods, the u-domain-padded (coarse) case — and
+//! `otf3d_half_cached` gives the same values whether the entry fits the cache or not.
+
+use ndarray::s;
+use qobm_core::progress::Job;
+use qobm_core::{Grid, Optics};
+use qobm_optics::{
+    otf3d, otf3d_half, otf3d_half_cached, pair, Illumination, Method, OtfCache, OtfOptions, Source,
+};
+
+fn check(g: &Grid, o: &Optics, il: &Illumination, opts: &OtfOptions) {
+    let full = otf3d(g, o, il, opts, &Job::silent()).unwrap();
+    let half = otf3d_half(g, o, il, opts, &Job::silent()).unwrap();
+    let ph = full.pad[2] / 2 + 1;
+    assert_eq!(half.pad, full.pad);
+    assert_eq!(half.data.dim(), (full.pad[0], full.pad[1], ph));
+    let want = full.data.slice(s![.., .., ..ph]);
+    // bit for bit, and not trivially (the OTF carries signal in the half)
+    let same = half
+        .data
+        .iter()
+        .zip(want.iter())
+        .all(|(a, b)| a.re.to_bits() == b.re.to_bits() && a.im.to_bits() == b.im.to_bits());
+    assert!(
+        same,
+        "{g:?} {opts:?}: half spectrum differs from the full OTF's"
+    );
+    assert!(half.data.iter().any(|v| v.norm() > 0.0));
+    let h = &half.head;
+    assert_eq!(
+        (h.pad, h.input_shape, h.i0, h.pair, h.target, h.method),
+        (
+            full.pad,
+            full.input_shape,
+            full.i0,
+            full.pair,
+            full.target,
+            full.method
+        )
+    );
+    assert_eq!(h.grid.shape(), full.grid.shape());
+}
+
+#[test]
+fn half_spectrum_equals_the_full_otf_sliced() {
+    let o = Optics::new(0.72, 1.4, 0.7).unwrap();
+    let exact = |z, xy| OtfOptions {
+        pad_z: Some(z),
+        pad_xy: Some(xy),
+        ..Default::default()
+    };
+    for (shape, voxel, opts) in [
+        ([8, 32, 32], [0.4, 0.15, 0.15], exact(0, 0)), // even everywhere
+        ([7, 33, 31], [0.4, 0.15, 0.15], exact(0, 0)), // odd everywhere
+        ([6, 24, 40], [0.5, 0.12, 0.119], exact(3, 5)), // padded, odd x
+        ([5, 16, 16], [0.5, 0.3, 0.3], exact(0, 0)),   // 1/dx < 4 NA/λ0: u-domain padding
+        ([4, 20, 20], [0.4, 0.15, 0.15], OtfOptions::default()), // default padding
+    ] {
+        let g = Grid::new(shape, voxel).unwrap();
+        let s = Source::lobe(&g, &o, 0.5, 0.0, 0.2).unwrap();
+        check(&g, &o, &pair(&s, 37.0), &opts);
+        check(&g, &o, &Illumination::Single(s.rotated(101.0)), &opts);
+    }
+    let g = Grid::new([6, 16, 15], [0.4, 0.15, 0.15]).unwrap();
+    let s = Source::lobe(&g, &o, 0.5, 0.0, 0.2).unwrap();
+    let opts = OtfOptions {
+        method: Method::Reference,
+        ..exact(0, 0)
+    };
+    check(&g, &o, &pair(&s, 90.0), &opts);
+}
+
+#[test]
+fn cached_half_is_the_same_in_and_over_the_limit() {
+    let o = Optics::new(0.72, 1.4, 0.7).unwrap();
+    let g = Grid::new([6, 24, 24], [0.4, 0.15, 0.15]).unwrap();
+    let il = pair(&Source::lobe(&g, &o, 0.5, 0.0, 0.2).unwrap(), 12.5);
+    let opts = OtfOptions::default();
+    let dir = std::env::temp_dir().join(format!("qobm-otf-half-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let bytes = OtfCache::entry_bytes(&g, &o, &opts);
+    let direct = otf3d_half(&g, &o, &il, &opts, &Job::silent()).unwrap();
+    let big = OtfCache::at(&dir).with_limits(bytes, u64::MAX);
+    let small = OtfCache::at(&dir).with_limits(bytes - 1, u64::MAX);
+    let a = otf3d_half_cached(&g, &o, &il, &opts, Some(&big), &Job::silent()).unwrap();
+    assert!(
+        big.lookup(&g, &o, &il, &opts).is_some(),
+        "stored in the limit"
+    );
+    let b = otf3d_half_cached(&g, &o, &il, &opts, Some(&big), &Job::silent()).unwrap();
+    let c = otf3d_half_cached(&g, &o, &il, &opts, Some(&small), &Job::silent()).unwrap();
+    let d = otf3d_half_cached(&g, &o, &il, &opts, None, &Job::silent()).unwrap();
+    for x in [&a, &b, &c, &d] {
+        assert_eq!(x.data, direct.data);
+        assert_eq!(x.pad, direct.pad);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
