@@ -701,20 +701,20 @@ fn fast(
         )
         .collect();
     // Columns [support][z]; epi-mode: plane +z_j holds H(q, −z_j) and −z_j holds H(q, +z_j).
+    let planes = planes.into_iter().collect::<Result<Vec<_>>>()?;
     let mut cols = vec![C32::default(); nsup * nz];
-    for (j, pl) in planes.into_iter().enumerate() {
-        let pl = pl?;
-        let (hp, hm) = pl.split_at(nsup);
-        let unpaired = j == 0 || (nz.is_multiple_of(2) && j == nz / 2);
-        for s in 0..nsup {
-            if unpaired {
-                cols[s * nz + j] = (hp[s] + hm[s]) * 0.5;
+    cols.par_chunks_mut(nz).enumerate().for_each(|(s, col)| {
+        for (j, pl) in planes.iter().enumerate() {
+            let (hp, hm) = (pl[s], pl[nsup + s]);
+            if j == 0 || (nz.is_multiple_of(2) && j == nz / 2) {
+                col[j] = (hp + hm) * 0.5;
             } else {
-                cols[s * nz + j] = hm[s];
-                cols[s * nz + nz - j] = hp[s];
+                col[j] = hm;
+                col[nz - j] = hp;
             }
         }
-    }
+    });
+    drop(planes);
     if nz > 1 {
         let plan = fft::planner().plan(nz, Direction::Forward);
         let sl = plan.get_inplace_scratch_len();

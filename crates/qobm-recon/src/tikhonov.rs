@@ -143,19 +143,28 @@ fn warn_not_hermitian(k: usize, dev: f64) {
     }
 }
 
-/// max |T(q) − conj T(−q)| / max |T| over the planes q_x = 0 and (even `px`) q_x = px/2 of a
-/// half spectrum `[pz, py, px/2 + 1]`: the only columns whose mirror lies inside the half.
-fn half_hermitian_deviation(h: &ArrayView3<C32>, px: usize) -> f64 {
+/// Checks half spectrum `k` (`[pz, py, px/2 + 1]`, standard layout) in one parallel pass:
+/// the first NaN/Inf in C order is an error; returns max |T(q) − conj T(−q)| / max |T| over
+/// the planes q_x = 0 and (even `px`) q_x = px/2, the only columns whose mirror lies inside
+/// the half.
+fn check_half(k: usize, h: &ArrayView3<C32>, px: usize) -> Result<f64> {
     let (pz, py, ph) = h.dim();
     let mut cols = vec![0];
     if px.is_multiple_of(2) && ph > 1 {
         cols.push(ph - 1);
     }
-    let (dev, mx) = (0..pz)
+    let (bad, dev, mx) = (0..pz)
         .into_par_iter()
         .map(|z| {
             let zm = (pz - z) % pz;
-            let (mut dev, mut mx) = (0f64, 0f64);
+            let (mut dev, mut mx, mut bad) = (0f64, 0f32, None);
+            for (i, v) in h.index_axis(Axis(0), z).iter().enumerate() {
+                if !(v.re.is_finite() && v.im.is_finite()) {
+                    bad = Some((z, i / ph, i % ph, v.re));
+                    break;
+                }
+                mx = mx.max(v.norm_sqr());
+            }
             for &x in &cols {
                 for y in 0..py {
                     let a = h[[z, y, x]];
@@ -163,17 +172,33 @@ fn half_hermitian_deviation(h: &ArrayView3<C32>, px: usize) -> f64 {
                     dev = dev.max((a - b).norm() as f64);
                 }
             }
-            for v in h.index_axis(Axis(0), z) {
-                mx = mx.max(v.norm() as f64);
-            }
-            (dev, mx)
+            (bad, dev, mx)
         })
-        .reduce(|| (0.0, 0.0), |a, b| (a.0.max(b.0), a.1.max(b.1)));
-    if mx > 0.0 {
-        dev / mx
-    } else {
-        0.0
+        .reduce(
+            || (None, 0.0, 0.0),
+            |a, b| {
+                let bad = match (a.0, b.0) {
+                    (Some(x), Some(y)) => Some(if (x.0, x.1, x.2) <= (y.0, y.1, y.2) {
+                        x
+                    } else {
+                        y
+                    }),
+                    (x, y) => x.or(y),
+                };
+                (bad, a.1.max(b.1), a.2.max(b.2))
+            },
+        );
+    if let Some((plane, y, x, value)) = bad {
+        return Err(ReconError::NonFinite {
+            source_name: format!("OTF {k}"),
+            plane,
+            y,
+            x,
+            value,
+        });
     }
+    let mx = (mx as f64).sqrt();
+    Ok(if mx > 0.0 { dev / mx } else { 0.0 })
 }
 
 impl TikhonovPlan {
@@ -258,7 +283,10 @@ impl TikhonovPlan {
         let want = [pad_shape[0], pad_shape[1], pad_shape[2] / 2 + 1];
         let mut half = Vec::with_capacity(k);
         for i in 0..k {
-            let h = next(i)?.as_standard_layout().into_owned();
+            let mut h = next(i)?;
+            if !h.is_standard_layout() {
+                h = h.as_standard_layout().into_owned();
+            }
             if shape3(&h.view()) != want {
                 return Err(ReconError::ShapeMismatch {
                     context: format!(
@@ -268,8 +296,7 @@ impl TikhonovPlan {
                     got: h.shape().to_vec(),
                 });
             }
-            check_finite_otf(i, h.view())?;
-            warn_not_hermitian(i, half_hermitian_deviation(&h.view(), pad_shape[2]));
+            warn_not_hermitian(i, check_half(i, &h.view(), pad_shape[2])?);
             half.push(h);
         }
         Self::from_halves(half, data_shape, pad_shape, pad_mode)
