@@ -446,7 +446,7 @@ impl Otf {
     /// This OTF's description with empty data.
     fn head(&self) -> Otf {
         Otf {
-            grid: self.grid.clone(),
+            grid: self.grid,
             data: Array3::zeros((0, 0, 0)),
             target: self.target,
             pad: self.pad,
