@@ -33,7 +33,8 @@
 //! error scaled by the bands' scatter about the mean (Birge ratio). It covers noise and
 //! the object's angular texture, not a source that is asymmetric about its own azimuth.
 
-use ndarray::{Array2, Array3, ArrayView3, Axis};
+use ndarray::{Array2, Array3, ArrayView3};
+use rayon::prelude::*;
 
 use crate::util::check_finite;
 use crate::{ReconError, Result};
@@ -158,15 +159,30 @@ impl Profile {
 }
 
 /// Σ over planes of |F₂{v_z − mean(v_z)}|² (f64, `[ny, nx]`), with the spectra if `keep`.
+/// Planes are filled and summed in parallel, each output sample summed over z in plane
+/// order (deterministic for any thread count); no volume-sized f64 temporary is made.
 fn plane_power(v: ArrayView3<f32>, keep: bool) -> (Array2<f64>, Option<Array3<C32>>) {
     let (nz, ny, nx) = v.dim();
     let mut spec = Array3::<C32>::zeros((nz, ny, nx));
-    for (mut o, p) in spec.outer_iter_mut().zip(v.outer_iter()) {
-        let mean = p.iter().map(|&v| v as f64).sum::<f64>() / (ny * nx) as f64;
-        o.zip_mut_with(&p, |c, &v| *c = C32::new((v as f64 - mean) as f32, 0.0));
-    }
+    spec.outer_iter_mut()
+        .into_par_iter()
+        .zip(v.outer_iter().into_par_iter())
+        .for_each(|(mut o, p)| {
+            let mean = p.iter().map(|&v| v as f64).sum::<f64>() / (ny * nx) as f64;
+            o.zip_mut_with(&p, |c, &v| *c = C32::new((v as f64 - mean) as f32, 0.0));
+        });
     fft2_planes(&mut spec, Direction::Forward);
-    let power = spec.map(|c| c.norm_sqr() as f64).sum_axis(Axis(0));
+    let mut power = Array2::<f64>::zeros((ny, nx));
+    power
+        .outer_iter_mut()
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(j, mut row)| {
+            for z in 0..nz {
+                let src = spec.slice(ndarray::s![z, j, ..]);
+                row.zip_mut_with(&src, |o, c| *o += c.norm_sqr() as f64);
+            }
+        });
     (power, keep.then_some(spec))
 }
 
@@ -401,11 +417,11 @@ pub fn estimate_azimuth(
     let ref_power = match pair_sum {
         Some(v) => {
             let mut w = v.view().to_owned();
-            for mut p in w.outer_iter_mut() {
+            w.outer_iter_mut().into_par_iter().for_each(|mut p| {
                 let m = p.iter().map(|&x| x as f64).sum::<f64>() / (ny * nx) as f64;
                 let m = if m.abs() > 0.0 { m } else { 1.0 };
                 p.mapv_inplace(|x| (x as f64 / m) as f32);
-            }
+            });
             Some(plane_power(w.view(), false).0)
         }
         None => None,
@@ -577,22 +593,34 @@ fn integrated_skewness(
     let (s, c) = axis_deg.to_radians().sin_cos();
     let nx = fx.len();
     let eps2 = eps * eps;
-    for mut plane in spec.outer_iter_mut() {
+    spec.outer_iter_mut().into_par_iter().for_each(|mut plane| {
         for ((j, i), v) in plane.indexed_iter_mut() {
             let qe = fx[i % nx] * c + fy[j] * s;
             let w = (qe / (qe * qe + eps2)) as f32;
             *v = C32::new(v.im * w, -v.re * w); // D · (−i w)
         }
-    }
+    });
     fft2_planes(spec, Direction::Inverse);
+    // Moments summed per plane in parallel, then over planes in order (deterministic).
     let n = spec.len() as f64;
-    let mean = spec.iter().map(|v| v.re as f64).sum::<f64>() / n;
-    let (mut m2, mut m3) = (0.0, 0.0);
-    for v in spec.iter() {
-        let d = v.re as f64 - mean;
-        m2 += d * d;
-        m3 += d * d * d;
-    }
+    let per_plane = |f: &(dyn Fn(f64) -> [f64; 2] + Sync)| -> [f64; 2] {
+        let per: Vec<[f64; 2]> = spec
+            .outer_iter()
+            .into_par_iter()
+            .map(|p| {
+                p.iter().fold([0.0; 2], |a, v| {
+                    let t = f(v.re as f64);
+                    [a[0] + t[0], a[1] + t[1]]
+                })
+            })
+            .collect();
+        per.iter().fold([0.0; 2], |a, t| [a[0] + t[0], a[1] + t[1]])
+    };
+    let mean = per_plane(&|x| [x, 0.0])[0] / n;
+    let [m2, m3] = per_plane(&|x| {
+        let d = x - mean;
+        [d * d, d * d * d]
+    });
     let (m2, m3) = (m2 / n, m3 / n);
     if m2 > 0.0 {
         m3 / m2.powf(1.5)
