@@ -108,30 +108,6 @@ pub struct ReconOptions {
     /// Lateral tiling ([`crate::tile`]): `None` (default) never tiles; `Some` tiles when the
     /// predicted untiled peak exceeds its budget or it forces a core.
     pub tiling: Option<crate::tile::run::TileRequest>,
-    /// How far the untiled Tikhonov and TV solves pad the field laterally (default
-    /// [`LateralPad::Psf`]).
-    pub lateral_pad: LateralPad,
-}
-
-/// Zero padding the untiled Tikhonov and TV solves add along y and x before their FFTs.
-///
-/// The solve is periodic on its padded grid: a voxel `b` voxels inside the field sees the
-/// periodic images of the field's data from `b + pad` voxels away. The estimator also
-/// depends on the padded grid's size through the OTF itself: a sum over the pupil's points
-/// on the grid's frequency lattice, whose spacing is 1/(size · voxel). Two solves on grids
-/// of different padded sizes therefore differ by that quadrature as well as by their
-/// wrap-around, and the quadrature dominates (tests/tiled.rs): padding by more than the PSF
-/// does not bring two paddings' solutions together, while a tile matches an untiled solve
-/// padded to the tile's own padded size ([`LateralPad::Voxels`]) to well within the tiling
-/// tolerance.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-#[non_exhaustive]
-pub enum LateralPad {
-    /// The OTF's own padding by the PSF's extent ([`qobm_optics::padded_shape`]).
-    #[default]
-    Psf,
-    /// Exactly this many voxels along y and x (Tikhonov and TV).
-    Voxels(usize),
 }
 
 impl Default for ReconOptions {
@@ -147,7 +123,6 @@ impl Default for ReconOptions {
             otf_pad_z: Some(0),
             azimuth: AzimuthSource::Manifest,
             tiling: None,
-            lateral_pad: LateralPad::Psf,
         }
     }
 }
@@ -364,40 +339,21 @@ pub fn reconstruct_with(
         ));
     }
     let views: Vec<ArrayView3<f32>> = diffs.iter().map(|(_, d)| d.view()).collect();
-    // The Δn OTF of opposed pair k from `src` on `g`, `pad_z` planes and `pad_xy` voxels
-    // added, through the cache.
-    let otf_of = |k: usize, src: &Source, g: &Grid, pad_z: Option<usize>, pad_xy: Option<usize>| {
+    // The Δn OTF of opposed pair k, `pad_z` planes added along z, through the cache.
+    let pair_otf = |k: usize, pad_z: Option<usize>| {
         let oopts = OtfOptions {
             target: Target::Dn,
             pad_z,
-            pad_xy,
             ..Default::default()
         };
         otf3d_cached(
-            g,
+            &grid,
             &optics,
-            &pair(src, diffs[k].0),
+            &pair(&source, diffs[k].0),
             &oopts,
             opts.cache.as_ref(),
             job,
         )
-    };
-    let pair_otf = |k: usize, pad_z: Option<usize>| otf_of(k, &source, &grid, pad_z, None);
-    // A Tikhonov plan padded laterally by `pad_xy` (None: the PSF's): its OTFs are built on
-    // the padded lateral grid with the source sampled on that grid (crate::tile::source_grid;
-    // a source file is resampled to it once), so the estimator is the same on any grid of
-    // the same padded size. One full OTF in memory at a time: each is halved into the plan.
-    let plan_with = |pad_xy: Option<usize>| -> Result<TikhonovPlan> {
-        let sg = crate::tile::source_grid(&grid, &optics, opts.otf_pad_z, pad_xy)?;
-        let src = match acq.source_path() {
-            Some(_) => source.resampled(&sg)?,
-            None => acquisition_source(&acq, &sg, model, job)?.0,
-        };
-        TikhonovPlan::from_fn(diffs.len(), grid.shape(), opts.pad, |k| {
-            Ok(ndarray::CowArray::from(
-                otf_of(k, &src, &sg, opts.otf_pad_z, Some(0))?.data,
-            ))
-        })
     };
     let (dn, alpha, iterations) = match opts.method {
         Method::Stack2d => {
@@ -424,9 +380,9 @@ pub fn reconstruct_with(
             (x, (c.alpha, c.alpha_rel), 0)
         }
         Method::Tikhonov | Method::Tv => {
-            let plan = plan_with(match opts.lateral_pad {
-                LateralPad::Psf => None,
-                LateralPad::Voxels(p) => Some(p),
+            // one full OTF in memory at a time: each is halved into the plan, then dropped
+            let plan = TikhonovPlan::from_fn(diffs.len(), grid.shape(), opts.pad, |k| {
+                Ok(ndarray::CowArray::from(pair_otf(k, opts.otf_pad_z)?.data))
             })?;
             lap("otf3d", &mut t);
             if opts.method == Method::Tikhonov {

@@ -319,31 +319,6 @@ pub fn solve_shape(
     ))
 }
 
-/// The grid a source is built on for a 3D OTF of `grid` with `pad_z` planes and `pad_xy`
-/// lateral voxels added (`None`: the OTF's own padding, [`solve_shape`]): the data grid
-/// widened laterally to the OTF's padded grid. The OTF evaluates the source on its padded
-/// frequency lattice; a source built on the data grid reaches it through bilinear
-/// resampling, which smooths it by a grid-dependent amount, so two solves on different
-/// padded grids (a tile and the whole field, or two paddings) would not share one
-/// estimator. A source built on this grid is the OTF's lattice exactly.
-pub fn source_grid(
-    grid: &Grid,
-    optics: &Optics,
-    pad_z: Option<usize>,
-    pad_xy: Option<usize>,
-) -> Result<Grid> {
-    let p = padded_shape(
-        grid,
-        optics,
-        &OtfOptions {
-            pad_z,
-            pad_xy,
-            ..Default::default()
-        },
-    );
-    Ok(grid.with_shape([grid.shape()[0], p[1], p[2]])?)
-}
-
 /// Zero voxels added laterally to a tile of `tile` (`[nz, ty, tx]`) before its FFTs: at
 /// least `overlap` (so the periodic images of the tile's own data lie at least twice the
 /// overlap from its core, beyond the estimator's reach) and at least the PSF's padding
@@ -585,7 +560,7 @@ pub struct TilingPlan {
 /// Chooses the tiling of a `field` solve: untiled when its predicted peak fits `budget`
 /// and no `force_core` is given; otherwise the largest square core (a multiple of
 /// [`CORE_ALIGN`]) whose tile fits, or `force_core`, with `overlap` voxels on each side
-/// (from [`kernel_tail_radius_px`]; each Tikhonov and TV tile padded by [`tile_pad_xy`]). Errors when even
+/// (from [`kernel_tail_radius_px`]; each Tikhonov tile padded by [`tile_pad_xy`]). Errors when even
 /// a [`CORE_ALIGN`] core does not fit the budget, when a forced core is not a multiple of
 /// it, or when a forced core's tile does not fit the budget.
 #[allow(clippy::too_many_arguments)]
@@ -606,7 +581,7 @@ pub fn plan_tiling(
     let tile_bytes = |l: &TileLayout| -> Result<u64> {
         let t = l.tile_shape();
         let auto = solve_shape(t, voxel_um, optics, pad_z)?;
-        if method == Method::Stack2d {
+        if method != Method::Tikhonov {
             return Ok(model.bytes(t, auto));
         }
         let p = tile_pad_xy(

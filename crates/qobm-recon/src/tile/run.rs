@@ -265,15 +265,11 @@ impl<'a> Tiled<'a> {
             "tiled reconstruction"
         );
         let tg = Grid::new(l.tile_shape(), acq.voxel_um)?;
-        // Tikhonov and TV tiles are padded by the overlap (no wrap-around of the tile's own
-        // data within the estimator's reach), and the source is sampled on the padded grid
-        // (super::source_grid): the OTF then is the one of any grid of that padded size.
-        let pad = (opts.method != Method::Stack2d).then_some(pad_xy);
-        let sg = match pad {
-            Some(_) => super::source_grid(&tg, &acq.optics, opts.otf_pad_z, pad)?,
-            None => tg,
-        };
-        let (src, source) = tile_source(acq, &me.field, &sg, model, job)?;
+        let (src, source) = tile_source(acq, &me.field, &tg, model, job)?;
+        // Tikhonov is linear: padding by the overlap removes the tile's own wrap-around.
+        // TV solves on the padded grid too (the zeros join its gradient penalty), so it keeps
+        // the untiled solve's PSF padding, as tiles matched it better so.
+        let pad = (opts.method == Method::Tikhonov).then_some(pad_xy);
         let solver = me.build_solver(&tg, &src, pad, job)?;
         me.plan = plan;
         me.solver = solver;
