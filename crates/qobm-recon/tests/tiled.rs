@@ -19,6 +19,7 @@ use qobm_optics::{otf3d, pair, OtfOptions, Target};
 use qobm_recon::pipeline::{default_source, reconstruct, Method, ReconOptions};
 use qobm_recon::tile::run::{TileRequest, Tiled};
 use qobm_recon::{Alpha, TvOptions};
+use qobm_sim::simulate::{simulate, write_acquisition as sim_write, Model, Scene, SimOptions};
 
 const VOXEL: [f64; 3] = [0.5, 0.24, 0.24];
 
@@ -219,6 +220,54 @@ fn tiled_tikhonov_matches_untiled_and_less_overlap_matches_worse() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A held-out scene (not used while choosing any rule or default): multi-slice data
+/// (qobm-sim, an independent forward model with camera noise) of a bead field of another
+/// seed and density, 16 tiles, Tikhonov at the default tolerance, against the PSF-padded
+/// pipeline: within 1e-2, as the OTF's lattice quadrature on grids of different padded
+/// sizes (a tile's and the field's) adds to the tiles' truncation.
+#[test]
+fn held_out_multislice_scene_tiled_tikhonov_matches_untiled() {
+    let grid = Grid::new([8, 512, 512], VOXEL).unwrap();
+    let truth = bead_field(&grid, 270, 77);
+    let dir = tmp("heldout");
+    let _ = std::fs::remove_dir_all(&dir);
+    let scene = Scene {
+        name: "held-out beads".into(),
+        dn: Volume::new(grid, truth).unwrap(),
+        optics: optics(),
+        description: "bead field, seed 77".into(),
+    };
+    let so = SimOptions {
+        model: Model::Multislice,
+        stride: 12,
+        substeps: 1,
+        ..SimOptions::default()
+    };
+    let job = Job::silent();
+    let r = simulate(&scene, &so, &job).unwrap();
+    sim_write(&r, &dir, &job).unwrap();
+    let untiled = reconstruct(&dir, &base_opts(Method::Tikhonov, Alpha::Gcv), &job).unwrap();
+    let o = ReconOptions {
+        tiling: Some(forced(128)),
+        ..base_opts(Method::Tikhonov, Alpha::Fixed(untiled.alpha.0))
+    };
+    let acq = Acquisition::read(&dir).unwrap();
+    let t = Tiled::prepare(&acq, &o, &forced(128), None, &job)
+        .unwrap()
+        .unwrap();
+    let ts = t.plan().layout.tile_shape();
+    assert!(ts[1] < 512 && t.plan().layout.count() == 16, "{ts:?}");
+    let tiled = reconstruct(&dir, &o, &job).unwrap();
+    let ov = t.plan().layout.overlap()[0];
+    let err = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
+    eprintln!(
+        "held-out multi-slice 8x512x512, cores 128, tile {ts:?}, overlap {ov}: rel L2 tiled vs \
+         the PSF-padded pipeline {err:.2e}"
+    );
+    assert!(err <= 1e-2, "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn alpha_on_the_central_region_agrees_with_alpha_on_the_whole_field() {
     let grid = Grid::new([12, 512, 512], VOXEL).unwrap();
@@ -248,9 +297,11 @@ fn alpha_on_the_central_region_agrees_with_alpha_on_the_whole_field() {
 }
 
 /// TV is bounded at 2.5e-2, not the tolerance: its overlap comes from the Tikhonov
-/// estimator at the warm-start α, but TV-ADMM is nonlinear (its shrinkage couples every
-/// voxel to every other through the iterations), so no kernel reach bounds a tile's
-/// truncation; tiles and the untiled solve run the same iterations (tol = 0) and ρ.
+/// estimator at the warm-start α, but TV-ADMM is nonlinear, so no kernel reach bounds a
+/// tile's truncation; tiles and the untiled solve run the same iterations (tol = 0) and ρ.
+/// What a tile lacks beyond its data: the default plane-mean rule pins the tile's lateral
+/// padding to Δn = 0 (field, not medium, inside the field), and each ADMM iteration's
+/// transient spreads the truncation (fewer iterations differ more).
 #[test]
 fn tiled_tv_and_stack2d_match_untiled() {
     let grid = Grid::new([16, 384, 384], VOXEL).unwrap();
