@@ -1,5 +1,5 @@
 //! The block journal of a resumable output: one JSON line per block written and verified
-//! (origin, shape, SHA-256 of what was re-read from disk, value range), appended and synced
+//! (origin, shape, SHA-256 of the block's stored bytes, value range), appended and synced
 //! after the block's data, so after a crash at any instant every line names a block whose
 //! bytes are on disk. The first line identifies the output; a resumed run with a different
 //! output (shape, voxel size, layout) is refused. A torn last line (the crash hit while
@@ -23,8 +23,8 @@ pub(crate) struct Entry {
     pub origin: [usize; 3],
     /// `[z, y, x]` size in voxels.
     pub shape: [usize; 3],
-    /// SHA-256 (hex) of the block's bytes as re-read after writing (what each sink hashes
-    /// is its own: the TIFF's sample bytes, or the zarr chunk files).
+    /// SHA-256 (hex) of the block's stored bytes (what each sink hashes is its own: the
+    /// TIFF's sample bytes as written and synced, or the zarr chunk files as re-read).
     pub sha256: String,
     /// Smallest and largest value of the block.
     pub range: [f32; 2],

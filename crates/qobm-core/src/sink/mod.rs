@@ -55,23 +55,36 @@ pub(crate) fn finite_range(
     origin: [usize; 3],
     what: &str,
 ) -> Result<[f32; 2]> {
-    let mut range = [f32::INFINITY, f32::NEG_INFINITY];
-    for ((z, y, x), &v) in data.indexed_iter() {
-        if !v.is_finite() {
-            return Err(CoreError::invalid(
-                "block",
-                v,
-                format!(
-                    "{what}: voxel [{}, {}, {}] is not finite",
-                    origin[0] + z,
-                    origin[1] + y,
-                    origin[2] + x
-                ),
-            ));
+    // min/max ignore NaN, so one pass over the values first, the voxel searched only on
+    // error; in logical order (a contiguous block's memory order), as ties of ±0 resolve.
+    fn scan<'a>(vals: impl Iterator<Item = &'a f32>) -> ([f32; 2], bool) {
+        let (mut r, mut ok) = ([f32::INFINITY, f32::NEG_INFINITY], true);
+        for &v in vals {
+            r = [r[0].min(v), r[1].max(v)];
+            ok &= v.is_finite();
         }
-        range = [range[0].min(v), range[1].max(v)];
+        (r, ok)
     }
-    Ok(range)
+    let (range, finite) = match data.as_slice() {
+        Some(s) => scan(s.iter()),
+        None => scan(data.iter()),
+    };
+    if finite {
+        return Ok(range);
+    }
+    match data.indexed_iter().find(|(_, v)| !v.is_finite()) {
+        Some(((z, y, x), &v)) => Err(CoreError::invalid(
+            "block",
+            v,
+            format!(
+                "{what}: voxel [{}, {}, {}] is not finite",
+                origin[0] + z,
+                origin[1] + y,
+                origin[2] + x
+            ),
+        )),
+        None => Ok(range),
+    }
 }
 
 /// Which blocks of one output are on disk and verified: those written by this run and

@@ -118,21 +118,49 @@ impl TiffSink {
         self.data_start + (((z * ny + y) * nx + x) as u64) * 4
     }
 
+    /// Calls `row` with the bytes of each row of the block at `origin` with `shape`, as
+    /// stored (z, then y), read from the file with one positioned read per span of rows
+    /// (at most [`SPAN_BYTES`]; from the block's first byte of the span's first row to its
+    /// last byte of the last row).
+    fn for_each_row(
+        &self,
+        origin: [usize; 3],
+        shape: [usize; 3],
+        mut row: impl FnMut(usize, usize, &[u8]),
+    ) -> Result<()> {
+        let nx = self.spec.grid.shape()[2];
+        let (want, stride) = (shape[2] * 4, nx * 4);
+        if want == 0 || shape[1] == 0 {
+            return Ok(());
+        }
+        let per = (SPAN_BYTES.saturating_sub(want) / stride + 1).min(shape[1]);
+        let mut buf = vec![0u8; (per - 1) * stride + want];
+        for dz in 0..shape[0] {
+            let mut dy = 0;
+            while dy < shape[1] {
+                let n = per.min(shape[1] - dy);
+                let span = &mut buf[..(n - 1) * stride + want];
+                let at = self.offset(origin[0] + dz, origin[1] + dy, origin[2]);
+                self.file.read_exact_at(span, at).map_err(io(&self.tmp))?;
+                for k in 0..n {
+                    row(dz, dy + k, &span[k * stride..k * stride + want]);
+                }
+                dy += n;
+            }
+        }
+        Ok(())
+    }
+
     /// Hashes the block's bytes as stored (z, then rows), read back from the file.
     fn hash_on_disk(&self, origin: [usize; 3], shape: [usize; 3]) -> Result<String> {
         let mut h = Sha256::new();
-        let mut row = vec![0u8; shape[2] * 4];
-        for z in origin[0]..origin[0] + shape[0] {
-            for y in origin[1]..origin[1] + shape[1] {
-                self.file
-                    .read_exact_at(&mut row, self.offset(z, y, origin[2]))
-                    .map_err(io(&self.tmp))?;
-                h.update(&row);
-            }
-        }
+        self.for_each_row(origin, shape, |_, _, r| h.update(r))?;
         Ok(hex(h))
     }
 }
+
+/// Largest span (bytes) [`TiffSink::for_each_row`] reads at once.
+const SPAN_BYTES: usize = 4 << 20;
 
 /// The page tags of a float32 stack on `grid`.
 fn page_tags(grid: &Grid) -> PageTags {
@@ -217,15 +245,15 @@ impl BlockSink for TiffSink {
 
     fn write_block(&mut self, origin: [usize; 3], data: ArrayView3<'_, f32>) -> Result<()> {
         let shape: [usize; 3] = data.dim().into();
+        let t0 = std::time::Instant::now();
         self.ledger.check_new(origin, shape)?;
         let range = finite_range(&data, origin, &self.spec.path.display().to_string())?;
         let nx = self.spec.grid.shape()[2];
         let mut h = Sha256::new();
-        let mut plane = Vec::with_capacity(shape[1] * shape[2] * 4);
+        let mut plane = vec![0u8; shape[1] * shape[2] * 4];
         for (dz, page) in data.axis_iter(Axis(0)).enumerate() {
-            plane.clear();
-            for v in page.iter() {
-                plane.extend_from_slice(&v.to_ne_bytes());
+            for (b, v) in plane.chunks_exact_mut(4).zip(page.iter()) {
+                b.copy_from_slice(&v.to_ne_bytes());
             }
             h.update(&plane);
             let z = origin[0] + dz;
@@ -243,14 +271,15 @@ impl BlockSink for TiffSink {
             }
         }
         let written = hex(h);
+        let t_write = t0.elapsed().as_secs_f64();
         self.file.sync_data().map_err(io(&self.tmp))?;
-        let on_disk = self.hash_on_disk(origin, shape)?;
-        if on_disk != written {
-            return Err(CoreError::BadFile {
-                path: self.tmp.clone(),
-                reason: format!("block {origin:?} reads back different bytes than were written"),
-            });
-        }
+        tracing::debug!(
+            path = %self.tmp.display(),
+            ?origin,
+            convert_hash_write_s = t_write,
+            sync_s = t0.elapsed().as_secs_f64() - t_write,
+            "TIFF block written"
+        );
         self.ledger.record(Entry {
             origin,
             shape,
@@ -278,19 +307,13 @@ impl BlockSink for TiffSink {
             return Err(not_written(&what, origin, shape));
         };
         let mut h = Sha256::new();
-        let mut row = vec![0u8; shape[2] * 4];
-        for (dz, mut page) in out.axis_iter_mut(Axis(0)).enumerate() {
-            for (dy, mut line) in page.axis_iter_mut(Axis(0)).enumerate() {
-                let at = self.offset(origin[0] + dz, origin[1] + dy, origin[2]);
-                self.file
-                    .read_exact_at(&mut row, at)
-                    .map_err(io(&self.tmp))?;
-                h.update(&row);
-                for (d, b) in line.iter_mut().zip(row.chunks_exact(4)) {
-                    *d = f32::from_ne_bytes([b[0], b[1], b[2], b[3]]);
-                }
+        self.for_each_row(origin, shape, |dz, dy, row| {
+            h.update(row);
+            let line = out.slice_mut(ndarray::s![dz, dy, ..]);
+            for (d, b) in line.into_iter().zip(row.chunks_exact(4)) {
+                *d = f32::from_ne_bytes([b[0], b[1], b[2], b[3]]);
             }
-        }
+        })?;
         if hex(h) != e.sha256 {
             return Err(CoreError::BadFile {
                 path: self.tmp.clone(),

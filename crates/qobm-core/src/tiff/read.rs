@@ -355,7 +355,14 @@ fn read_at(
     buf: &mut [u8],
     what: &str,
 ) -> Result<()> {
-    let end = off.checked_add(buf.len() as u64);
+    check_span(ctx, off, buf.len(), what)?;
+    f.seek(SeekFrom::Start(off)).map_err(|e| ctx.io(e))?;
+    f.read_exact(buf).map_err(|e| ctx.io(e))
+}
+
+/// A [`TiffError::Truncated`] naming `what` unless `len` bytes from `off` lie in the file.
+fn check_span(ctx: &Ctx, off: u64, len: usize, what: &str) -> Result<()> {
+    let end = off.checked_add(len as u64);
     if !matches!(end, Some(e) if e <= ctx.len) {
         return Err(ctx.err(TiffError::Truncated {
             what: what.to_string(),
@@ -364,8 +371,17 @@ fn read_at(
             file_len: ctx.len,
         }));
     }
-    f.seek(SeekFrom::Start(off)).map_err(|e| ctx.io(e))?;
-    f.read_exact(buf).map_err(|e| ctx.io(e))
+    Ok(())
+}
+
+/// Largest span (bytes) [`StackReader::raw_rows`] reads at once.
+const SPAN_BYTES: usize = 1 << 20;
+
+/// [`read_at`] as a positioned read of `f` (its cursor untouched).
+fn pread_at(f: &File, ctx: &Ctx, off: u64, buf: &mut [u8], what: &str) -> Result<()> {
+    use std::os::unix::fs::FileExt;
+    check_span(ctx, off, buf.len(), what)?;
+    f.read_exact_at(buf, off).map_err(|e| ctx.io(e))
 }
 
 /// The file's header: byte order, BigTIFF, first IFD offset.
@@ -1112,8 +1128,9 @@ impl StackReader {
     }
 
     /// Reads rows `rows` × `cols` of uncompressed data whose row `first_row` starts at
-    /// byte `base` and whose rows are `row_bytes` apart: one read when whole rows are
-    /// wanted, one read per row otherwise.
+    /// byte `base` and whose rows are `row_bytes` apart: one positioned read per span of
+    /// rows (at most [`SPAN_BYTES`], from the first wanted byte of its first row to the
+    /// last of its last), converted row by row into `out`.
     #[allow(clippy::too_many_arguments)]
     fn raw_rows<T: PlaneSample>(
         &mut self,
@@ -1128,32 +1145,68 @@ impl StackReader {
         let sample = self.header.sample;
         let bps = sample.bytes();
         let ncol = cols.len();
+        let want = ncol * bps;
         let ctx = Ctx {
             path: &self.path,
             len: self.header.file_bytes,
         };
-        // Raw reads go to the file itself: a 256-byte row must not refill a 64 kB buffer.
-        // The decoder seeks (which drops its buffer) before each of its own reads.
-        let f = self.dec.inner().get_mut();
-        if ncol * bps == row_bytes {
-            let off = base + ((rows.start - first_row) * row_bytes) as u64;
-            self.buf.resize(rows.len() * row_bytes, 0);
-            read_at(f, &ctx, off, &mut self.buf, what)?;
-            T::convert(&self.buf, out, sample, self.le);
-            return Ok(());
-        }
-        self.buf.resize(ncol * bps, 0);
-        for (k, y) in rows.enumerate() {
+        // Raw reads go to the file itself (positioned, so the decoder's cursor and buffer
+        // are untouched; it seeks before each of its own reads anyway).
+        let f: &File = self.dec.inner().get_ref();
+        let per_span = (SPAN_BYTES.saturating_sub(want) / row_bytes + 1).min(rows.len());
+        let mut y = rows.start;
+        while y < rows.end {
+            let n = per_span.min(rows.end - y);
             let off = base + ((y - first_row) * row_bytes + cols.start * bps) as u64;
-            read_at(f, &ctx, off, &mut self.buf, what)?;
-            T::convert(
-                &self.buf,
-                &mut out[k * ncol..(k + 1) * ncol],
-                sample,
-                self.le,
-            );
+            self.buf.resize((n - 1) * row_bytes + want, 0);
+            pread_at(f, &ctx, off, &mut self.buf, what)?;
+            let o = (y - rows.start) * ncol;
+            for (k, dst) in out[o..o + n * ncol].chunks_exact_mut(ncol).enumerate() {
+                T::convert(
+                    &self.buf[k * row_bytes..k * row_bytes + want],
+                    dst,
+                    sample,
+                    self.le,
+                );
+            }
+            y += n;
         }
         Ok(())
+    }
+
+    /// A second reader of the same file sharing this one's checked layout (no IFD is
+    /// walked again): for reading other planes on another thread. Opens the file again.
+    pub fn try_clone(&self) -> Result<StackReader> {
+        let io = |e| CoreError::Io {
+            path: self.path.clone(),
+            source: e,
+        };
+        let f = File::open(&self.path).map_err(io)?;
+        let len = f.metadata().map_err(io)?.len();
+        if len != self.header.file_bytes {
+            return Err(self.ctx().err(TiffError::Decode {
+                page: 0,
+                reason: format!(
+                    "the file changed since it was opened ({} bytes, now {len})",
+                    self.header.file_bytes
+                ),
+            }));
+        }
+        let mut limits = Limits::default();
+        limits.ifd_value_size = MAX_TAG_BYTES;
+        let dec = Decoder::new(BufReader::with_capacity(1 << 16, f))
+            .map_err(|e| self.ctx().map(0, e))?
+            .with_limits(limits);
+        Ok(StackReader {
+            path: self.path.clone(),
+            dec,
+            le: self.le,
+            header: self.header.clone(),
+            pages: self.pages.clone(),
+            planes: self.planes.clone(),
+            loaded_ifd: usize::MAX,
+            buf: Vec::new(),
+        })
     }
 
     /// Points the decoder at IFD `ifd` (for compressed chunks), if it is not there yet.
