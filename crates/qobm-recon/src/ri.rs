@@ -34,7 +34,7 @@ pub fn to_ri(vol: &Volume<f32>, quantity: Quantity, optics: &Optics) -> Result<V
     let k0 = optics.k0();
     let data = vol.view();
     let out: Array3<f32> = match quantity {
-        Quantity::Dn => data.mapv(|d| (n0 + d as f64) as f32),
+        Quantity::Dn => data.mapv(|d| n_from_dn(d, n0)),
         Quantity::V => {
             if let Some(((z, y, x), &value)) = data
                 .indexed_iter()
@@ -57,6 +57,19 @@ pub fn to_ri(vol: &Volume<f32>, quantity: Quantity, optics: &Optics) -> Result<V
     r.set_meta("quantity", "n");
     r.set_meta("n0", n0.to_string());
     Ok(r)
+}
+
+/// n = n0 + Δn, rounded once to f32 (what [`to_ri`] computes per voxel for Δn).
+#[inline]
+fn n_from_dn(dn: f32, n0: f64) -> f32 {
+    (n0 + dn as f64) as f32
+}
+
+/// [`to_ri`] of a Δn array in place: each voxel becomes n = n0 + Δn, the same bits as
+/// `to_ri(.., Quantity::Dn, ..)` without allocating a second array.
+pub(crate) fn dn_to_n_in_place(a: &mut Array3<f32>, optics: &Optics) {
+    let n0 = optics.n0();
+    a.mapv_inplace(|d| n_from_dn(d, n0));
 }
 
 /// The scattering potential of index `n`: V = k0²(n0² − n²) in rad²/µm² (seed Eq. 11).
@@ -86,19 +99,19 @@ pub fn born_warnings(
     let dz = grid.voxel_um()[0];
     let k0 = optics.k0();
     let (_, ny, nx) = dn.dim();
+    // Column sums ∫Δn dz accumulated plane by plane (memory order), each column's terms
+    // added in z order as a per-column sum would.
+    let mut col = ndarray::Array2::<f64>::zeros((ny, nx));
+    for plane in dn.outer_iter() {
+        ndarray::Zip::from(&mut col)
+            .and(&plane)
+            .for_each(|c, &v| *c += v as f64);
+    }
     let mut worst = (0f64, 0usize, 0usize);
-    for y in 0..ny {
-        for x in 0..nx {
-            let p = (k0
-                * dz
-                * dn.slice(ndarray::s![.., y, x])
-                    .iter()
-                    .map(|&v| v as f64)
-                    .sum::<f64>())
-            .abs();
-            if p > worst.0 {
-                worst = (p, y, x);
-            }
+    for ((y, x), &c) in col.indexed_iter() {
+        let p = (k0 * dz * c).abs();
+        if p > worst.0 {
+            worst = (p, y, x);
         }
     }
     let mut w = Vec::new();

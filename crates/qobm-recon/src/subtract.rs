@@ -119,29 +119,8 @@ pub fn subtract(a: &Volume<f32>, b: &Volume<f32>, opts: &SubtractOptions) -> Res
             )
         }
     };
-    let off = opts.offset_adu as f64;
-    let thr = opts.threshold as f64;
-    let mode = opts.mode;
+    let kernel = Kernel::new(opts);
     let mut out = Array3::<f32>::zeros((nz, ny, nx));
-    let kernel = |o: &mut f32, &va: &f32, &vb: &f32, fl: f32| -> u64 {
-        let fl = fl as f64;
-        if fl <= 0.0 {
-            *o = 0.0;
-            return 1;
-        }
-        let pa = (va as f64 - off) / fl;
-        let pb = (vb as f64 - off) / fl;
-        let s = pa + pb;
-        if s <= thr || s <= 0.0 && mode == SubtractMode::Normalized {
-            *o = 0.0;
-            return 1;
-        }
-        *o = match mode {
-            SubtractMode::Normalized => ((pa - pb) / s) as f32,
-            SubtractMode::Difference => (pa - pb) as f32,
-        };
-        0
-    };
     let av = a.view();
     let bv = b.view();
     let masked: u64 = out
@@ -153,12 +132,13 @@ pub fn subtract(a: &Volume<f32>, b: &Volume<f32>, opts: &SubtractOptions) -> Res
             for y in 0..ny {
                 for x in 0..nx {
                     let fl = flat.as_ref().map_or(1.0, |f| f[[z, y, x]]);
-                    n += kernel(&mut plane[[y, x]], &av[[z, y, x]], &bv[[z, y, x]], fl);
+                    n += kernel.apply(&mut plane[[y, x]], av[[z, y, x]], bv[[z, y, x]], fl);
                 }
             }
             n
         })
         .sum();
+    let thr = kernel.thr;
     if masked > 0 {
         tracing::warn!(
             masked,
@@ -168,6 +148,7 @@ pub fn subtract(a: &Volume<f32>, b: &Volume<f32>, opts: &SubtractOptions) -> Res
     } else {
         tracing::debug!("subtract: no masked pixels ({name_a} - {name_b})");
     }
+    let (off, thr, mode) = (kernel.off, kernel.thr, kernel.mode);
     let mut v = Volume::new(*a.grid(), out)?;
     v.set_meta("masked_pixels", masked.to_string());
     v.set_meta("subtract_mode", format!("{mode:?}").to_lowercase());
@@ -175,4 +156,65 @@ pub fn subtract(a: &Volume<f32>, b: &Volume<f32>, opts: &SubtractOptions) -> Res
     v.set_meta("threshold", thr.to_string());
     v.set_meta("subtract_inputs", format!("{name_a} - {name_b}"));
     Ok(v)
+}
+
+/// The per-pixel rule of [`subtract`]: offset, flat, mask, then (a' − b')/(a' + b') or
+/// a' − b', computed in f64 and rounded once to f32. Shared with the tiled reader, which
+/// applies it row by row to the planes it reads, so both give the same bits.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Kernel {
+    off: f64,
+    thr: f64,
+    mode: SubtractMode,
+}
+
+impl Kernel {
+    /// The rule of `opts` (its flat field aside: the caller passes each pixel's value).
+    pub(crate) fn new(opts: &SubtractOptions) -> Kernel {
+        Kernel {
+            off: opts.offset_adu as f64,
+            thr: opts.threshold as f64,
+            mode: opts.mode,
+        }
+    }
+
+    /// Writes the result for frames `va`, `vb` and flat value `fl` to `o`; returns 1 when
+    /// the pixel is masked (set to 0), else 0.
+    #[inline]
+    pub(crate) fn apply(&self, o: &mut f32, va: f32, vb: f32, fl: f32) -> u64 {
+        let fl = fl as f64;
+        if fl <= 0.0 {
+            *o = 0.0;
+            return 1;
+        }
+        let pa = (va as f64 - self.off) / fl;
+        let pb = (vb as f64 - self.off) / fl;
+        let s = pa + pb;
+        if s <= self.thr || s <= 0.0 && self.mode == SubtractMode::Normalized {
+            *o = 0.0;
+            return 1;
+        }
+        *o = match self.mode {
+            SubtractMode::Normalized => ((pa - pb) / s) as f32,
+            SubtractMode::Difference => (pa - pb) as f32,
+        };
+        0
+    }
+
+    /// [`Kernel::apply`] over one row: `a`, `b`, `out` (and `flat`, when given) of equal
+    /// length. Returns the number of masked pixels.
+    pub(crate) fn row(&self, out: &mut [f32], a: &[f32], b: &[f32], flat: Option<&[f32]>) -> u64 {
+        match flat {
+            None => out
+                .iter_mut()
+                .zip(a.iter().zip(b))
+                .map(|(o, (&va, &vb))| self.apply(o, va, vb, 1.0))
+                .sum(),
+            Some(f) => out
+                .iter_mut()
+                .zip(a.iter().zip(b).zip(f))
+                .map(|(o, ((&va, &vb), &fl))| self.apply(o, va, vb, fl))
+                .sum(),
+        }
+    }
 }

@@ -19,9 +19,7 @@ use crate::pipeline::{
 };
 use crate::tikhonov::{Alpha, TikhonovPlan};
 use crate::tv::{tv, Constraint, TvOptions};
-use crate::{
-    born_warnings, stack2d, subtract, to_ri, Quantity, ReconError, Result, SubtractOptions,
-};
+use crate::{born_warnings, stack2d, subtract, ReconError, Result, SubtractOptions};
 use qobm_core::acquisition::Acquisition;
 use qobm_core::blocks::{create_sink, BlockSink, MemSink, OutputFormat, SinkSpec};
 use qobm_core::progress::Job;
@@ -400,42 +398,142 @@ impl<'a> Tiled<'a> {
     }
 
     /// The normalised-difference stacks of tile `index` on the tile shape (zeros outside
-    /// the field), and the number of masked pixels of its read.
-    fn tile_differences(&mut self, index: usize) -> Result<(Vec<Array3<f32>>, u64)> {
+    /// the field) into `bufs` (one per pair; arrays of the tile shape are reused, others
+    /// replaced), and the number of masked pixels of its read.
+    fn tile_differences(&mut self, index: usize, bufs: &mut Vec<Array3<f32>>) -> Result<u64> {
         let l = &self.plan.layout;
         let t = l.tile(index);
         let ts = l.tile_shape();
         let [_, ny, nx] = self.field.shape();
         let (rows, oy) = t.read_range(0, ny, ts[1]);
         let (cols, ox) = t.read_range(1, nx, ts[2]);
-        self.region_differences(rows, cols, ts, [oy, ox])
+        self.region_differences(rows, cols, ts, [oy, ox], bufs)
+    }
+
+    /// The normalised-difference stacks of tile `index` as [`Tiled::run`] solves them: one
+    /// array of the tile shape per opposed pair (zeros outside the field), and the number
+    /// of masked pixels. Allocates the arrays.
+    pub fn differences(&mut self, index: usize) -> Result<(Vec<Array3<f32>>, u64)> {
+        let mut d = Vec::new();
+        let m = self.tile_differences(index, &mut d)?;
+        Ok((d, m))
     }
 
     /// The normalised differences of every pair over field rows × cols, placed at `at` in
-    /// zero arrays of `shape`, and the number of masked pixels.
+    /// `out`'s arrays of `shape` (zero elsewhere; arrays of another shape are replaced), and
+    /// the number of masked pixels. Each pair's planes are read and subtracted straight
+    /// into its array ([`Tiled::pair_into`]).
     fn region_differences(
         &mut self,
         rows: Range<usize>,
         cols: Range<usize>,
         shape: [usize; 3],
         at: [usize; 2],
-    ) -> Result<(Vec<Array3<f32>>, u64)> {
+        out: &mut Vec<Array3<f32>>,
+    ) -> Result<u64> {
         let flat = self.flat_region(&rows, &cols)?;
-        let mut out = Vec::with_capacity(self.pairs.len());
-        let mut masked = 0;
-        for k in 0..self.pairs.len() {
-            let (_, _, d) = self.pair_region(k, &rows, &cols, &flat)?;
-            masked += d
-                .meta()
-                .get("masked_pixels")
-                .and_then(|m| m.parse::<u64>().ok())
-                .unwrap_or(0);
-            let mut full = Array3::<f32>::zeros((shape[0], shape[1], shape[2]));
-            full.slice_mut(s![.., at[0]..at[0] + rows.len(), at[1]..at[1] + cols.len()])
-                .assign(&d.view());
-            out.push(full);
+        let np = self.pairs.len();
+        let dim = (shape[0], shape[1], shape[2]);
+        out.truncate(np);
+        let covers = at == [0, 0] && rows.len() == shape[1] && cols.len() == shape[2];
+        for a in out.iter_mut() {
+            if a.dim() != dim {
+                *a = Array3::zeros(dim);
+            } else if !covers {
+                // the part outside the field read must be zero; the rest is overwritten
+                a.fill(0.0);
+            }
         }
-        Ok((out, masked))
+        while out.len() < np {
+            out.push(Array3::zeros(dim));
+        }
+        let mut masked = 0;
+        for (k, full) in out.iter_mut().enumerate() {
+            let dst = full.slice_mut(s![.., at[0]..at[0] + rows.len(), at[1]..at[1] + cols.len()]);
+            masked += self.pair_into(k, &rows, &cols, flat.as_ref(), dst)?;
+        }
+        Ok(masked)
+    }
+
+    /// Pair `k`'s normalised difference over field rows × cols written into `dst`
+    /// (`[nz, rows, cols]`): each plane of both stacks read into a plane buffer, the camera
+    /// offset subtracted in f32 (as [`Tiled::read_region`] does), then [`subtract`]'s
+    /// per-pixel rule row by row — the same bits as `subtract` on the read regions. The
+    /// planes are shared among rayon's threads, each with its own readers
+    /// ([`StackReader::try_clone`]). Returns the masked pixels; allocates two planes per
+    /// thread.
+    fn pair_into(
+        &self,
+        k: usize,
+        rows: &Range<usize>,
+        cols: &Range<usize>,
+        flat: Option<&Volume<f32>>,
+        mut dst: ndarray::ArrayViewMut3<f32>,
+    ) -> Result<u64> {
+        use rayon::prelude::*;
+        let (i, j) = self.pairs[k];
+        let (nr, nc) = (rows.len(), cols.len());
+        let nz = dst.dim().0;
+        if nz == 0 || nr == 0 || nc == 0 {
+            return Ok(0);
+        }
+        let off = self.acq.camera_offset_adu.filter(|&o| o != 0.0);
+        let kernel = crate::subtract::Kernel::new(&SubtractOptions::default());
+        let flat = flat.map(|f| f.view());
+        let threads = rayon::current_num_threads().max(1);
+        let per = nz.div_ceil(threads * 2).max(1);
+        let readers = [&self.readers[i], &self.readers[j]];
+        let t0 = Instant::now();
+        let read_ns = std::sync::atomic::AtomicU64::new(0);
+        use std::sync::atomic::Ordering::Relaxed;
+        let masked = dst
+            .axis_chunks_iter_mut(ndarray::Axis(0), per)
+            .into_par_iter()
+            .enumerate()
+            .map(|(c, mut chunk)| -> Result<u64> {
+                let mut r = [readers[0].try_clone()?, readers[1].try_clone()?];
+                let mut planes = [vec![0f32; nr * nc], vec![0f32; nr * nc]];
+                let mut row = vec![0f32; nc];
+                let mut masked = 0u64;
+                for (dz, mut out) in chunk.outer_iter_mut().enumerate() {
+                    let z = c * per + dz;
+                    let t = Instant::now();
+                    for (rd, plane) in r.iter_mut().zip(planes.iter_mut()) {
+                        rd.read_region_into::<f32>(0, z, rows.clone(), cols.clone(), plane)?;
+                        check_plane(plane, nc, rd, z, [rows.start, cols.start])?;
+                        if let Some(o) = off {
+                            plane.iter_mut().for_each(|x| *x -= o as f32);
+                        }
+                    }
+                    read_ns.fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
+                    let fl = flat.as_ref().map(|f| {
+                        let fz = if f.dim().0 == 1 { 0 } else { z };
+                        f.index_axis(ndarray::Axis(0), fz)
+                    });
+                    for (y, mut line) in out.outer_iter_mut().enumerate() {
+                        let a = &planes[0][y * nc..(y + 1) * nc];
+                        let b = &planes[1][y * nc..(y + 1) * nc];
+                        let f = fl.as_ref().map(|f| f.row(y));
+                        let f = f.as_ref().and_then(|f| f.as_slice());
+                        match line.as_slice_mut() {
+                            Some(o) => masked += kernel.row(o, a, b, f),
+                            None => {
+                                masked += kernel.row(&mut row, a, b, f);
+                                line.assign(&ndarray::ArrayView1::from(&row[..]));
+                            }
+                        }
+                    }
+                }
+                Ok(masked)
+            })
+            .try_reduce(|| 0, |a, b| Ok(a + b));
+        tracing::debug!(
+            pair = k,
+            wall_s = t0.elapsed().as_secs_f64(),
+            read_thread_s = read_ns.load(Relaxed) as f64 * 1e-9,
+            "pair region read and subtracted"
+        );
+        masked
     }
 
     /// Pair `k`'s stacks over field rows × cols and their normalised difference.
@@ -650,7 +748,7 @@ impl<'a> Tiled<'a> {
     /// outside the field read as data): what [`Tiled::run`] crops to the core, exposed for
     /// seam studies (blending the overlaps instead of cropping).
     pub fn solve_tile(&mut self, index: usize, alpha: Alpha) -> Result<(Array3<f32>, f64)> {
-        let (d, _) = self.tile_differences(index)?;
+        let (d, _) = self.differences(index)?;
         let (x, a, _) = self.solve(&d, alpha)?;
         Ok((x, a.0))
     }
@@ -660,55 +758,150 @@ impl<'a> Tiled<'a> {
     /// Reports progress per tile (with an ETA in the log) and honours cancellation between
     /// tile stages. The sinks are not finished: the caller finishes them after success, so
     /// an interrupted run leaves no output that looks complete.
+    ///
+    /// Writing runs on a second thread ([`TileWriter`]) while the next tile is read and
+    /// solved: one core (`nz × core_y × core_x` f32) is in flight at most, handed over
+    /// when the writer has finished the one before, and tiles are written in raster order.
+    /// With `resume`, every tile is first checked against both sinks (`has_block`, which
+    /// re-verifies the checksums); the ones they hold are read back on the writer thread
+    /// in their raster place, so the previews, the entropy and the seam metric cover them.
     pub fn run(
         &mut self,
         dn: &mut dyn BlockSink,
         ri: &mut dyn BlockSink,
-        mut stats: Option<&mut StreamStats>,
+        stats: Option<&mut StreamStats>,
         job: &Job,
     ) -> Result<TiledResult> {
         let layout: TileLayout = self.plan.layout.clone();
         let nz = self.field.shape()[0];
-        let mut time = [0f64; 3];
-        let mut warnings = Vec::new();
-        let alpha = Alpha::Fixed(self.alpha.0);
-        let mut iterations = 0;
-        let (mut written, mut skipped, mut masked) = (0usize, 0usize, 0u64);
-        let start = Instant::now();
-        let mut seams = SeamMeter::new(&layout);
-        job.start("tiles", layout.count() as u64);
-        for (n, idx) in (0..layout.count()).enumerate() {
-            job.check()?;
-            let t = layout.tile(idx);
-            let origin = [0, t.core_origin[0], t.core_origin[1]];
-            let cshape = [nz, t.core_shape[0], t.core_shape[1]];
-            let have =
-                self.resume && dn.has_block(origin, cshape)? && ri.has_block(origin, cshape)?;
-            if have {
-                // A resumed tile is read back, so the previews, the entropy and the seam
-                // metric cover it as if it had been solved again.
-                let mut core = Array3::<f32>::zeros(cshape);
-                dn.read_block(origin, core.view_mut())?;
-                seams.add(idx, core.view())?;
-                if let Some(s) = stats.as_deref_mut() {
-                    s.add(origin, core.view())?;
+        let count = layout.count();
+        let mut have = vec![false; count];
+        if self.resume {
+            for (idx, h) in have.iter_mut().enumerate() {
+                let t = layout.tile(idx);
+                let origin = [0, t.core_origin[0], t.core_origin[1]];
+                let cshape = [nz, t.core_shape[0], t.core_shape[1]];
+                *h = dn.has_block(origin, cshape)? && ri.has_block(origin, cshape)?;
+            }
+        }
+        let writer = TileWriter {
+            layout: &layout,
+            grid: self.field,
+            optics: &self.acq.optics,
+            dn,
+            ri,
+            stats,
+            seams: SeamMeter::new(&layout),
+            warnings: Vec::new(),
+            seconds: 0.0,
+            job,
+            start: Instant::now(),
+        };
+        let (tx, rx) = std::sync::mpsc::sync_channel::<(usize, Option<Array3<f32>>)>(0);
+        job.start("tiles", count as u64);
+        let (solved, written) = std::thread::scope(|scope| {
+            let handle = std::thread::Builder::new()
+                .name("qobm-tile-writer".into())
+                .spawn_scoped(scope, move || writer.serve(rx))
+                .map_err(|e| {
+                    ReconError::invalid("tile writer", e, "could not start the writing thread")
+                });
+            let handle = match handle {
+                Ok(h) => h,
+                Err(e) => {
+                    return (
+                        Err(e),
+                        Err(ReconError::invalid("tile writer", "", "not started")),
+                    )
                 }
-                skipped += 1;
-                job.inc(1);
+            };
+            let solved = self.solve_tiles(&layout, &have, &tx, job);
+            drop(tx);
+            let written = match handle.join() {
+                Ok(w) => w,
+                Err(_) => Err(ReconError::invalid(
+                    "tile writer",
+                    "panic",
+                    "the thread writing the tiles panicked",
+                )),
+            };
+            (solved, written)
+        });
+        // The writer's error (a sink that failed) is the cause when both failed: the
+        // solving side then only saw its hand-over refused.
+        let w = written?;
+        let s = solved?;
+        job.finish();
+        let seam_ratio = w.seams.ratio();
+        tracing::info!(
+            seam_ratio,
+            "seam metric: mean |jump| across tile borders / mean |jump| inside the cores"
+        );
+        let mut warnings = w.warnings;
+        if s.masked > 0 {
+            warnings.push(format!(
+                "{} pixels with a + b <= 0 masked (counted per tile read: overlap pixels once per tile reading them)",
+                s.masked
+            ));
+        }
+        warnings.extend(self.az_warnings.iter().cloned());
+        let skipped = have.iter().filter(|&&h| h).count();
+        Ok(TiledResult {
+            alpha: self.alpha,
+            iterations: s.iterations,
+            warnings,
+            timings: vec![
+                ("otf".into(), self.otf_seconds),
+                ("read".into(), s.read),
+                ("solve".into(), s.solve),
+                ("write".into(), w.seconds),
+                ("write_wait".into(), s.wait),
+            ],
+            source: self.source.clone(),
+            tiles_written: count - skipped,
+            tiles_skipped: skipped,
+            seam_ratio,
+        })
+    }
+
+    /// The solving side of [`Tiled::run`]: reads and solves each tile `have` does not mark,
+    /// hands its core (or `None` for a tile the sinks hold) to the writer through `tx`.
+    fn solve_tiles(
+        &mut self,
+        layout: &TileLayout,
+        have: &[bool],
+        tx: &std::sync::mpsc::SyncSender<(usize, Option<Array3<f32>>)>,
+        job: &Job,
+    ) -> Result<SolveStats> {
+        let alpha = Alpha::Fixed(self.alpha.0);
+        let mut st = SolveStats::default();
+        // The differences' arrays, reused from tile to tile.
+        let mut d = Vec::new();
+        let refused = || {
+            ReconError::invalid(
+                "tile writer",
+                "stopped",
+                "the writer stopped before the last tile",
+            )
+        };
+        for (idx, &h) in have.iter().enumerate() {
+            job.check()?;
+            if h {
+                let t = Instant::now();
+                tx.send((idx, None)).map_err(|_| refused())?;
+                st.wait += t.elapsed().as_secs_f64();
                 continue;
             }
+            let t = layout.tile(idx);
             let t1 = Instant::now();
-            let (d, m) = self.tile_differences(idx)?;
-            masked += m;
-            time[0] += t1.elapsed().as_secs_f64();
+            st.masked += self.tile_differences(idx, &mut d)?;
+            st.read += t1.elapsed().as_secs_f64();
             job.check()?;
             let t2 = Instant::now();
             let (x, _, it) = self.solve(&d, alpha)?;
-            drop(d);
-            time[1] += t2.elapsed().as_secs_f64();
-            iterations = iterations.max(it);
+            st.solve += t2.elapsed().as_secs_f64();
+            st.iterations = st.iterations.max(it);
             job.check()?;
-            let t3 = Instant::now();
             let o = layout.overlap();
             let core = x
                 .slice(s![
@@ -718,63 +911,164 @@ impl<'a> Tiled<'a> {
                 ])
                 .to_owned();
             drop(x);
-            seams.add(idx, core.view())?;
-            let g = Grid::new(cshape, self.field.voxel_um())?;
-            let dv = Volume::new(g, core)?;
-            if warnings.is_empty() {
-                warnings.extend(
-                    born_warnings(dv.view(), &g, &self.acq.optics)
-                        .into_iter()
-                        .map(|w| format!("tile at {:?}: {w}", t.core_origin)),
-                );
+            let t3 = Instant::now();
+            tx.send((idx, Some(core))).map_err(|_| refused())?;
+            st.wait += t3.elapsed().as_secs_f64();
+        }
+        Ok(st)
+    }
+}
+
+/// Seconds between successive calls (for the debug log of the writer's stages).
+struct Laps(Instant);
+
+impl Laps {
+    fn start() -> Laps {
+        Laps(Instant::now())
+    }
+    fn next(&mut self) -> f64 {
+        let now = Instant::now();
+        let s = (now - self.0).as_secs_f64();
+        self.0 = now;
+        s
+    }
+}
+
+/// What the solving side of [`Tiled::run`] measured (seconds, pixels).
+#[derive(Debug, Default)]
+struct SolveStats {
+    read: f64,
+    solve: f64,
+    /// Time spent waiting for the writer to take a core.
+    wait: f64,
+    iterations: usize,
+    masked: u64,
+}
+
+/// The writing side of [`Tiled::run`], on its own thread: for each core handed over (in
+/// raster order) the seam meter, the first-Born check, n = n0 + Δn, both sinks and the
+/// streamed statistics; for a tile the sinks already hold, its core read back.
+struct TileWriter<'s> {
+    layout: &'s TileLayout,
+    grid: Grid,
+    optics: &'s Optics,
+    dn: &'s mut dyn BlockSink,
+    ri: &'s mut dyn BlockSink,
+    stats: Option<&'s mut StreamStats>,
+    seams: SeamMeter,
+    warnings: Vec<String>,
+    /// Seconds spent writing (everything after the hand-over).
+    seconds: f64,
+    job: &'s Job,
+    start: Instant,
+}
+
+impl TileWriter<'_> {
+    /// Handles cores until the solving side hangs up; returns itself for its results.
+    fn serve(
+        mut self,
+        rx: std::sync::mpsc::Receiver<(usize, Option<Array3<f32>>)>,
+    ) -> Result<Self> {
+        let mut done = 0;
+        for (idx, core) in rx {
+            let t = Instant::now();
+            match core {
+                Some(c) => self.write(idx, c)?,
+                None => self.resumed(idx)?,
             }
-            let rv = to_ri(&dv, Quantity::Dn, &self.acq.optics)?;
-            dn.write_block(origin, dv.view())?;
-            ri.write_block(origin, rv.view())?;
-            written += 1;
-            if let Some(s) = stats.as_deref_mut() {
-                s.add(origin, dv.view())?;
-            }
-            time[2] += t3.elapsed().as_secs_f64();
-            job.inc(1);
-            let done = n + 1;
-            let el = start.elapsed().as_secs_f64();
+            self.seconds += t.elapsed().as_secs_f64();
+            self.job.inc(1);
+            done += 1;
+            let (n, el) = (self.layout.count(), self.start.elapsed().as_secs_f64());
             tracing::info!(
                 tile = idx,
                 done,
-                of = layout.count(),
-                eta_s = el / done as f64 * (layout.count() - done) as f64,
+                of = n,
+                eta_s = el / done as f64 * (n - done) as f64,
                 "tile written"
             );
         }
-        job.finish();
-        let seam_ratio = seams.ratio();
-        tracing::info!(
-            seam_ratio,
-            "seam metric: mean |jump| across tile borders / mean |jump| inside the cores"
-        );
-        if masked > 0 {
-            warnings.push(format!(
-                "{masked} pixels with a + b <= 0 masked (counted per tile read: overlap pixels once per tile reading them)"
-            ));
-        }
-        warnings.extend(self.az_warnings.iter().cloned());
-        Ok(TiledResult {
-            alpha: self.alpha,
-            iterations,
-            warnings,
-            timings: vec![
-                ("otf".into(), self.otf_seconds),
-                ("read".into(), time[0]),
-                ("solve".into(), time[1]),
-                ("write".into(), time[2]),
-            ],
-            source: self.source.clone(),
-            tiles_written: written,
-            tiles_skipped: skipped,
-            seam_ratio,
-        })
+        Ok(self)
     }
+
+    fn origin_shape(&self, idx: usize) -> ([usize; 3], [usize; 3]) {
+        let t = self.layout.tile(idx);
+        let nz = self.grid.shape()[0];
+        (
+            [0, t.core_origin[0], t.core_origin[1]],
+            [nz, t.core_shape[0], t.core_shape[1]],
+        )
+    }
+
+    /// A tile the sinks hold: read back so the previews, entropy and seams cover it.
+    fn resumed(&mut self, idx: usize) -> Result<()> {
+        let (origin, cshape) = self.origin_shape(idx);
+        let mut core = Array3::<f32>::zeros(cshape);
+        self.dn.read_block(origin, core.view_mut())?;
+        self.seams.add(idx, core.view())?;
+        if let Some(s) = self.stats.as_deref_mut() {
+            s.add(origin, core.view())?;
+        }
+        Ok(())
+    }
+
+    /// Writes a solved core: Δn to `dn`, then the same array turned into n = n0 + Δn in
+    /// place to `ri` (one core in memory, not two).
+    fn write(&mut self, idx: usize, core: Array3<f32>) -> Result<()> {
+        let (origin, cshape) = self.origin_shape(idx);
+        let mut lap = Laps::start();
+        self.seams.add(idx, core.view())?;
+        let g = Grid::new(cshape, self.grid.voxel_um())?;
+        if self.warnings.is_empty() {
+            let at = [origin[1], origin[2]];
+            self.warnings.extend(
+                born_warnings(core.view(), &g, self.optics)
+                    .into_iter()
+                    .map(|w| format!("tile at {at:?}: {w}")),
+            );
+        }
+        let t_check = lap.next();
+        if let Some(s) = self.stats.as_deref_mut() {
+            s.add(origin, core.view())?;
+        }
+        let t_stats = lap.next();
+        self.dn.write_block(origin, core.view())?;
+        let t_dn = lap.next();
+        let mut n = core;
+        crate::ri::dn_to_n_in_place(&mut n, self.optics);
+        let t_n = lap.next();
+        self.ri.write_block(origin, n.view())?;
+        tracing::debug!(
+            tile = idx,
+            seams_born_s = t_check,
+            stats_s = t_stats,
+            dn_sink_s = t_dn,
+            to_n_s = t_n,
+            ri_sink_s = lap.next(),
+            "tile write stages"
+        );
+        Ok(())
+    }
+}
+
+/// An error naming the stack, the plane and the field voxel when `plane` (rows of `nc`
+/// columns, from field row `at[0]` and column `at[1]` of plane `z`) holds a NaN or
+/// infinity; integer stacks hold none, so they are not scanned.
+fn check_plane(plane: &[f32], nc: usize, r: &StackReader, z: usize, at: [usize; 2]) -> Result<()> {
+    use qobm_core::tiff::SampleType;
+    if !matches!(r.header().sample, SampleType::F32 | SampleType::F64) {
+        return Ok(());
+    }
+    let Some(p) = plane.iter().position(|v| !v.is_finite()) else {
+        return Ok(());
+    };
+    Err(ReconError::NonFinite {
+        source_name: r.path().display().to_string(),
+        plane: z,
+        y: at[0] + p / nc.max(1),
+        x: at[1] + p % nc.max(1),
+        value: plane[p],
+    })
 }
 
 /// [`crate::pipeline::reconstruct_with`]'s tiled branch: the tiled solve into memory sinks,
@@ -921,6 +1215,7 @@ pub fn reconstruct_to_dir(
         serde_json::Value::Null => {}
         v => prov.param("parameters", v.clone()),
     }
+    let t1 = Instant::now();
     for i in 0..acq.leds.len() {
         if let Some(p) = acq.led_path(i) {
             prov.input_file(&p).map_err(io(&p))?;
@@ -931,6 +1226,8 @@ pub fn reconstruct_to_dir(
             prov.output_file(f).map_err(io(f))?;
         }
     }
+    r.timings
+        .push(("provenance hashes".into(), t1.elapsed().as_secs_f64()));
     for (step, s) in &r.timings {
         prov.timing(step.clone(), *s);
     }

@@ -63,22 +63,63 @@ impl StreamStats {
     /// Adds a block at `origin` (`[z, y, x]`) of the volume. Errors on a NaN/Inf value.
     pub fn add(&mut self, origin: [usize; 3], data: ArrayView3<f32>) -> Result<()> {
         let f = self.factor;
-        for ((z, y, x), &v) in data.indexed_iter() {
-            let (gz, gy, gx) = (origin[0] + z, origin[1] + y, origin[2] + x);
-            if !v.is_finite() {
-                return Err(ReconError::NonFinite {
-                    source_name: "streamed dn".into(),
-                    plane: gz,
-                    y: gy,
-                    x: gx,
-                    value: v,
-                });
+        let [nz, ny, nx] = self.grid.shape();
+        let (bz, by, bx) = data.dim();
+        if origin[0] + bz > nz || origin[1] + by > ny || origin[2] + bx > nx {
+            return Err(ReconError::ShapeMismatch {
+                context: format!("streamed statistics: block at {origin:?} does not fit"),
+                expected: vec![nz, ny, nx],
+                got: vec![origin[0] + bz, origin[1] + by, origin[2] + bx],
+            });
+        }
+        // Voxels in raster order (z, y, x), as the histogram's range grows in that order.
+        let mut row = vec![0f32; bx];
+        for (z, plane) in data.outer_iter().enumerate() {
+            let gz = origin[0] + z;
+            for (y, line) in plane.outer_iter().enumerate() {
+                let gy = origin[1] + y;
+                let vals: &[f32] = match line.as_slice() {
+                    Some(v) => v,
+                    None => {
+                        row.iter_mut().zip(line.iter()).for_each(|(d, &v)| *d = v);
+                        &row
+                    }
+                };
+                if let Some(x) = vals.iter().position(|v| !v.is_finite()) {
+                    return Err(ReconError::NonFinite {
+                        source_name: "streamed dn".into(),
+                        plane: gz,
+                        y: gy,
+                        x: origin[2] + x,
+                        value: vals[x],
+                    });
+                }
+                {
+                    let mut sum = self.sum.slice_mut(ndarray::s![gz, gy / f, ..]);
+                    let mut count = self.count.slice_mut(ndarray::s![gz, gy / f, ..]);
+                    // rows of the owned (standard-layout) accumulators are contiguous
+                    let (Some(sum), Some(count)) = (sum.as_slice_mut(), count.as_slice_mut())
+                    else {
+                        return Err(ReconError::invalid(
+                            "streamed statistics",
+                            "layout",
+                            "accumulator rows are not contiguous",
+                        ));
+                    };
+                    for (x, &v) in vals.iter().enumerate() {
+                        let gx = (origin[2] + x) / f;
+                        sum[gx] += v as f64;
+                        count[gx] += 1;
+                    }
+                    for &v in vals {
+                        self.min = self.min.min(v);
+                        self.max = self.max.max(v);
+                    }
+                }
+                for &v in vals {
+                    self.bin(gz, v as f64);
+                }
             }
-            self.sum[[gz, gy / f, gx / f]] += v as f64;
-            self.count[[gz, gy / f, gx / f]] += 1;
-            self.min = self.min.min(v);
-            self.max = self.max.max(v);
-            self.bin(gz, v as f64);
         }
         Ok(())
     }
@@ -104,12 +145,13 @@ impl StreamStats {
             self.lo = v - 1e-3;
         }
         loop {
-            let k = ((v - self.lo) / self.width).floor();
-            if k >= 0.0 && k < FINE as f64 {
-                self.hist[z][k as usize] += 1;
+            // q in [0, FINE): its floor is its truncation, so no floor call is needed
+            let q = (v - self.lo) / self.width;
+            if (0.0..FINE as f64).contains(&q) {
+                self.hist[z][q as usize] += 1;
                 return;
             }
-            self.widen(k < 0.0);
+            self.widen(q < 0.0);
         }
     }
 
