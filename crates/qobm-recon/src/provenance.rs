@@ -228,6 +228,40 @@ impl Provenance {
         }
         Ok(())
     }
+    /// Hashes `inputs` and `outputs` in parallel (one file per rayon task) and records them
+    /// in the order given, as [`Provenance::input_file`] and [`Provenance::output_file`]
+    /// would one by one; the first error (in that order) is returned with its path.
+    pub fn files(
+        &mut self,
+        inputs: &[std::path::PathBuf],
+        outputs: &[std::path::PathBuf],
+    ) -> std::result::Result<(), (std::path::PathBuf, std::io::Error)> {
+        use rayon::prelude::*;
+        let all: Vec<&std::path::PathBuf> = inputs.iter().chain(outputs).collect();
+        let hashed: Vec<std::io::Result<(String, u64)>> =
+            all.par_iter().map(|p| sha256_file(p)).collect();
+        for (i, (p, h)) in all.into_iter().zip(hashed).enumerate() {
+            let (sha256, bytes) = h.map_err(|e| (p.clone(), e))?;
+            let rec = FileRecord {
+                path: p.clone(),
+                sha256,
+                bytes,
+            };
+            if i < inputs.len() {
+                if !self
+                    .inputs
+                    .iter()
+                    .any(|r| r.path == rec.path && r.sha256 == rec.sha256)
+                {
+                    self.inputs.push(rec);
+                }
+            } else {
+                self.outputs.retain(|r| r.path != rec.path);
+                self.outputs.push(rec);
+            }
+        }
+        Ok(())
+    }
     /// Hashes and records an output file.
     pub fn output_file(&mut self, path: &Path) -> std::io::Result<()> {
         let (sha256, bytes) = sha256_file(path)?;

@@ -1,7 +1,8 @@
 //! The block journal of a resumable output: one JSON line per block written and verified
 //! (origin, shape, SHA-256 of the block's stored bytes, value range), appended and synced
-//! after the block's data, so after a crash at any instant every line names a block whose
-//! bytes are on disk. The first line identifies the output; a resumed run with a different
+//! after the block's data was written. A line is a claim, not a proof: a resume re-hashes
+//! each journaled block's bytes on disk against its line (the sinks' `has_block`), so a
+//! block whose data had not reached the disk at a crash is rewritten. The first line identifies the output; a resumed run with a different
 //! output (shape, voxel size, layout) is refused. A torn last line (the crash hit while
 //! appending) is dropped on opening.
 
@@ -24,7 +25,7 @@ pub(crate) struct Entry {
     /// `[z, y, x]` size in voxels.
     pub shape: [usize; 3],
     /// SHA-256 (hex) of the block's stored bytes (what each sink hashes is its own: the
-    /// TIFF's sample bytes as written and synced, or the zarr chunk files as re-read).
+    /// TIFF's sample bytes as written, or the zarr chunk files as re-read).
     pub sha256: String,
     /// Smallest and largest value of the block.
     pub range: [f32; 2],
@@ -127,7 +128,7 @@ impl Journal {
         &self.entries
     }
 
-    /// Appends `e` and syncs the journal. The caller syncs the block's data first.
+    /// Appends `e` and syncs the journal (after the block's data was written).
     pub fn append(&mut self, e: Entry) -> Result<()> {
         let line = json!({
             "origin": e.origin,

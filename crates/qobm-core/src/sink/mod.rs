@@ -188,7 +188,8 @@ impl Ledger {
         Ok(())
     }
 
-    /// Journals a block whose data is written, synced and verified.
+    /// Journals a block whose data is written (the zarr sink also syncs and re-reads it; the TIFF
+    /// sink leaves the sync to `finish`, a resume re-hashing the bytes on disk).
     pub fn record(&mut self, entry: Entry) -> Result<()> {
         self.written
             .insert(entry.origin, (entry.shape, entry.range));

@@ -271,13 +271,13 @@ impl BlockSink for TiffSink {
             }
         }
         let written = hex(h);
-        let t_write = t0.elapsed().as_secs_f64();
-        self.file.sync_data().map_err(io(&self.tmp))?;
+        // The block's data is not synced here (the file is synced once, in `finish`): a
+        // resume re-hashes every journaled block on disk (`has_block`), so an entry whose
+        // bytes did not reach the disk before a crash is found and rewritten.
         tracing::debug!(
             path = %self.tmp.display(),
             ?origin,
-            convert_hash_write_s = t_write,
-            sync_s = t0.elapsed().as_secs_f64() - t_write,
+            convert_hash_write_s = t0.elapsed().as_secs_f64(),
             "TIFF block written"
         );
         self.ledger.record(Entry {

@@ -1285,16 +1285,11 @@ pub fn reconstruct_to_dir(
         v => prov.param("parameters", v.clone()),
     }
     let t1 = Instant::now();
-    for i in 0..acq.leds.len() {
-        if let Some(p) = acq.led_path(i) {
-            prov.input_file(&p).map_err(io(&p))?;
-        }
-    }
-    for f in &files {
-        if f.is_file() {
-            prov.output_file(f).map_err(io(f))?;
-        }
-    }
+    let inputs: Vec<_> = (0..acq.leds.len())
+        .filter_map(|i| acq.led_path(i))
+        .collect();
+    let outputs: Vec<_> = files.iter().filter(|f| f.is_file()).cloned().collect();
+    prov.files(&inputs, &outputs).map_err(|(p, e)| io(&p)(e))?;
     r.timings
         .push(("provenance hashes".into(), t1.elapsed().as_secs_f64()));
     for (step, s) in &r.timings {
