@@ -137,7 +137,10 @@ impl Journal {
             "min": e.range[0],
             "max": e.range[1],
         });
-        writeln!(self.file, "{line}").map_err(io(&self.path))?;
+        // one write of the whole line, so a crash tears at most this line
+        self.file
+            .write_all(format!("{line}\n").as_bytes())
+            .map_err(io(&self.path))?;
         self.file.sync_data().map_err(io(&self.path))?;
         self.entries.insert(e.origin, e);
         Ok(())

@@ -113,7 +113,8 @@ pub fn run_child_and_kill(test_name: &str, out: &Path, journal: &Path, lines: us
     let start = Instant::now();
     loop {
         let n = std::fs::read_to_string(journal)
-            .map(|t| t.lines().count().saturating_sub(1))
+            // complete lines only: a torn last line is dropped when the journal is opened
+            .map(|t| t.matches('\n').count().saturating_sub(1))
             .unwrap_or(0);
         if n >= lines {
             break;
