@@ -66,18 +66,28 @@ fn check_azimuths(p: &serde_json::Value, mode: &str) {
     }
 }
 
-#[test]
-fn reconstruct_warns_about_a_wrong_manifest_and_estimate_fixes_it() {
-    let tmp = tempfile::tempdir().unwrap();
-    let acq = tmp.path().join("acq");
-    let r = rotated_acquisition(&acq);
-    let g = *r.truth.grid();
+/// The relative projected-path error of the central bead (radius 1.5 µm, Δn 0.01) of a
+/// reconstruction's `dn.tif` in folder `out`, against `truth`.
+fn path_error_against(truth: &qobm_core::Volume<f32>) -> impl Fn(&std::path::Path) -> f64 {
+    let g = *truth.grid();
     let bead = Bead {
         center_um: qobm_sim::phantom::center_of(&g),
         radius_um: 1.5,
         dn: 0.01,
     };
-    let want = projected_opl(r.truth.view(), &g, &bead);
+    let want = projected_opl(truth.view(), &g, &bead);
+    move |out| {
+        let dn = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
+        (projected_opl(dn.view(), &g, &bead) - want).abs() / want
+    }
+}
+
+#[test]
+fn reconstruct_warns_about_a_wrong_manifest_and_estimate_fixes_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let acq = tmp.path().join("acq");
+    let r = rotated_acquisition(&acq);
+    let path_error = path_error_against(&r.truth);
     let mut path_err = Vec::new();
     for mode in ["manifest", "estimate"] {
         let out = tmp.path().join(mode);
@@ -100,8 +110,7 @@ fn reconstruct_warns_about_a_wrong_manifest_and_estimate_fixes_it() {
         );
         check_azimuths(&p, mode);
         assert_eq!(p["parameters"]["azimuth"], mode, "{}", p["parameters"]);
-        let dn = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
-        path_err.push((projected_opl(dn.view(), &g, &bead) - want).abs() / want);
+        path_err.push(path_error(&out));
     }
     eprintln!(
         "projected path error: manifest {:.1} %, estimate {:.1} %",
@@ -125,12 +134,7 @@ fn a_tiled_run_estimates_the_azimuths_on_its_probe_and_uses_them() {
         "the field is wider than one tile: {:?}",
         g.shape()
     );
-    let bead = Bead {
-        center_um: qobm_sim::phantom::center_of(&g),
-        radius_um: 1.5,
-        dn: 0.01,
-    };
-    let want = projected_opl(r.truth.view(), &g, &bead);
+    let path_error = path_error_against(&r.truth);
     let mut path_err = Vec::new();
     for mode in ["manifest", "estimate"] {
         let out = tmp.path().join(mode);
@@ -153,8 +157,7 @@ fn a_tiled_run_estimates_the_azimuths_on_its_probe_and_uses_them() {
             p["warnings"]
         );
         check_azimuths(&p, mode);
-        let dn = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
-        path_err.push((projected_opl(dn.view(), &g, &bead) - want).abs() / want);
+        path_err.push(path_error(&out));
     }
     eprintln!(
         "tiled: projected path error: manifest {:.1} %, estimate {:.1} %",
