@@ -466,6 +466,10 @@ pub fn kernel_radius_px(plan: &TikhonovPlan, alpha: f64, voxel_yx_um: [f64; 2], 
 /// data, which weight the tail's low frequencies — where the estimator reaches farthest.
 /// Why not a worst-case bound: Young's inequality ‖e‖ ≤ Σ_k ‖K_k,>R‖₁ ‖d_k‖ holds for any
 /// data but is loose by the kernel's oscillation (an L1 norm of a sign-changing tail).
+/// The radius searched is at most `max_px` and half the probe grid's smaller side: when the
+/// estimate is still above `tol` there, that radius and its estimate are returned (the
+/// caller warns; [`max_overlap`] gives the largest overlap a memory budget allows).
+///
 /// Costs two 3D transforms per pair for the kernels, one per pair for the data, and per
 /// bisection step one per pair plus one inverse.
 pub fn kernel_tail_radius_px(
@@ -474,6 +478,7 @@ pub fn kernel_tail_radius_px(
     data: &[ndarray::ArrayView3<f32>],
     voxel_yx_um: [f64; 2],
     tol: f64,
+    max_px: usize,
 ) -> Result<(f64, f64)> {
     let quiet = qobm_core::progress::Job::silent();
     let pad = plan.pad_shape();
@@ -523,7 +528,7 @@ pub fn kernel_tail_radius_px(
         }
         acc.map_or(0.0, |s| (sq(&fft::irfft3(s, px)) / x2).sqrt())
     };
-    let (mut lo, mut hi) = (0usize, py.min(px) / 2);
+    let (mut lo, mut hi) = (0usize, (py.min(px) / 2).min(max_px));
     let mut at_hi = rel(hi as f64);
     if at_hi > tol {
         return Ok((hi as f64, at_hi));
@@ -655,9 +660,65 @@ pub fn plan_tiling(
     })
 }
 
+/// A capped overlap leaves cores at least this many times the overlap wide: past that, a
+/// tile's padded area grows faster than the truncation error it removes.
+pub const MIN_CORE_PER_OVERLAP: usize = 2;
+
+/// Step (voxels) of the overlaps [`max_overlap`] tries.
+const OVERLAP_STEP: usize = 8;
+
+/// The largest overlap (a multiple of 8 voxels, at most half the field's smaller lateral
+/// side) that a memory budget allows: `plan` is [`plan_tiling`] with every argument but the
+/// overlap fixed, and an overlap is allowed when its plan is untiled, or its tile fits the
+/// budget and (`forced_core` false) its core is at least [`MIN_CORE_PER_OVERLAP`] times the
+/// overlap. 0 when none is.
+pub fn max_overlap(
+    field_yx: [usize; 2],
+    forced_core: bool,
+    plan: impl Fn(usize) -> Result<TilingPlan>,
+) -> usize {
+    let allowed = |o: usize| match plan(o) {
+        Err(_) => false,
+        Ok(p) if !p.layout.is_tiled() || forced_core => true,
+        Ok(p) => p.layout.core()[0].min(p.layout.core()[1]) >= MIN_CORE_PER_OVERLAP * o,
+    };
+    let hi = field_yx[0].min(field_yx[1]) / 2 / OVERLAP_STEP;
+    (0..=hi)
+        .rev()
+        .map(|k| k * OVERLAP_STEP)
+        .find(|&o| allowed(o))
+        .unwrap_or(0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn max_overlap_is_the_largest_that_fits_and_leaves_wide_enough_cores() {
+        let o = Optics::new(0.72, 1.4, 0.7).unwrap();
+        let v = [0.5, 0.12, 0.12];
+        let f = [32, 2048, 2048];
+        let plan = |budget: u64, core: Option<[usize; 2]>| {
+            move |ov: usize| plan_tiling(f, v, &o, Method::Tikhonov, Some(0), budget, core, ov, 0.0)
+        };
+        let budget = 1u64 << 30;
+        let m = max_overlap([2048, 2048], false, plan(budget, None));
+        assert!(m > 0 && m % OVERLAP_STEP == 0, "{m}");
+        let p = plan(budget, None)(m).unwrap();
+        assert!(p.tile_bytes <= budget && p.layout.core()[0] >= MIN_CORE_PER_OVERLAP * m);
+        // the next step up either does not fit or leaves too narrow a core
+        let q = plan(budget, None)(m + OVERLAP_STEP);
+        assert!(q.map_or(true, |q| q.layout.core()[0]
+            < MIN_CORE_PER_OVERLAP * (m + OVERLAP_STEP)));
+        // a bigger budget allows at least as much; a forced core is held to the budget only
+        assert!(max_overlap([2048, 2048], false, plan(4 * budget, None)) >= m);
+        let forced = max_overlap([2048, 2048], true, plan(budget, Some([128, 128])));
+        assert!(plan(budget, Some([128, 128]))(forced).is_ok());
+        assert!(plan(budget, Some([128, 128]))(forced + OVERLAP_STEP).is_err());
+        // nothing fits a budget below one aligned core
+        assert_eq!(max_overlap([2048, 2048], false, plan(1 << 20, None)), 0);
+    }
 
     #[test]
     fn layout_covers_the_field_once_with_one_tile_shape() {

@@ -116,6 +116,29 @@ pub struct TiledResult {
     pub seam_ratio: Option<f64>,
 }
 
+/// [`plan_tiling`] of a `shape` field of `acq` solved by `opts` within `req`'s budget.
+fn plan_of(
+    acq: &Acquisition,
+    opts: &ReconOptions,
+    req: &TileRequest,
+    shape: [usize; 3],
+    core: Option<[usize; 2]>,
+    overlap: usize,
+    radius: f64,
+) -> Result<TilingPlan> {
+    plan_tiling(
+        shape,
+        acq.voxel_um,
+        &acq.optics,
+        opts.method,
+        opts.otf_pad_z,
+        req.budget,
+        core,
+        overlap,
+        radius,
+    )
+}
+
 /// The source on the tile grid: a `source.tif` is read on the field's grid (its pitch is the
 /// field's when the file does not say) and resampled; a model or the default lobe is built
 /// on the tile grid directly.
@@ -207,19 +230,8 @@ impl<'a> Tiled<'a> {
             }
         }
         let field = Grid::new(shape, acq.voxel_um)?;
-        let plan_for = |core, overlap, radius| {
-            plan_tiling(
-                shape,
-                acq.voxel_um,
-                &acq.optics,
-                opts.method,
-                opts.otf_pad_z,
-                req.budget,
-                core,
-                overlap,
-                radius,
-            )
-        };
+        let plan_for =
+            |core, overlap, radius| plan_of(acq, opts, req, shape, core, overlap, radius);
         let untiled = plan_for(None, 0, 0.0)?;
         if req.core.is_none() && !untiled.layout.is_tiled() {
             return Ok(None);
@@ -652,6 +664,14 @@ impl<'a> Tiled<'a> {
         Ok(diffs)
     }
 
+    /// The largest overlap the budget allows this field's tiling ([`super::max_overlap`]).
+    fn overlap_cap(&self, req: &TileRequest) -> usize {
+        let shape = self.field.shape();
+        super::max_overlap([shape[1], shape[2]], req.core.is_some(), |o| {
+            plan_of(self.acq, self.opts, req, shape, req.core, o, 0.0)
+        })
+    }
+
     /// Each pair's manifest, estimated (on the probe region) and used azimuth.
     pub fn azimuths(&self) -> &[PairAzimuth] {
         &self.azimuths
@@ -711,6 +731,7 @@ impl<'a> Tiled<'a> {
                         &views,
                         vyx,
                         req.tolerance,
+                        self.overlap_cap(req),
                     )?),
                 };
                 stage_done("probe tail radius", t);
@@ -748,6 +769,7 @@ impl<'a> Tiled<'a> {
                         &mid,
                         vyx,
                         req.tolerance,
+                        self.overlap_cap(req),
                     )?),
                 };
                 (p, (c.alpha, c.alpha_rel), tail)
@@ -767,7 +789,15 @@ impl<'a> Tiled<'a> {
                     tail_error_estimate = bound,
                     "tiling: overlap from the estimator's data-weighted tail (the energy criterion's radius beside it)"
                 );
-                if r > reach {
+                if bound > req.tolerance {
+                    tracing::warn!(
+                        overlap_px = r,
+                        tail_error_estimate = bound,
+                        tolerance = req.tolerance,
+                        budget_bytes = req.budget,
+                        "tiling: the overlap that keeps the tiles within the tolerance of an untiled solve does not fit the probe or the memory budget; the overlap is capped here, and tiles may differ from an untiled solve by about the estimate (smooth, low-frequency differences; scenes that fill the field reach farthest)"
+                    );
+                } else if r > reach {
                     tracing::warn!(
                         radius_px = r,
                         probe = ?plan.pad_shape(),

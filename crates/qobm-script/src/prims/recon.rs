@@ -377,13 +377,14 @@ pub fn reconstruct_spec() -> PrimitiveSpec {
     .option(OptionSpec::new("profile_at_um", OptType::Vec3, "point [z, y, x] µm from voxel 0 the Δn line profiles pass through (default: the largest |Δn|)").unit("µm"))
     .option(OptionSpec::new("max_memory", OptType::Str, "memory budget of the solve, e.g. 8G or 512M (K/M/G/T = powers of 1024); the field is tiled laterally when the untiled solve would exceed it (default: half of MemTotal)"))
     .option(OptionSpec::new("tile", OptType::Str, "force lateral tiling with cores of \"Y,X\" voxels (multiples of 64)"))
+    .option(OptionSpec::new("overlap", OptType::Int, "tiled: force this overlap (voxels on each side of a core) instead of the one measured from the estimator's reach on the central probe").min(0.0))
     .option(OptionSpec::new("resume", OptType::Bool, "tiled: keep the tiles an interrupted run of the same output already wrote and verified").default(false))
     .option(OptionSpec::new("format", OptType::choice::<OutputFormat>(), "format of dn and ri in a tiled run").default("tiff"))
     .option(OptionSpec::new("azimuth", OptType::choice::<AzimuthSource>(), "pair azimuths of the OTFs: the manifest's, or estimated from each pair's data (estimate_azimuth; a disagreement beyond 5° (AZIMUTH_WARN_DEG) is warned about either way)").default("manifest"))
 }
 
 /// The tiling request of options parsed by [`reconstruct_spec`]: `max_memory` (default
-/// [`qobm_recon::tile::default_budget`]), `tile` ("Y,X" cores), `resume`.
+/// [`qobm_recon::tile::default_budget`]), `tile` ("Y,X" cores), `overlap`, `resume`.
 pub fn tile_request(o: &Opts) -> RhaiResult<TileRequest> {
     let budget = match o.opt_str("max_memory") {
         Some(s) => qobm_recon::tile::parse_size(&s).map_err(|e| rust_err(&e))?,
@@ -405,6 +406,7 @@ pub fn tile_request(o: &Opts) -> RhaiResult<TileRequest> {
     };
     Ok(TileRequest {
         core,
+        overlap: o.opt_usize("overlap")?,
         resume: o.bool("resume")?,
         ..TileRequest::with_budget(budget)
     })
