@@ -1,0 +1,116 @@
+//! A scene that fills the field (a lattice of beads) makes the Tikhonov estimator reach
+//! farther than a small memory budget lets a tile overlap: `qobm reconstruct` then caps the
+//! overlap at the largest the budget allows, warns with the tail's error estimate, and the
+//! tile it plans fits the budget; a larger budget allows a larger overlap. The estimate the
+//! warning gives is checked against the tiled result's measured difference from the untiled
+//! solve.
+
+mod common;
+use common::{code, qobm, script, stderr};
+
+use ndarray::{s, ArrayView3, Zip};
+use std::process::{Command, Output};
+
+/// Relative L2 difference of `a` from `b` over the volume less `border` voxels laterally.
+fn rel_l2(a: ArrayView3<f32>, b: ArrayView3<f32>, border: usize) -> f64 {
+    let (_, ny, nx) = a.dim();
+    let r = s![.., border..ny - border, border..nx - border];
+    let (mut num, mut den) = (0f64, 0f64);
+    Zip::from(a.slice(r)).and(b.slice(r)).for_each(|&x, &y| {
+        num += ((x - y) as f64).powi(2);
+        den += (y as f64).powi(2);
+    });
+    (num / den).sqrt()
+}
+
+fn run(args: &[&str]) -> Output {
+    let o = qobm(args);
+    assert_eq!(code(&o), 0, "{args:?} failed:\n{}", stderr(&o));
+    o
+}
+
+/// `qobm reconstruct` with warnings logged; returns stderr and the provenance's tiling.
+fn reconstruct(acq: &str, out: &str, budget: &str) -> (String, serde_json::Value) {
+    let o = Command::new(env!("CARGO_BIN_EXE_qobm"))
+        .args(["-q", "reconstruct", acq, "--out", out])
+        .args(["--tile", "128,128", "--max-memory", budget])
+        .env("RUST_LOG", "warn")
+        .env_remove("RAYON_NUM_THREADS")
+        .output()
+        .expect("cannot start the qobm binary");
+    assert_eq!(code(&o), 0, "reconstruct failed:\n{}", stderr(&o));
+    let prov: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(std::path::Path::new(out).join("provenance.json")).unwrap(),
+    )
+    .unwrap();
+    (stderr(&o), prov["tiling"].clone())
+}
+
+#[test]
+fn an_estimator_reaching_past_the_budget_gets_the_largest_overlap_that_fits_and_a_warning() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = |n: &str| tmp.path().join(n).display().to_string();
+    // 4 × 4 beads on a 64-voxel lattice: the scene fills the 256² field
+    let mut s =
+        String::from("let g = grid([8, 256, 256], [0.5, 0.24, 0.24]);\nlet v = zeros(g);\n");
+    for iy in 0..4 {
+        for ix in 0..4 {
+            let (y, x) = (7.68 + 15.36 * iy as f64, 7.68 + 15.36 * ix as f64);
+            s += &format!(
+                "v = v + sphere(g, #{{ radius_um: 2.5, dn: 0.004, center_um: [2.0, {y}, {x}] }});\n"
+            );
+        }
+    }
+    s += &format!("save(v, \"{}\");\n", p("dn.tif"));
+    run(&["-q", "run", &script(tmp.path(), "mk.rhai", &s)]);
+    run(&[
+        "-q",
+        "simulate",
+        "--scene",
+        &p("dn.tif"),
+        "--model",
+        "born",
+        "--out",
+        &p("acq"),
+        "--n0",
+        "1.4",
+    ]);
+    let budget: u64 = 24 << 20;
+    let (err, small) = reconstruct(&p("acq"), &p("small"), "24M");
+    let ov = small["overlap_yx"][0]
+        .as_u64()
+        .expect("tiling overlap in the provenance");
+    let peak = small["expected_peak_bytes"]
+        .as_u64()
+        .expect("expected peak");
+    assert!(
+        err.contains("does not fit the probe or the memory budget"),
+        "no cap warning:\n{err}"
+    );
+    assert!(
+        peak <= budget,
+        "the capped tile is predicted at {peak} B, over {budget}"
+    );
+    assert!(ov > 0 && ov < 128, "capped overlap {ov}");
+    // the warning's estimate is the size of the difference from the untiled solve
+    let estimate: f64 = err
+        .split("tail_error_estimate=")
+        .nth(1)
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|t| t.parse().ok())
+        .expect("estimate in the warning");
+    run(&["-q", "reconstruct", &p("acq"), "--out", &p("u")]);
+    let read = |d: &str| qobm_core::tiff::read_volume(&tmp.path().join(d).join("dn.tif")).unwrap();
+    let (u, t) = (read("u"), read("small"));
+    let measured = rel_l2(t.view(), u.view(), ov as usize);
+    eprintln!("capped overlap {ov}: estimate {estimate:.2e}, tiled vs untiled {measured:.2e}");
+    assert!(
+        measured > 1e-3 && (0.2..5.0).contains(&(measured / estimate)),
+        "estimate {estimate:.2e} vs measured {measured:.2e}"
+    );
+    // four times the budget: a larger overlap, still within it
+    let (_, big) = reconstruct(&p("acq"), &p("big"), "96M");
+    let ov_big = big["overlap_yx"][0].as_u64().unwrap();
+    assert!(ov_big > ov, "overlap {ov_big} at 96M vs {ov} at 24M");
+    assert!(big["expected_peak_bytes"].as_u64().unwrap() <= 96 << 20);
+}
