@@ -6,22 +6,9 @@
 //! solve.
 
 mod common;
-use common::{code, qobm, script, stderr};
+use common::{code, qobm, rel_l2, script, stderr};
 
-use ndarray::{s, ArrayView3, Zip};
 use std::process::{Command, Output};
-
-/// Relative L2 difference of `a` from `b` over the volume less `border` voxels laterally.
-fn rel_l2(a: ArrayView3<f32>, b: ArrayView3<f32>, border: usize) -> f64 {
-    let (_, ny, nx) = a.dim();
-    let r = s![.., border..ny - border, border..nx - border];
-    let (mut num, mut den) = (0f64, 0f64);
-    Zip::from(a.slice(r)).and(b.slice(r)).for_each(|&x, &y| {
-        num += ((x - y) as f64).powi(2);
-        den += (y as f64).powi(2);
-    });
-    (num / den).sqrt()
-}
 
 fn run(args: &[&str]) -> Output {
     let o = qobm(args);

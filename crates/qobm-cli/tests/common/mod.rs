@@ -59,3 +59,17 @@ pub fn emulate(args: &[&str]) -> (std::process::Child, String) {
     assert!(port.starts_with("/dev/"), "first line: {line:?}");
     (child, port)
 }
+
+/// Relative L2 difference of `a` from `b` over the volume less `border` voxels laterally.
+pub fn rel_l2(a: ndarray::ArrayView3<f32>, b: ndarray::ArrayView3<f32>, border: usize) -> f64 {
+    let (_, ny, nx) = a.dim();
+    let r = ndarray::s![.., border..ny - border, border..nx - border];
+    let (mut num, mut den) = (0f64, 0f64);
+    ndarray::Zip::from(a.slice(r))
+        .and(b.slice(r))
+        .for_each(|&x, &y| {
+            num += ((x - y) as f64).powi(2);
+            den += (y as f64).powi(2);
+        });
+    (num / den).sqrt()
+}
