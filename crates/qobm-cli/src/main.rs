@@ -125,6 +125,13 @@ fn init_logging(verbose: u8, quiet: bool) {
 }
 
 fn main() -> ExitCode {
+    // Rust ignores SIGPIPE, so printing into a closed pipe (`qobm info f.tif | head`) makes
+    // println! panic; the default action ends the process quietly, as for other Unix tools.
+    // qobm writes to no other pipe (children's stdin is not piped).
+    // SAFETY: called before any thread is started; sets a signal's disposition only.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {

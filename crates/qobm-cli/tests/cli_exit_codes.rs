@@ -137,3 +137,36 @@ fn run_can_write_provenance() {
         j["qobm_commit"]
     );
 }
+
+#[test]
+fn a_closed_stdout_pipe_ends_the_run_quietly_without_a_panic() {
+    use std::io::Read;
+    use std::os::unix::process::ExitStatusExt;
+    let tmp = tempfile::tempdir().unwrap();
+    // 100k lines: far more than a pipe's buffer
+    let s = script(
+        tmp.path(),
+        "many.rhai",
+        "for i in 0..100000 { print(i); }\n",
+    );
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_qobm"))
+        .args(["run", &s])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // read one line's worth, then close the pipe as `| head -1` does
+    let mut first = [0u8; 64];
+    child.stdout.take().unwrap().read_exact(&mut first).unwrap();
+    let mut err = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    let status = child.wait().unwrap();
+    assert!(!err.contains("panicked"), "{err}");
+    // the next write into the closed pipe raises SIGPIPE
+    assert_eq!(status.signal(), Some(libc::SIGPIPE), "{status:?}: {err}");
+}
