@@ -108,6 +108,38 @@ pub struct ReconOptions {
     /// Lateral tiling ([`crate::tile`]): `None` (default) never tiles; `Some` tiles when the
     /// predicted untiled peak exceeds its budget or it forces a core.
     pub tiling: Option<crate::tile::run::TileRequest>,
+    /// How far the untiled Tikhonov and TV solves pad the field laterally (default
+    /// [`LateralPad::Psf`]).
+    pub lateral_pad: LateralPad,
+}
+
+/// Zero padding the untiled Tikhonov and TV solves add along y and x before their FFTs.
+///
+/// The solve is periodic on its padded grid: a voxel `b` voxels inside the field sees the
+/// periodic images of the field's data from `b + pad` voxels away. The estimator also
+/// depends on the padded grid's size through the OTF itself, a sum over the pupil's points
+/// on the grid's frequency lattice (spacing 1/(size · voxel)), so two solves whose padded
+/// sizes differ differ by that quadrature as well as by their wrap-around. A tile
+/// ([`crate::tile`]) and an untiled solve padded to the tile's padded size
+/// ([`LateralPad::Voxels`]) share one lattice, one source sampling and one estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
+pub enum LateralPad {
+    /// The OTF's own padding by the PSF's extent ([`qobm_optics::padded_shape`]).
+    #[default]
+    Psf,
+    /// Exactly this many voxels along y and x.
+    Voxels(usize),
+}
+
+impl LateralPad {
+    /// The OTF's `pad_xy` ([`OtfOptions::pad_xy`]).
+    pub fn pad_xy(self) -> Option<usize> {
+        match self {
+            LateralPad::Psf => None,
+            LateralPad::Voxels(p) => Some(p),
+        }
+    }
 }
 
 impl Default for ReconOptions {
@@ -123,6 +155,7 @@ impl Default for ReconOptions {
             otf_pad_z: Some(0),
             azimuth: AzimuthSource::Manifest,
             tiling: None,
+            lateral_pad: LateralPad::Psf,
         }
     }
 }
@@ -332,18 +365,29 @@ pub fn reconstruct_with(
     }
     let grid = *diffs[0].1.grid();
     lap("load+subtract", &mut t);
-    let (source, source_desc) = acquisition_source(&acq, &grid, model, job)?;
+    // Tikhonov and TV: the source on the solve's padded lateral grid, the OTF's lattice
+    // (crate::tile::source_grid; a source file is resampled onto it once, a model evaluated
+    // on it once); stack2d's 2D OTFs live on the data grid.
+    let source_grid = match opts.method {
+        Method::Stack2d => grid,
+        Method::Tikhonov | Method::Tv => {
+            crate::tile::source_grid(&grid, &optics, opts.otf_pad_z, opts.lateral_pad.pad_xy())?
+        }
+    };
+    let (source, source_desc) = acquisition_source(&acq, &source_grid, model, job)?;
     if source_desc == DEFAULT_SOURCE_NOTE {
         warnings.push(format!(
             "{DEFAULT_SOURCE_NOTE}: add source.tif or [source] model to the manifest"
         ));
     }
     let views: Vec<ArrayView3<f32>> = diffs.iter().map(|(_, d)| d.view()).collect();
-    // The Δn OTF of opposed pair k, `pad_z` planes added along z, through the cache.
-    let pair_otf = |k: usize, pad_z: Option<usize>| {
+    // The Δn OTF of opposed pair k, `pad_z` planes and `pad_xy` lateral voxels added,
+    // through the cache.
+    let pair_otf = |k: usize, pad_z: Option<usize>, pad_xy: Option<usize>| {
         let oopts = OtfOptions {
             target: Target::Dn,
             pad_z,
+            pad_xy,
             ..Default::default()
         };
         otf3d_cached(
@@ -368,7 +412,7 @@ pub fn reconstruct_with(
                 None => {
                     // seed Eq. 3's Δz calibrated from the 3D OTF (see effective_slice_um)
                     let t3 = (0..diffs.len())
-                        .map(|k| pair_otf(k, Some(0)))
+                        .map(|k| pair_otf(k, Some(0), None))
                         .collect::<std::result::Result<Vec<_>, _>>()?;
                     let v: Vec<_> = t3.iter().map(|o| o.data.view()).collect();
                     let l = crate::stack2d::effective_slice_um(&v, grid.voxel_um()[0])?;
@@ -382,7 +426,9 @@ pub fn reconstruct_with(
         Method::Tikhonov | Method::Tv => {
             // one full OTF in memory at a time: each is halved into the plan, then dropped
             let plan = TikhonovPlan::from_fn(diffs.len(), grid.shape(), opts.pad, |k| {
-                Ok(ndarray::CowArray::from(pair_otf(k, opts.otf_pad_z)?.data))
+                Ok(ndarray::CowArray::from(
+                    pair_otf(k, opts.otf_pad_z, opts.lateral_pad.pad_xy())?.data,
+                ))
             })?;
             lap("otf3d", &mut t);
             if opts.method == Method::Tikhonov {

@@ -19,13 +19,15 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
     let optics = Optics::new(0.72, 1.533, 0.7).unwrap();
     let grid = Grid::new([12, 32, 32], [0.4, 0.12, 0.12]).unwrap();
     let truth = common::bead(&grid, [6.0 * 0.4, 16.0 * 0.12, 16.0 * 0.12], 1.0, 0.01);
-    let src = default_source(&grid, &optics).unwrap();
-    // The OTFs the pipeline builds (same padding).
+    // The OTFs the pipeline builds (same padding), the default lobe sampled on the OTF's
+    // padded lateral grid as the pipeline samples it (built here from qobm-optics alone).
     let oo = OtfOptions {
         target: Target::Dn,
         pad_z: ReconOptions::default().otf_pad_z,
         ..Default::default()
     };
+    let p = qobm_optics::padded_shape(&grid, &optics, &oo);
+    let src = default_source(&grid.with_shape([12, p[1], p[2]]).unwrap(), &optics).unwrap();
     let otfs: Vec<_> = [0.0, 90.0]
         .iter()
         .map(|&a| otf3d(&grid, &optics, &pair(&src, a), &oo, &Job::silent()).unwrap())
@@ -141,9 +143,18 @@ fn reconstruct_matches_a_direct_solve_and_writes_every_output() {
 
     // stack2d: the default slice thickness is the OTF-calibrated one; an explicit plane step
     // scales the result by exactly L / dz (seed Eq. 3 is linear in 1/Δz).
+    // (stack2d's OTFs come from the source on the data grid, the 2D OTFs' lattice)
     let dz = grid.voxel_um()[0];
-    let l =
-        qobm_recon::effective_slice_um(&[otfs[0].data.view(), otfs[1].data.view()], dz).unwrap();
+    let src2 = default_source(&grid, &optics).unwrap();
+    let oo2 = OtfOptions {
+        pad_z: Some(0),
+        ..oo
+    };
+    let t2: Vec<_> = [0.0, 90.0]
+        .iter()
+        .map(|&a| otf3d(&grid, &optics, &pair(&src2, a), &oo2, &Job::silent()).unwrap())
+        .collect();
+    let l = qobm_recon::effective_slice_um(&[t2[0].data.view(), t2[1].data.view()], dz).unwrap();
     let s2 = |dz_slice_um| {
         let o = ReconOptions {
             cache: None,

@@ -319,6 +319,32 @@ pub fn solve_shape(
     ))
 }
 
+/// The grid a source is built on for a 3D OTF of `grid` with `pad_z` planes and `pad_xy`
+/// lateral voxels added (`None`: the OTF's own padding by the PSF, [`padded_shape`]): the
+/// data grid widened laterally to the OTF's padded grid. The OTF evaluates the source on
+/// its padded frequency lattice; a source built on the data grid reaches it through
+/// bilinear resampling, which smooths it by a grid-dependent amount, so two solves on
+/// different data grids with one padded size (a tile and a field padded to the tile's
+/// padded size) would not share one estimator. A source built on this grid is the OTF's
+/// lattice exactly.
+pub fn source_grid(
+    grid: &Grid,
+    optics: &Optics,
+    pad_z: Option<usize>,
+    pad_xy: Option<usize>,
+) -> Result<Grid> {
+    let p = padded_shape(
+        grid,
+        optics,
+        &OtfOptions {
+            pad_z,
+            pad_xy,
+            ..Default::default()
+        },
+    );
+    Ok(grid.with_shape([grid.shape()[0], p[1], p[2]])?)
+}
+
 /// Zero voxels added laterally to a tile of `tile` (`[nz, ty, tx]`) before its FFTs: at
 /// least `overlap` (so the periodic images of the tile's own data lie at least twice the
 /// overlap from its core, beyond the estimator's reach) and at least the PSF's padding

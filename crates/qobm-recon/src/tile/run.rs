@@ -116,21 +116,36 @@ pub struct TiledResult {
     pub seam_ratio: Option<f64>,
 }
 
-/// The source on the tile grid: a `source.tif` is read on the field's grid (its pitch is the
-/// field's when the file does not say) and resampled; a model or the default lobe is built
-/// on the tile grid directly.
+/// The sources built so far in one tiled run, by the grid they were built on: a Monte Carlo
+/// model is evaluated once per grid.
+type SourceMemo = Vec<(Grid, Source, String)>;
+
+/// The source for a solve of `tile` padded laterally by `pad_xy` voxels (`None`: the PSF's
+/// padding): Tikhonov and TV sample it on the solve's padded lateral grid
+/// ([`super::source_grid`], the OTF's lattice, as the untiled pipeline does), stack2d on
+/// `tile` itself ([`acquisition_source`]: a `source.tif` is resampled onto that grid once,
+/// a model evaluated on it). Reuses a source of `memo` built on the same grid.
 fn tile_source(
     acq: &Acquisition,
-    field: &Grid,
+    opts: &ReconOptions,
     tile: &Grid,
+    pad_xy: Option<usize>,
+    memo: &mut SourceMemo,
     model: Option<ModelSource<'_>>,
     job: &Job,
 ) -> Result<(Source, String)> {
-    if acq.source_path().is_some() {
-        let (s, d) = acquisition_source(acq, field, model, job)?;
-        return Ok((s.resampled(tile)?, d));
+    let g = match opts.method {
+        Method::Stack2d => *tile,
+        Method::Tikhonov | Method::Tv => {
+            super::source_grid(tile, &acq.optics, opts.otf_pad_z, pad_xy)?
+        }
+    };
+    if let Some((_, s, d)) = memo.iter().find(|m| m.0 == g) {
+        return Ok((s.clone(), d.clone()));
     }
-    acquisition_source(acq, tile, model, job)
+    let (s, d) = acquisition_source(acq, &g, model, job)?;
+    memo.push((g, s.clone(), d.clone()));
+    Ok((s, d))
 }
 
 /// The Δn OTF of the opposed pair at azimuth `az` on `grid`, through the cache: the full
@@ -244,7 +259,8 @@ impl<'a> Tiled<'a> {
             azimuths: manifest_azimuths(acq)?,
             az_warnings: Vec::new(),
         };
-        let (alpha, radius, probe) = me.probe(req, model, job)?;
+        let mut sources = SourceMemo::new();
+        let (alpha, radius, probe) = me.probe(req, &mut sources, model, job)?;
         let overlap = req.overlap.unwrap_or(radius.ceil() as usize);
         let plan = plan_for(req.core, overlap, radius)?;
         if !plan.layout.is_tiled() {
@@ -276,12 +292,12 @@ impl<'a> Tiled<'a> {
         );
         let tg = Grid::new(l.tile_shape(), acq.voxel_um)?;
         let t = Instant::now();
-        let (src, source) = tile_source(acq, &me.field, &tg, model, job)?;
-        stage_done("tile source", t);
         // Tikhonov is linear: padding by the overlap removes the tile's own wrap-around.
         // TV solves on the padded grid too (the zeros join its gradient penalty), so it keeps
         // the untiled solve's PSF padding, as tiles matched it better so.
         let pad = (opts.method == Method::Tikhonov).then_some(pad_xy);
+        let (src, source) = tile_source(acq, opts, &tg, pad, &mut sources, model, job)?;
+        stage_done("tile source", t);
         let solver = me.build_solver(&tg, &src, pad, "tile", job)?;
         me.plan = plan;
         me.solver = solver;
@@ -663,6 +679,7 @@ impl<'a> Tiled<'a> {
     fn probe(
         &mut self,
         req: &TileRequest,
+        sources: &mut SourceMemo,
         model: Option<ModelSource<'_>>,
         job: &Job,
     ) -> Result<((f64, f64), f64, [usize; 3])> {
@@ -686,7 +703,7 @@ impl<'a> Tiled<'a> {
         // One read of the probe region serves the azimuth estimates and the probe's solve.
         let d = self.estimate_azimuths(y0..y0 + shape[1], x0..x0 + shape[2], job)?;
         let t = Instant::now();
-        let (src, _) = tile_source(self.acq, &self.field, &pg, model, job)?;
+        let (src, _) = tile_source(self.acq, self.opts, &pg, None, sources, model, job)?;
         stage_done("probe source", t);
         let solver = self.build_solver(&pg, &src, None, "probe", job)?;
         job.check()?;
