@@ -156,6 +156,40 @@ pub struct TvOptions {
     /// How the plane means, which the data do not see, are fixed (see [`PlaneMeans`]);
     /// logged and returned in [`TvResult::plane_means`].
     pub plane_means: PlaneMeans,
+    /// Where the plan's data grid lies in the measured field ([`FieldWindow`]; `None`: it
+    /// is the whole field). [`PlaneMeans::Background`] pins only voxels outside the field:
+    /// a tile's lateral padding and overlap inside the field are sample, not medium.
+    pub window: Option<FieldWindow>,
+    /// The data term's normalisation S (|T|² units; `None`: the plan's own
+    /// [`TikhonovPlan::s_max`]). λ, ρ, the ridges and the data term are all relative to S,
+    /// and a plan's max Σ|T|² depends on its grid's frequency lattice: tiles pass the
+    /// field's (the probe's) S so every tile solves the same objective.
+    pub data_scale: Option<f64>,
+}
+
+/// The place of a solve's data grid in the measured field (lateral voxels): data voxel
+/// `[y, x]` of the plan is field voxel `origin + [y, x]`. The plan's lateral padding beyond
+/// its data is periodic: its first half continues the data past their last row (column),
+/// its second half precedes their first.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FieldWindow {
+    /// Field voxel `[y, x]` of the plan's data voxel `[0, 0]` (negative at the field's edges).
+    pub origin: [i64; 2],
+    /// The field's lateral size `[ny, nx]` (voxels).
+    pub field: [usize; 2],
+}
+
+impl FieldWindow {
+    /// Field coordinate along `axis` (0: y, 1: x) of padded-grid index `i` of a plan with
+    /// `n` data and `p` padded voxels on that axis.
+    fn field_coord(&self, axis: usize, i: usize, n: usize, p: usize) -> i64 {
+        let off = if i < n + (p - n) / 2 {
+            i as i64
+        } else {
+            i as i64 - p as i64
+        };
+        self.origin[axis] + off
+    }
 }
 
 impl Default for TvOptions {
@@ -174,6 +208,8 @@ impl Default for TvOptions {
             mean_ridge: 1e-3,
             relax: 1.5,
             plane_means: PlaneMeans::default(),
+            window: None,
+            data_scale: None,
         }
     }
 }
@@ -223,6 +259,13 @@ pub fn tv(
         if !(v.is_finite() && v >= 0.0) {
             return Err(ReconError::invalid(field, v, reason));
         }
+    }
+    if let Some(sc) = opts.data_scale.filter(|v| !(v.is_finite() && *v > 0.0)) {
+        return Err(ReconError::invalid(
+            "data_scale",
+            sc,
+            "must be finite and > 0 (|T|² units)",
+        ));
     }
     if !(opts.relax.is_finite() && opts.relax > 0.0 && opts.relax < 2.0) {
         return Err(ReconError::invalid(
@@ -301,7 +344,7 @@ fn admm(
         hmin / opts.voxel_um[1],
         hmin / opts.voxel_um[2],
     ];
-    let smax = plan.s_max();
+    let smax = opts.data_scale.unwrap_or_else(|| plan.s_max());
     let lam = opts.lambda;
     // Automatic ρ: scale of the gradient of the warm start (so λ/ρ is a fraction of it).
     let rho = if opts.rho > 0.0 {
@@ -559,27 +602,52 @@ fn admm(
 }
 
 /// The lateral background mask (`[py·px]`, row-major; empty unless
-/// [`PlaneMeans::Background`]) and its Δn: the lateral padding beyond the data's field plus a
-/// rim of `rim_um` inside the field's edges, or the field's outermost row and column when
-/// both are empty.
+/// [`PlaneMeans::Background`]) and its Δn: every padded-grid voxel outside the measured field
+/// ([`TvOptions::window`]; without one the plan's data are the field, so that is the lateral
+/// padding) plus a rim of `rim_um` inside the field's edges; or, when that is empty and the
+/// data are the whole field, the field's outermost row and column. A tile inside the field
+/// has an empty mask (its padding is sample, not medium).
 fn background_mask(plan: &TikhonovPlan, opts: &TvOptions) -> (Vec<bool>, f32) {
+    let [_, ny, nx] = plan.data_shape();
+    let [_, py, px] = plan.pad_shape();
+    lateral_background([ny, nx], [py, px], opts)
+}
+
+/// [`background_mask`] for lateral data size `[ny, nx]` on a padded plane `[py, px]`.
+fn lateral_background(data: [usize; 2], padded: [usize; 2], opts: &TvOptions) -> (Vec<bool>, f32) {
     let PlaneMeans::Background { rim_um, dn } = opts.plane_means else {
         return (Vec::new(), 0.0);
     };
-    let [_, ny, nx] = plan.data_shape();
-    let [_, py, px] = plan.pad_shape();
-    let ry = (rim_um / opts.voxel_um[1]).round() as usize;
-    let rx = (rim_um / opts.voxel_um[2]).round() as usize;
+    let ([ny, nx], [py, px]) = (data, padded);
+    let win = opts.window.unwrap_or(FieldWindow {
+        origin: [0, 0],
+        field: [ny, nx],
+    });
+    let ry = (rim_um / opts.voxel_um[1]).round() as i64;
+    let rx = (rim_um / opts.voxel_um[2]).round() as i64;
+    let (fy, fx) = (win.field[0] as i64, win.field[1] as i64);
+    let outside_y: Vec<bool> = (0..py)
+        .map(|y| {
+            let c = win.field_coord(0, y, ny, py);
+            c < ry || c + ry >= fy
+        })
+        .collect();
+    let outside_x: Vec<bool> = (0..px)
+        .map(|x| {
+            let c = win.field_coord(1, x, nx, px);
+            c < rx || c + rx >= fx
+        })
+        .collect();
     let mut m = vec![false; py * px];
     let mut count = 0usize;
     for y in 0..py {
         for x in 0..px {
-            let out = y >= ny || x >= nx || y < ry || x < rx || y + ry >= ny || x + rx >= nx;
+            let out = outside_y[y] || outside_x[x];
             m[y * px + x] = out;
             count += out as usize;
         }
     }
-    if count == 0 {
+    if count == 0 && opts.window.is_none() {
         // no lateral padding and no rim: the outermost row and column of the field
         for y in 0..py {
             for x in 0..px {
@@ -691,6 +759,46 @@ fn grad_rms(x: &Array3<f32>, w: [f64; 3]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_background_is_the_padding_outside_the_field_only() {
+        let o = TvOptions::default();
+        // the whole field (no window): the padding beyond 6 × 5 data on an 8 × 8 plane
+        let (m, _) = lateral_background([6, 5], [8, 8], &o);
+        for y in 0..8 {
+            for x in 0..8 {
+                assert_eq!(m[y * 8 + x], y >= 6 || x >= 5, "{y} {x}");
+            }
+        }
+        // a tile inside a 100 × 100 field: its padding is field, nothing is pinned
+        let inside = TvOptions {
+            window: Some(FieldWindow {
+                origin: [40, 40],
+                field: [100, 100],
+            }),
+            ..o.clone()
+        };
+        let (m, _) = lateral_background([6, 5], [8, 8], &inside);
+        assert!(m.iter().all(|&b| !b));
+        // a tile whose data start 2 voxels before the field's first row and end 1 voxel
+        // past its last column: data rows 0, 1, padding row 7 (it precedes the data: field
+        // row −3), data column 4 (field column 100) and padding column 5 (it continues the
+        // data: 101) are outside; padding columns 6, 7 precede the data (94, 95), in the field
+        let edge = TvOptions {
+            window: Some(FieldWindow {
+                origin: [-2, 96],
+                field: [100, 100],
+            }),
+            ..o
+        };
+        let (m, _) = lateral_background([6, 5], [8, 8], &edge);
+        for y in 0..8 {
+            for x in 0..8 {
+                let want = y < 2 || y == 7 || x == 4 || x == 5;
+                assert_eq!(m[y * 8 + x], want, "{y} {x}");
+            }
+        }
+    }
 
     use rand::{Rng, SeedableRng};
     use rand_xoshiro::Xoshiro256PlusPlus;

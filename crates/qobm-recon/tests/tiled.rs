@@ -357,12 +357,14 @@ fn alpha_on_the_central_region_agrees_with_alpha_on_the_whole_field() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// TV is bounded at 2.5e-2, not the tolerance: its overlap comes from the Tikhonov
-/// estimator at the warm-start α, but TV-ADMM is nonlinear, so no kernel reach bounds a
-/// tile's truncation; tiles and the untiled solve run the same iterations (tol = 0) and ρ.
-/// What a tile lacks beyond its data: the default plane-mean rule pins the tile's lateral
-/// padding to Δn = 0 (field, not medium, inside the field), and each ADMM iteration's
-/// transient spreads the truncation (fewer iterations differ more).
+/// TV is bounded at 5e-3, not the tolerance: its overlap comes from the Tikhonov estimator
+/// at the warm-start α, but TV-ADMM is nonlinear, so no kernel reach bounds a tile's
+/// truncation. Tiles and the untiled solve run the same iterations (tol = 0), ρ and data
+/// scale (the probe's max Σ|T|², which is the field's here), and each tile pins only the
+/// voxels outside the field to the background ([`qobm_recon::tile::FieldWindow`]). What is
+/// left is TV's own dependence on the padded grid (two untiled TV solves that differ only
+/// in their lateral padding differ by about as much) and the ADMM transient spreading the
+/// warm start's difference.
 #[test]
 fn tiled_tv_and_stack2d_match_untiled() {
     let grid = Grid::new([16, 384, 384], VOXEL).unwrap();
@@ -383,7 +385,7 @@ fn tiled_tv_and_stack2d_match_untiled() {
         let seam_u = seam_ratio(untiled.dn.view(), &[128, 256], ov);
         let seam_t = seam_ratio(tiled.dn.view(), &[128, 256], ov);
         eprintln!("{method:?} 16x384x384, cores 128, overlap {}: rel L2 {err:.2e}; seam ratio untiled {seam_u:.4} tiled {seam_t:.4}", t.plan().layout.overlap()[0]);
-        let bound = if method == Method::Tv { 2.5e-2 } else { 1e-2 };
+        let bound = if method == Method::Tv { 5e-3 } else { 1e-2 };
         assert!(err <= bound, "{method:?}: {err}");
         assert!(seam_t <= 1.1 * seam_u, "{method:?}: {seam_t} vs {seam_u}");
     }

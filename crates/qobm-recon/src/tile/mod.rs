@@ -32,6 +32,7 @@ pub mod stats;
 use ndarray::{Array2, Array3};
 
 use crate::pipeline::Method;
+pub use crate::tv::FieldWindow;
 use crate::{ReconError, Result, TikhonovPlan};
 use qobm_core::fft::{self, Direction};
 use qobm_core::{Grid, Optics, C32};

@@ -294,7 +294,8 @@ impl<'a> Tiled<'a> {
         let t = Instant::now();
         // Tikhonov is linear: padding by the overlap removes the tile's own wrap-around.
         // TV solves on the padded grid too (the zeros join its gradient penalty), so it keeps
-        // the untiled solve's PSF padding, as tiles matched it better so.
+        // the untiled solve's PSF padding, as tiles matched it better so (also against an
+        // untiled solve on the padded-by-overlap tiles' lattice).
         let pad = (opts.method == Method::Tikhonov).then_some(pad_xy);
         let (src, source) = tile_source(acq, opts, &tg, pad, &mut sources, model, job)?;
         stage_done("tile source", t);
@@ -800,7 +801,12 @@ impl<'a> Tiled<'a> {
 
     /// Solves one tile's differences with `alpha`; returns x on the tile shape, the α used
     /// (|T|² units and relative) and TV's iteration count.
-    fn solve(&self, d: &[Array3<f32>], alpha: Alpha) -> Result<(Array3<f32>, (f64, f64), usize)> {
+    fn solve(
+        &self,
+        index: usize,
+        d: &[Array3<f32>],
+        alpha: Alpha,
+    ) -> Result<(Array3<f32>, (f64, f64), usize)> {
         let views: Vec<ArrayView3<f32>> = d.iter().map(|a| a.view()).collect();
         let quiet = Job::silent();
         match &self.solver {
@@ -814,10 +820,22 @@ impl<'a> Tiled<'a> {
                 Ok((x, (c.alpha, c.alpha_rel), 0))
             }
             Solver::Plan(plan) => {
+                // The tile's place in the field (the background rule pins only voxels
+                // outside it) and the probe's data scale S = α / α_rel (its max Σ|T|², the
+                // untiled solve's when the probe covers the field): every tile solves the
+                // field's objective.
+                let [_, ny, nx] = self.field.shape();
+                let window = Some(super::FieldWindow {
+                    origin: self.plan.layout.tile(index).tile_origin,
+                    field: [ny, nx],
+                });
+                let data_scale = (self.alpha.1 > 0.0).then(|| self.alpha.0 / self.alpha.1);
                 let to = TvOptions {
                     voxel_um: self.field.voxel_um(),
                     warm_alpha: alpha,
                     constraint: Constraint::NonNegative,
+                    window,
+                    data_scale,
                     ..self.opts.tv.clone()
                 };
                 let r = tv(plan, &views, &to, &quiet)?;
@@ -835,7 +853,7 @@ impl<'a> Tiled<'a> {
     /// seam studies (blending the overlaps instead of cropping).
     pub fn solve_tile(&mut self, index: usize, alpha: Alpha) -> Result<(Array3<f32>, f64)> {
         let (d, _) = self.differences(index)?;
-        let (x, a, _) = self.solve(&d, alpha)?;
+        let (x, a, _) = self.solve(index, &d, alpha)?;
         Ok((x, a.0))
     }
 
@@ -984,7 +1002,7 @@ impl<'a> Tiled<'a> {
             st.read += t1.elapsed().as_secs_f64();
             job.check()?;
             let t2 = Instant::now();
-            let (x, _, it) = self.solve(&d, alpha)?;
+            let (x, _, it) = self.solve(idx, &d, alpha)?;
             st.solve += t2.elapsed().as_secs_f64();
             st.iterations = st.iterations.max(it);
             job.check()?;
