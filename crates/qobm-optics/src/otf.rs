@@ -358,9 +358,12 @@ fn source_on_lattice(
     Ok((pts, i0))
 }
 
-fn check_sources(grid: &Grid, illum: &Illumination) {
+/// Warns about each source of `illum` on neither `grid` nor `padded` (the grid the OTF is
+/// computed on): a source on the data grid reaching the padded lattice is the documented
+/// path, one on the padded grid is used as it is.
+fn check_sources(grid: &Grid, padded: &Grid, illum: &Illumination) {
     for s in illum.sources() {
-        if !s.matches(grid) {
+        if !s.matches(grid) && !s.matches(padded) {
             tracing::warn!(
                 source_shape = ?s.shape(), source_voxel_yx_um = ?s.voxel_yx_um(), grid = ?grid,
                 "source is not on the grid's lateral frequency grid: resampling it bilinearly"
@@ -474,9 +477,9 @@ fn otf3d_columns(
     width: Option<usize>,
     job: &Job,
 ) -> Result<(Array3<C32>, Otf)> {
-    check_sources(grid, illum);
     let pad = padded_shape(grid, optics, opts);
     let pgrid = grid.with_shape(pad)?;
+    check_sources(grid, &pgrid, illum);
     let mut lat = Lattice::new(&pgrid, optics);
     let (src, i0) = source_on_lattice(&lat, illum, &pgrid)?;
     let pair = matches!(illum, Illumination::Pair(..));
@@ -819,7 +822,7 @@ fn otf2d_impl(
     illum: &Illumination,
     thin: Thin,
 ) -> Result<Array2<C32>> {
-    check_sources(grid, illum);
+    check_sources(grid, grid, illum);
     let lat = Lattice::new(grid, optics);
     let (src, i0) = source_on_lattice(&lat, illum, grid)?;
     let s = grid.shape();

@@ -32,6 +32,7 @@ pub mod stats;
 use ndarray::{Array2, Array3};
 
 use crate::pipeline::Method;
+pub use crate::tv::FieldWindow;
 use crate::{ReconError, Result, TikhonovPlan};
 use qobm_core::fft::{self, Direction};
 use qobm_core::{Grid, Optics, C32};
@@ -317,6 +318,32 @@ pub fn solve_shape(
             ..Default::default()
         },
     ))
+}
+
+/// The grid a source is built on for a 3D OTF of `grid` with `pad_z` planes and `pad_xy`
+/// lateral voxels added (`None`: the OTF's own padding by the PSF, [`padded_shape`]): the
+/// data grid widened laterally to the OTF's padded grid. The OTF evaluates the source on
+/// its padded frequency lattice; a source built on the data grid reaches it through
+/// bilinear resampling, which smooths it by a grid-dependent amount, so two solves on
+/// different data grids with one padded size (a tile and a field padded to the tile's
+/// padded size) would not share one estimator. A source built on this grid is the OTF's
+/// lattice exactly.
+pub fn source_grid(
+    grid: &Grid,
+    optics: &Optics,
+    pad_z: Option<usize>,
+    pad_xy: Option<usize>,
+) -> Result<Grid> {
+    let p = padded_shape(
+        grid,
+        optics,
+        &OtfOptions {
+            pad_z,
+            pad_xy,
+            ..Default::default()
+        },
+    );
+    Ok(grid.with_shape([grid.shape()[0], p[1], p[2]])?)
 }
 
 /// Zero voxels added laterally to a tile of `tile` (`[nz, ty, tx]`) before its FFTs: at

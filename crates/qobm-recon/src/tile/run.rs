@@ -139,21 +139,36 @@ fn plan_of(
     )
 }
 
-/// The source on the tile grid: a `source.tif` is read on the field's grid (its pitch is the
-/// field's when the file does not say) and resampled; a model or the default lobe is built
-/// on the tile grid directly.
+/// The sources built so far in one tiled run, by the grid they were built on: a Monte Carlo
+/// model is evaluated once per grid.
+type SourceMemo = Vec<(Grid, Source, String)>;
+
+/// The source for a solve of `tile` padded laterally by `pad_xy` voxels (`None`: the PSF's
+/// padding): Tikhonov and TV sample it on the solve's padded lateral grid
+/// ([`super::source_grid`], the OTF's lattice, as the untiled pipeline does), stack2d on
+/// `tile` itself ([`acquisition_source`]: a `source.tif` is resampled onto that grid once,
+/// a model evaluated on it). Reuses a source of `memo` built on the same grid.
 fn tile_source(
     acq: &Acquisition,
-    field: &Grid,
+    opts: &ReconOptions,
     tile: &Grid,
+    pad_xy: Option<usize>,
+    memo: &mut SourceMemo,
     model: Option<ModelSource<'_>>,
     job: &Job,
 ) -> Result<(Source, String)> {
-    if acq.source_path().is_some() {
-        let (s, d) = acquisition_source(acq, field, model, job)?;
-        return Ok((s.resampled(tile)?, d));
+    let g = match opts.method {
+        Method::Stack2d => *tile,
+        Method::Tikhonov | Method::Tv => {
+            super::source_grid(tile, &acq.optics, opts.otf_pad_z, pad_xy)?
+        }
+    };
+    if let Some((_, s, d)) = memo.iter().find(|m| m.0 == g) {
+        return Ok((s.clone(), d.clone()));
     }
-    acquisition_source(acq, tile, model, job)
+    let (s, d) = acquisition_source(acq, &g, model, job)?;
+    memo.push((g, s.clone(), d.clone()));
+    Ok((s, d))
 }
 
 /// The Δn OTF of the opposed pair at azimuth `az` on `grid`, through the cache: the full
@@ -256,7 +271,8 @@ impl<'a> Tiled<'a> {
             azimuths: manifest_azimuths(acq)?,
             az_warnings: Vec::new(),
         };
-        let (alpha, radius, probe) = me.probe(req, model, job)?;
+        let mut sources = SourceMemo::new();
+        let (alpha, radius, probe) = me.probe(req, &mut sources, model, job)?;
         let overlap = req.overlap.unwrap_or(radius.ceil() as usize);
         let plan = plan_for(req.core, overlap, radius)?;
         if !plan.layout.is_tiled() {
@@ -288,12 +304,13 @@ impl<'a> Tiled<'a> {
         );
         let tg = Grid::new(l.tile_shape(), acq.voxel_um)?;
         let t = Instant::now();
-        let (src, source) = tile_source(acq, &me.field, &tg, model, job)?;
-        stage_done("tile source", t);
         // Tikhonov is linear: padding by the overlap removes the tile's own wrap-around.
         // TV solves on the padded grid too (the zeros join its gradient penalty), so it keeps
-        // the untiled solve's PSF padding, as tiles matched it better so.
+        // the untiled solve's PSF padding, as tiles matched it better so (also against an
+        // untiled solve on the padded-by-overlap tiles' lattice).
         let pad = (opts.method == Method::Tikhonov).then_some(pad_xy);
+        let (src, source) = tile_source(acq, opts, &tg, pad, &mut sources, model, job)?;
+        stage_done("tile source", t);
         let solver = me.build_solver(&tg, &src, pad, "tile", job)?;
         me.plan = plan;
         me.solver = solver;
@@ -683,6 +700,7 @@ impl<'a> Tiled<'a> {
     fn probe(
         &mut self,
         req: &TileRequest,
+        sources: &mut SourceMemo,
         model: Option<ModelSource<'_>>,
         job: &Job,
     ) -> Result<((f64, f64), f64, [usize; 3])> {
@@ -706,7 +724,7 @@ impl<'a> Tiled<'a> {
         // One read of the probe region serves the azimuth estimates and the probe's solve.
         let d = self.estimate_azimuths(y0..y0 + shape[1], x0..x0 + shape[2], job)?;
         let t = Instant::now();
-        let (src, _) = tile_source(self.acq, &self.field, &pg, model, job)?;
+        let (src, _) = tile_source(self.acq, self.opts, &pg, None, sources, model, job)?;
         stage_done("probe source", t);
         let solver = self.build_solver(&pg, &src, None, "probe", job)?;
         job.check()?;
@@ -813,7 +831,12 @@ impl<'a> Tiled<'a> {
 
     /// Solves one tile's differences with `alpha`; returns x on the tile shape, the α used
     /// (|T|² units and relative) and TV's iteration count.
-    fn solve(&self, d: &[Array3<f32>], alpha: Alpha) -> Result<(Array3<f32>, (f64, f64), usize)> {
+    fn solve(
+        &self,
+        index: usize,
+        d: &[Array3<f32>],
+        alpha: Alpha,
+    ) -> Result<(Array3<f32>, (f64, f64), usize)> {
         let views: Vec<ArrayView3<f32>> = d.iter().map(|a| a.view()).collect();
         let quiet = Job::silent();
         match &self.solver {
@@ -827,10 +850,22 @@ impl<'a> Tiled<'a> {
                 Ok((x, (c.alpha, c.alpha_rel), 0))
             }
             Solver::Plan(plan) => {
+                // The tile's place in the field (the background rule pins only voxels
+                // outside it) and the probe's data scale S = α / α_rel (its max Σ|T|², the
+                // untiled solve's when the probe covers the field): every tile solves the
+                // field's objective.
+                let [_, ny, nx] = self.field.shape();
+                let window = Some(super::FieldWindow {
+                    origin: self.plan.layout.tile(index).tile_origin,
+                    field: [ny, nx],
+                });
+                let data_scale = (self.alpha.1 > 0.0).then(|| self.alpha.0 / self.alpha.1);
                 let to = TvOptions {
                     voxel_um: self.field.voxel_um(),
                     warm_alpha: alpha,
                     constraint: Constraint::NonNegative,
+                    window,
+                    data_scale,
                     ..self.opts.tv.clone()
                 };
                 let r = tv(plan, &views, &to, &quiet)?;
@@ -848,7 +883,7 @@ impl<'a> Tiled<'a> {
     /// seam studies (blending the overlaps instead of cropping).
     pub fn solve_tile(&mut self, index: usize, alpha: Alpha) -> Result<(Array3<f32>, f64)> {
         let (d, _) = self.differences(index)?;
-        let (x, a, _) = self.solve(&d, alpha)?;
+        let (x, a, _) = self.solve(index, &d, alpha)?;
         Ok((x, a.0))
     }
 
@@ -997,7 +1032,7 @@ impl<'a> Tiled<'a> {
             st.read += t1.elapsed().as_secs_f64();
             job.check()?;
             let t2 = Instant::now();
-            let (x, _, it) = self.solve(&d, alpha)?;
+            let (x, _, it) = self.solve(idx, &d, alpha)?;
             st.solve += t2.elapsed().as_secs_f64();
             st.iterations = st.iterations.max(it);
             job.check()?;
