@@ -33,12 +33,12 @@
 //! error scaled by the bands' scatter about the mean (Birge ratio). It covers noise and
 //! the object's angular texture, not a source that is asymmetric about its own azimuth.
 
-use ndarray::{Array2, Array3, ArrayView3};
+use ndarray::{Array2, ArrayView3};
 use rayon::prelude::*;
 
 use crate::util::check_finite;
 use crate::{ReconError, Result};
-use qobm_core::fft::{fft2_planes, Direction};
+use qobm_core::fft::Direction;
 use qobm_core::progress::Job;
 use qobm_core::{Volume, C32};
 
@@ -158,32 +158,143 @@ impl Profile {
     }
 }
 
-/// Σ over planes of |F₂{v_z − mean(v_z)}|² (f64, `[ny, nx]`), with the spectra if `keep`.
-/// Planes are filled and summed in parallel, each output sample summed over z in plane
-/// order (deterministic for any thread count); no volume-sized f64 temporary is made.
-fn plane_power(v: ArrayView3<f32>, keep: bool) -> (Array2<f64>, Option<Array3<C32>>) {
-    let (nz, ny, nx) = v.dim();
-    let mut spec = Array3::<C32>::zeros((nz, ny, nx));
-    spec.outer_iter_mut()
-        .into_par_iter()
-        .zip(v.outer_iter().into_par_iter())
-        .for_each(|(mut o, p)| {
-            let mean = p.iter().map(|&v| v as f64).sum::<f64>() / (ny * nx) as f64;
-            o.zip_mut_with(&p, |c, &v| *c = C32::new((v as f64 - mean) as f32, 0.0));
-        });
-    fft2_planes(&mut spec, Direction::Forward);
-    let mut power = Array2::<f64>::zeros((ny, nx));
-    power
-        .outer_iter_mut()
-        .into_par_iter()
-        .enumerate()
-        .for_each(|(j, mut row)| {
-            for z in 0..nz {
-                let src = spec.slice(ndarray::s![z, j, ..]);
-                row.zip_mut_with(&src, |o, c| *o += c.norm_sqr() as f64);
+/// How a plane is prepared before its 2D FFT.
+#[derive(Clone, Copy)]
+enum Prep {
+    /// v − mean(v) (f64 mean).
+    Centre,
+    /// w = v / mean(v) (1 when the mean is 0) rounded to f32, then w − mean(w): the sum
+    /// image normalised to its mean intensity.
+    Normalise,
+}
+
+/// Planes whose power is summed by one task before the partial sums are added in order:
+/// fixed, so the sums do not depend on the thread count.
+const PLANES_PER_TASK: usize = 8;
+
+/// Real-input 2D transforms of `ny × nx` planes: the half spectrum `[ny, nx/2 + 1]` (rfft
+/// of each row, then the complex FFT along y), and back. The half spectrum holds every
+/// frequency of a real plane once, up to the mirror q → −q (|F(−q)| = |F(q)|). The real
+/// plans come from the process-wide cache ([`qobm_core::fft::planner`]) at each use.
+struct HalfPlane {
+    ny: usize,
+    nx: usize,
+    ph: usize,
+}
+
+/// One task's buffers for [`HalfPlane`]: a real row, the half spectrum, rustfft scratch.
+struct PlaneWork {
+    row: Vec<f32>,
+    half: Vec<C32>,
+    scratch: Vec<C32>,
+}
+
+impl HalfPlane {
+    fn new(ny: usize, nx: usize) -> HalfPlane {
+        HalfPlane {
+            ny,
+            nx,
+            ph: nx / 2 + 1,
+        }
+    }
+
+    fn work(&self) -> PlaneWork {
+        let (r2c, c2r) = qobm_core::fft::planner().plan_real(self.nx);
+        let s = r2c.get_scratch_len().max(c2r.get_scratch_len());
+        PlaneWork {
+            row: vec![0f32; self.nx],
+            half: vec![C32::default(); self.ny * self.ph],
+            scratch: vec![C32::default(); s],
+        }
+    }
+
+    /// Weight of half-spectrum column `i` in a sum over the full spectrum: 1 for the
+    /// columns that are their own mirror (0, and nx/2 for even nx), 2 for the others.
+    fn weight(&self, i: usize) -> f64 {
+        if i == 0 || (self.nx.is_multiple_of(2) && i == self.nx / 2) {
+            1.0
+        } else {
+            2.0
+        }
+    }
+
+    /// The half spectrum of plane `p` prepared by `prep`, into `w.half` (unnormalised).
+    fn forward(&self, p: ndarray::ArrayView2<f32>, prep: Prep, w: &mut PlaneWork) {
+        let n = (self.ny * self.nx) as f64;
+        let mean = |f: &dyn Fn(f32) -> f64| p.iter().map(|&v| f(v)).sum::<f64>() / n;
+        let (scale, shift) = match prep {
+            Prep::Centre => (None, mean(&|v| v as f64)),
+            Prep::Normalise => {
+                let m = mean(&|v| v as f64);
+                let m = if m.abs() > 0.0 { m } else { 1.0 };
+                (Some(m), mean(&|v| ((v as f64 / m) as f32) as f64))
             }
-        });
-    (power, keep.then_some(spec))
+        };
+        let (r2c, _) = qobm_core::fft::planner().plan_real(self.nx);
+        for (line, out) in p.outer_iter().zip(w.half.chunks_exact_mut(self.ph)) {
+            for (r, &v) in w.row.iter_mut().zip(line.iter()) {
+                let v = match scale {
+                    Some(m) => ((v as f64 / m) as f32) as f64,
+                    None => v as f64,
+                };
+                *r = (v - shift) as f32;
+            }
+            // Lengths match the plan by construction, so this cannot fail.
+            let _ = r2c.process_with_scratch(&mut w.row, out, &mut w.scratch);
+        }
+        qobm_core::fft::fft_axis_raw(&mut w.half, [1, self.ny, self.ph], 1, Direction::Forward);
+    }
+
+    /// The real plane of the half spectrum in `w.half` (consumed), scaled by 1/(ny·nx) as
+    /// an inverse FFT is, handed row by row to `f`.
+    fn inverse(&self, w: &mut PlaneWork, mut f: impl FnMut(&[f32])) {
+        qobm_core::fft::fft_axis_raw(&mut w.half, [1, self.ny, self.ph], 1, Direction::Inverse);
+        let scale = 1.0 / (self.ny * self.nx) as f32;
+        let (_, c2r) = qobm_core::fft::planner().plan_real(self.nx);
+        for r in w.half.chunks_exact_mut(self.ph) {
+            // c2r needs a real DC (and Nyquist for even nx).
+            r[0].im = 0.0;
+            if self.nx.is_multiple_of(2) {
+                r[self.ph - 1].im = 0.0;
+            }
+            // Lengths match the plan by construction, so this cannot fail.
+            let _ = c2r.process_with_scratch(r, &mut w.row, &mut w.scratch);
+            w.row.iter_mut().for_each(|v| *v *= scale);
+            f(&w.row);
+        }
+    }
+}
+
+/// Σ over planes of |F₂{prep(v_z)}|² on the half spectrum (f64, `[ny, nx/2 + 1]`; the
+/// full spectrum is its mirror image). Planes are transformed by real-input FFTs and
+/// summed in parallel, [`PLANES_PER_TASK`] per task in plane order, the tasks' sums then
+/// added in order (deterministic for any thread count). Allocates one half plane and one
+/// f64 power plane per task, never a volume.
+fn plane_power(v: ArrayView3<f32>, prep: Prep) -> Array2<f64> {
+    let (nz, ny, nx) = v.dim();
+    let hp = HalfPlane::new(ny, nx);
+    let parts: Vec<Array2<f64>> = (0..nz.div_ceil(PLANES_PER_TASK))
+        .into_par_iter()
+        .map(|t| {
+            let mut w = hp.work();
+            let mut power = Array2::<f64>::zeros((ny, hp.ph));
+            let z0 = t * PLANES_PER_TASK;
+            for z in z0..(z0 + PLANES_PER_TASK).min(nz) {
+                hp.forward(v.index_axis(ndarray::Axis(0), z), prep, &mut w);
+                power
+                    .iter_mut()
+                    .zip(&w.half)
+                    .for_each(|(o, c)| *o += c.norm_sqr() as f64);
+            }
+            power
+        })
+        .collect();
+    let mut parts = parts.into_iter();
+    let mut power = parts.next().unwrap_or_else(|| Array2::zeros((ny, hp.ph)));
+    for p in parts {
+        power += &p;
+    }
+    power
 }
 
 /// One window fit: the null (degrees, [0, 180)), its standard error and the modulation.
@@ -323,7 +434,8 @@ fn coarse_null(p: &Profile, bin_deg: f64, half_deg: f64) -> Option<f64> {
 /// object's anisotropy (fibres, edges) from the angular profile; without it the profile is
 /// whitened ring by ring only, which suffices for isotropic scenes (beads).
 ///
-/// Allocates two complex copies of the stack (its 2D spectra). Errors: a NaN/Inf sample
+/// Works plane by plane with real-input FFTs: allocates a few half-spectrum planes per
+/// thread, never a copy of the stack. Errors: a NaN/Inf sample
 /// (naming the plane), a stack smaller than 8 × 8 laterally, bad options, or a difference
 /// without power in the band (e.g. all zeros).
 ///
@@ -408,24 +520,14 @@ pub fn estimate_azimuth(
         ));
     }
     job.check()?;
-    // 2D spectra of every plane, plane means removed (the difference TF has no DC).
-    let (power, spec) = plane_power(dpc.view(), true);
-    let mut spec = spec.unwrap_or_default();
+    // Power of every plane's 2D spectrum, plane means removed (the difference TF has no
+    // DC), on the half spectrum: q and −q have the same power, |q| and angle mod 180°.
+    let hp = HalfPlane::new(ny, nx);
+    let power = plane_power(dpc.view(), Prep::Centre);
     job.check()?;
     // The sum image's power, plane by plane normalised to its mean (a + b carries the
     // offset-free intensity): the reference that divides the object's spectrum out.
-    let ref_power = match pair_sum {
-        Some(v) => {
-            let mut w = v.view().to_owned();
-            w.outer_iter_mut().into_par_iter().for_each(|mut p| {
-                let m = p.iter().map(|&x| x as f64).sum::<f64>() / (ny * nx) as f64;
-                let m = if m.abs() > 0.0 { m } else { 1.0 };
-                p.mapv_inplace(|x| (x as f64 / m) as f32);
-            });
-            Some(plane_power(w.view(), false).0)
-        }
-        None => None,
-    };
+    let ref_power = pair_sum.map(|v| plane_power(v.view(), Prep::Normalise));
     job.check()?;
     // annular bands of equal area between band[0] and band[1]
     let nbands = opts.bands;
@@ -450,12 +552,15 @@ pub fn estimate_azimuth(
                 .min(nbands - 1),
         )
     };
+    // Each half-spectrum sample stands for itself and its mirror (hp.weight): the Nyquist
+    // row and column, whose mirrors bin elsewhere, lie beyond the band (≤ 0.9 × Nyquist).
     for ((j, i), &p) in power.indexed_iter() {
         let q = fy[j].hypot(fx[i]);
         if let Some(k) = ring_of(q) {
-            ring_sum[k] += p;
-            ring_ref[k] += ref_power.as_ref().map_or(1.0, |r| r[[j, i]]);
-            ring_n[k] += 1.0;
+            let w = hp.weight(i);
+            ring_sum[k] += w * p;
+            ring_ref[k] += w * ref_power.as_ref().map_or(1.0, |r| r[[j, i]]);
+            ring_n[k] += w;
         }
     }
     let mut profiles: Vec<Profile> = (0..nbands).map(|_| Profile::new(nbins)).collect();
@@ -467,12 +572,13 @@ pub fn estimate_azimuth(
         if !(mean > 0.0 && mref > 0.0) {
             continue;
         }
-        let r = ref_power.as_ref().map_or(1.0, |r| r[[j, i]]) / mref;
+        let w = hp.weight(i);
+        let r = w * ref_power.as_ref().map_or(1.0, |r| r[[j, i]]) / mref;
         let th = fy[j].atan2(fx[i]).to_degrees().rem_euclid(180.0);
         let b = ((th / bin_deg) as usize).min(nbins - 1);
-        profiles[k].sum[b] += p / mean;
+        profiles[k].sum[b] += w * p / mean;
         profiles[k].count[b] += r;
-        all.sum[b] += p / mean;
+        all.sum[b] += w * p / mean;
         all.count[b] += r;
     }
     let no_power = || {
@@ -524,7 +630,7 @@ pub fn estimate_azimuth(
     let band_nulls: Vec<f64> = band_fits.iter().map(|f| f.null_deg).collect();
     let axis = (fit.null_deg + 90.0).rem_euclid(180.0);
     job.check()?;
-    let skew = integrated_skewness(&mut spec, &fy, &fx, axis, step) * DPC_SIGN;
+    let skew = integrated_skewness(&hp, dpc.view(), &fy, &fx, axis, step) * DPC_SIGN;
     let azimuth = if skew >= 0.0 { axis } else { axis + 180.0 };
     let est = AzimuthEstimate {
         azimuth_deg: azimuth.rem_euclid(360.0),
@@ -580,48 +686,58 @@ pub fn estimate_pair_azimuth(
     estimate_azimuth(&d, Some(&s), opts, job)
 }
 
-/// Skewness of the difference integrated along the axis at `axis_deg`:
-/// ψ = F⁻¹{D · (−i q_e)/(q_e² + ε²)}, ε = `eps` cycles/µm, over every plane. Consumes the
-/// spectra in `spec` (overwritten).
+/// Skewness of the difference `v` integrated along the axis at `axis_deg`:
+/// ψ = F⁻¹{D · (−i q_e)/(q_e² + ε²)}, ε = `eps` cycles/µm, over every plane (D: the plane's
+/// spectrum, mean removed). Each plane is transformed forward and back by real-input FFTs
+/// (the filter is odd and imaginary, so ψ is real); the raw moments Σψ, Σψ², Σψ³ are
+/// summed per plane in parallel, then over planes in order (deterministic), and ψ's mean is
+/// 0 up to rounding (the filter vanishes at q = 0), so the central moments follow from them
+/// without cancellation. Allocates one half plane per task.
 fn integrated_skewness(
-    spec: &mut Array3<C32>,
+    hp: &HalfPlane,
+    v: ArrayView3<f32>,
     fy: &[f64],
     fx: &[f64],
     axis_deg: f64,
     eps: f64,
 ) -> f64 {
     let (s, c) = axis_deg.to_radians().sin_cos();
-    let nx = fx.len();
     let eps2 = eps * eps;
-    spec.outer_iter_mut().into_par_iter().for_each(|mut plane| {
-        for ((j, i), v) in plane.indexed_iter_mut() {
-            let qe = fx[i % nx] * c + fy[j] * s;
-            let w = (qe / (qe * qe + eps2)) as f32;
-            *v = C32::new(v.im * w, -v.re * w); // D · (−i w)
-        }
-    });
-    fft2_planes(spec, Direction::Inverse);
-    // Moments summed per plane in parallel, then over planes in order (deterministic).
-    let n = spec.len() as f64;
-    let per_plane = |f: &(dyn Fn(f64) -> [f64; 2] + Sync)| -> [f64; 2] {
-        let per: Vec<[f64; 2]> = spec
-            .outer_iter()
-            .into_par_iter()
-            .map(|p| {
-                p.iter().fold([0.0; 2], |a, v| {
-                    let t = f(v.re as f64);
-                    [a[0] + t[0], a[1] + t[1]]
-                })
-            })
-            .collect();
-        per.iter().fold([0.0; 2], |a, t| [a[0] + t[0], a[1] + t[1]])
-    };
-    let mean = per_plane(&|x| [x, 0.0])[0] / n;
-    let [m2, m3] = per_plane(&|x| {
-        let d = x - mean;
-        [d * d, d * d * d]
-    });
-    let (m2, m3) = (m2 / n, m3 / n);
+    let ph = hp.ph;
+    let per: Vec<[f64; 3]> = v
+        .outer_iter()
+        .into_par_iter()
+        .map_init(
+            || hp.work(),
+            |w, p| {
+                hp.forward(p, Prep::Centre, w);
+                for (j, row) in w.half.chunks_exact_mut(ph).enumerate() {
+                    for (i, v) in row.iter_mut().enumerate() {
+                        let qe = fx[i] * c + fy[j] * s;
+                        let f = (qe / (qe * qe + eps2)) as f32;
+                        *v = C32::new(v.im * f, -v.re * f); // D · (−i f)
+                    }
+                }
+                let mut m = [0f64; 3];
+                hp.inverse(w, |row| {
+                    for &x in row {
+                        let x = x as f64;
+                        m[0] += x;
+                        m[1] += x * x;
+                        m[2] += x * x * x;
+                    }
+                });
+                m
+            },
+        )
+        .collect();
+    let n = v.len() as f64;
+    let [s1, s2, s3] = per
+        .iter()
+        .fold([0.0; 3], |a, t| [a[0] + t[0], a[1] + t[1], a[2] + t[2]]);
+    let mean = s1 / n;
+    let m2 = s2 / n - mean * mean;
+    let m3 = s3 / n - 3.0 * mean * (s2 / n) + 2.0 * mean.powi(3);
     if m2 > 0.0 {
         m3 / m2.powf(1.5)
     } else {
@@ -632,6 +748,7 @@ fn integrated_skewness(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use ndarray::Array3;
 
     #[test]
     fn wrap_is_in_half_open_interval() {
@@ -660,5 +777,101 @@ mod tests {
         v.set_meta("file", "pair_a_b.tif");
         let e = estimate_azimuth(&v, None, &AzimuthOptions::default(), &Job::silent()).unwrap_err();
         assert!(e.to_string().contains("pair_a_b.tif"), "{e}");
+    }
+
+    /// A reproducible non-trivial volume (a sum of incommensurate sinusoids and an offset).
+    fn wavy(nz: usize, ny: usize, nx: usize) -> Array3<f32> {
+        Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
+            let (z, y, x) = (z as f32, y as f32, x as f32);
+            3.0 + (0.7 * x + 0.3 * y + z).sin()
+                + 0.5 * (1.3 * y - 0.4 * x).cos() * (0.2 * z).sin()
+                + 0.25 * (2.1 * x * y / 7.0).sin()
+        })
+    }
+
+    /// The complex 2D spectra of every plane of `v` after `prep`, by fft2_planes.
+    fn full_spectra(v: &Array3<f32>, prep: Prep) -> Array3<C32> {
+        let mut out = Array3::<C32>::zeros(v.dim());
+        for (mut o, p) in out.outer_iter_mut().zip(v.outer_iter()) {
+            let n = p.len() as f64;
+            let m = p.iter().map(|&x| x as f64).sum::<f64>() / n;
+            let w: Vec<f64> = match prep {
+                Prep::Centre => p.iter().map(|&x| x as f64).collect(),
+                Prep::Normalise => p.iter().map(|&x| ((x as f64 / m) as f32) as f64).collect(),
+            };
+            let mw = w.iter().sum::<f64>() / n;
+            o.iter_mut()
+                .zip(&w)
+                .for_each(|(o, &x)| *o = C32::new((x - mw) as f32, 0.0));
+        }
+        qobm_core::fft::fft2_planes(&mut out, Direction::Forward);
+        out
+    }
+
+    #[test]
+    fn half_spectrum_power_is_the_full_spectrum_power_and_its_mirror() {
+        for (ny, nx) in [(12, 10), (9, 11)] {
+            let v = wavy(5, ny, nx);
+            for prep in [Prep::Centre, Prep::Normalise] {
+                let full = full_spectra(&v, prep);
+                let half = plane_power(v.view(), prep);
+                let scale = half.iter().fold(0f64, |a, &b| a.max(b));
+                assert!(scale > 0.0);
+                for j in 0..ny {
+                    for i in 0..nx {
+                        let f: f64 = (0..5).map(|z| full[[z, j, i]].norm_sqr() as f64).sum();
+                        let h = if i < nx / 2 + 1 {
+                            half[[j, i]]
+                        } else {
+                            half[[(ny - j) % ny, nx - i]]
+                        };
+                        assert!(
+                            (f - h).abs() <= 1e-5 * scale,
+                            "{ny}x{nx} ({j}, {i}): {f} vs {h}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn integrated_skewness_matches_the_complex_transform() {
+        for (ny, nx) in [(16, 12), (15, 13)] {
+            let v = wavy(4, ny, nx);
+            let g = qobm_core::Grid::new([4, ny, nx], [1.0, 0.1, 0.1]).unwrap();
+            let (fy, fx) = (g.freq_y(), g.freq_x());
+            let (axis, eps) = (30.0f64, 0.5);
+            // ψ by the complex 2D FFT of every plane, its skewness in two passes
+            let mut spec = full_spectra(&v, Prep::Centre);
+            let (s, c) = axis.to_radians().sin_cos();
+            for mut plane in spec.outer_iter_mut() {
+                for ((j, i), x) in plane.indexed_iter_mut() {
+                    let qe = fx[i] * c + fy[j] * s;
+                    let w = (qe / (qe * qe + eps * eps)) as f32;
+                    *x = C32::new(x.im * w, -x.re * w);
+                }
+            }
+            qobm_core::fft::fft2_planes(&mut spec, Direction::Inverse);
+            let n = spec.len() as f64;
+            let mean = spec.iter().map(|x| x.re as f64).sum::<f64>() / n;
+            let m2 = spec
+                .iter()
+                .map(|x| (x.re as f64 - mean).powi(2))
+                .sum::<f64>()
+                / n;
+            let m3 = spec
+                .iter()
+                .map(|x| (x.re as f64 - mean).powi(3))
+                .sum::<f64>()
+                / n;
+            let want = m3 / m2.powf(1.5);
+            let got = integrated_skewness(&HalfPlane::new(ny, nx), v.view(), &fy, &fx, axis, eps);
+            assert!(want.abs() > 1e-3, "degenerate test volume: skewness {want}");
+            assert!(
+                (got - want).abs() <= 1e-3 * want.abs().max(1.0),
+                "{ny}x{nx}: {got} vs {want}"
+            );
+        }
     }
 }
