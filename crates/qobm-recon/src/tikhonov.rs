@@ -79,6 +79,16 @@ pub struct Spectra {
     pub(crate) noise_count: f64,
 }
 
+/// The half-spectrum buffers a sequence of solves on one plan reuses
+/// ([`TikhonovPlan::spectra_reusing`], [`TikhonovPlan::solve_spectra_into`]): fresh memory
+/// is zeroed by the kernel page by page when first touched, which for half spectra of
+/// about a GB costs a sizeable part of a solve. Empty until the first solve.
+#[derive(Debug, Default)]
+pub struct SpectraBuffers {
+    b: Option<Array3<C32>>,
+    d: Option<Array3<C32>>,
+}
+
 /// OTFs prepared for repeated solves on one data shape (the "cached OTF" of the bench).
 #[derive(Debug, Clone)]
 pub struct TikhonovPlan {
@@ -372,6 +382,17 @@ impl TikhonovPlan {
     /// numerator), plus the energies the α rules need. Errors on a count or shape mismatch
     /// or NaN/Inf (naming `stack k`).
     pub fn spectra(&self, data: &[ArrayView3<f32>], job: &Job) -> Result<Spectra> {
+        self.spectra_reusing(data, job, &mut SpectraBuffers::default())
+    }
+
+    /// [`Self::spectra`] in the buffers of `bufs` (taken, or allocated when empty or of
+    /// another shape; the result holds b, `bufs` keeps the per-stack buffer). Same bits.
+    pub fn spectra_reusing(
+        &self,
+        data: &[ArrayView3<f32>],
+        job: &Job,
+        bufs: &mut SpectraBuffers,
+    ) -> Result<Spectra> {
         if data.len() != self.half.len() {
             return Err(ReconError::invalid(
                 "stacks",
@@ -384,8 +405,12 @@ impl TikhonovPlan {
         // Stack 0 straight into b; every further stack into one reused buffer `d`. Each
         // stack's shape is checked, then it is transformed with its NaN/Inf scan fused into
         // the row copy (same order, hence the same first error, as checking all first).
-        let mut b = zeroed::<C32>(half);
-        let mut d = None;
+        let fits = |a: &Array3<C32>| a.dim() == half && a.is_standard_layout();
+        let mut b = bufs.b.take().filter(fits).unwrap_or_else(|| zeroed(half));
+        let d = &mut bufs.d;
+        if !d.as_ref().is_some_and(fits) {
+            *d = None;
+        }
         let mut tot = [0f64; 3];
         for (k, x) in data.iter().enumerate() {
             job.check()?;
@@ -412,7 +437,7 @@ impl TikhonovPlan {
                     value,
                 });
             }
-            let p = match (k, &d) {
+            let p = match (k, &*d) {
                 (0, _) if data.len() > 1 => None,
                 (0, _) => Some(self.back_project(&mut b, None)),
                 (_, Some(dk)) => Some(self.back_project(&mut b, Some((dk, k)))),
@@ -632,6 +657,25 @@ impl TikhonovPlan {
         irfft3_cropped(&mut sp.b, self.pad_shape[2], self.data_shape)
     }
 
+    /// [`Self::solve_spectra`] into `out` (replaced unless a standard-layout array of the
+    /// data shape; every element is overwritten), `sp`'s buffer handed back to `bufs`.
+    /// Same bits.
+    pub fn solve_spectra_into(
+        &self,
+        mut sp: Spectra,
+        alpha: f64,
+        out: &mut Array3<f32>,
+        bufs: &mut SpectraBuffers,
+    ) {
+        let [nz, ny, nx] = self.data_shape;
+        if out.dim() != (nz, ny, nx) || !out.is_standard_layout() {
+            *out = zeroed((nz, ny, nx));
+        }
+        self.divide(&mut sp.b, alpha);
+        irfft3_cropped_into(&mut sp.b, self.pad_shape[2], out);
+        bufs.b = Some(sp.b);
+    }
+
     /// Like [`Self::solve_spectra`] but keeps `sp` and returns the full padded solution.
     pub(crate) fn solve_padded(&self, sp: &Spectra, alpha: f64) -> Array3<f32> {
         let mut b = sp.b.clone();
@@ -789,14 +833,21 @@ fn rfft3_padded_into(
 /// for the planes and rows inside `shape`, scaled by 1/(pz·py·px) as irfft3 does and
 /// written straight into the cropped result.
 fn irfft3_cropped(spec: &mut Array3<C32>, px: usize, shape: [usize; 3]) -> Array3<f32> {
+    let mut out = zeroed::<f32>((shape[0], shape[1], shape[2]));
+    irfft3_cropped_into(spec, px, &mut out);
+    out
+}
+
+/// [`irfft3_cropped`] into `out` (standard layout, `[nz, ny, nx]` with nz ≤ pz, ny ≤ py,
+/// nx ≤ px), every element overwritten.
+fn irfft3_cropped_into(spec: &mut Array3<C32>, px: usize, out: &mut Array3<f32>) {
     let (pz, py, ph) = spec.dim();
-    let [_, ny, nx] = shape;
-    let mut out = zeroed::<f32>((shape[0], ny, nx));
+    let (_, ny, nx) = out.dim();
     let buf = std_slice(spec);
     fft::fft_axis_raw(buf, [pz, py, ph], 0, Direction::Inverse);
     let (_, c2r) = fft::planner().plan_real(px);
     let scale = 1.0 / (pz * py * px) as f32;
-    std_slice(&mut out)
+    std_slice(out)
         .par_chunks_mut(ny * nx)
         .zip(buf.par_chunks_mut(py * ph))
         .for_each(|(op, plane)| {
@@ -814,7 +865,6 @@ fn irfft3_cropped(spec: &mut Array3<C32>, px: usize, shape: [usize; 3]) -> Array
                 o.iter_mut().zip(&row).for_each(|(o, &v)| *o = v * scale);
             }
         });
-    out
 }
 
 /// max |T(q) − conj T(−q)| / max |T| (0 for a Hermitian array).
@@ -1190,5 +1240,29 @@ mod tests {
         let ((x1, c1), (x3, c3)) = (run(1), run(3));
         assert_eq!(c1.alpha.to_bits(), c3.alpha.to_bits());
         assert!(x1.iter().zip(&x3).all(|(a, b)| a.to_bits() == b.to_bits()));
+    }
+
+    #[test]
+    fn reused_buffers_give_the_same_bits_as_fresh_ones() {
+        // Solves of different data through one set of buffers (the second and third reuse
+        // the first's half spectra and output array) against fresh solves; then a plan of
+        // another shape through the same buffers (they are replaced, not misused).
+        let job = Job::silent();
+        let mut bufs = SpectraBuffers::default();
+        let mut out = Array3::<f32>::zeros((1, 1, 1));
+        for (ds, pad, k) in [([6, 20, 18], [8, 24, 22], 2), ([5, 16, 15], [8, 20, 18], 3)] {
+            let p = plan(pad, ds, k, PadMode::Zero);
+            for seed in 0..3 {
+                let data: Vec<Array3<f32>> = (0..k)
+                    .map(|j| random(ds, 40 + 7 * seed + j as u64))
+                    .collect();
+                let views: Vec<_> = data.iter().map(|d| d.view()).collect();
+                let want = p.solve_spectra(p.spectra(&views, &job).unwrap(), 0.05 * p.s_max());
+                let sp = p.spectra_reusing(&views, &job, &mut bufs).unwrap();
+                p.solve_spectra_into(sp, 0.05 * p.s_max(), &mut out, &mut bufs);
+                assert!(out == want, "shape {ds:?}, seed {seed}");
+                assert!(bufs.b.is_some() && (k == 1 || bufs.d.is_some()));
+            }
+        }
     }
 }

@@ -17,7 +17,7 @@ use crate::pipeline::{
     acquisition_source, manifest_azimuths, opposed_pairs, pair_azimuth, Method, ModelSource,
     PairAzimuth, ReconOptions,
 };
-use crate::tikhonov::{Alpha, TikhonovPlan};
+use crate::tikhonov::{Alpha, SpectraBuffers, TikhonovPlan};
 use crate::tv::{tv, Constraint, TvOptions};
 use crate::{born_warnings, stack2d, subtract, ReconError, Result, SubtractOptions};
 use qobm_core::acquisition::Acquisition;
@@ -813,6 +813,40 @@ impl<'a> Tiled<'a> {
         }
     }
 
+    /// Solves one tile's differences `d` with `alpha` and leaves x (the tile shape) in
+    /// `d[0]`; returns TV's iteration count. Tikhonov solves in `bufs` and straight into
+    /// `d[0]` (no differences are needed after the back-projection), so a run of tiles
+    /// allocates no fresh half spectra or solution after its first tile.
+    fn solve_in_place(
+        &self,
+        d: &mut [Array3<f32>],
+        alpha: Alpha,
+        bufs: &mut SpectraBuffers,
+    ) -> Result<usize> {
+        if d.is_empty() {
+            return Err(ReconError::invalid(
+                "tile",
+                "pairs",
+                "no difference stacks to solve",
+            ));
+        }
+        match &self.solver {
+            Solver::Plan(plan) if self.opts.method == Method::Tikhonov => {
+                let views: Vec<ArrayView3<f32>> = d.iter().map(|a| a.view()).collect();
+                let sp = plan.spectra_reusing(&views, &Job::silent(), bufs)?;
+                drop(views);
+                let c = plan.choose_alpha(&sp, alpha)?;
+                plan.solve_spectra_into(sp, c.alpha, &mut d[0], bufs);
+                Ok(0)
+            }
+            _ => {
+                let (x, _, it) = self.solve(d, alpha)?;
+                d[0] = x;
+                Ok(it)
+            }
+        }
+    }
+
     /// Tile `index` solved with `alpha` on the whole tile shape (overlap included, zeros
     /// outside the field read as data): what [`Tiled::run`] crops to the core, exposed for
     /// seam studies (blending the overlaps instead of cropping).
@@ -944,8 +978,10 @@ impl<'a> Tiled<'a> {
     ) -> Result<SolveStats> {
         let alpha = Alpha::Fixed(self.alpha.0);
         let mut st = SolveStats::default();
-        // The differences' arrays, reused from tile to tile.
+        // The differences' arrays, reused from tile to tile (the first also for x), and the
+        // Tikhonov solve's half spectra.
         let mut d = Vec::new();
+        let mut bufs = SpectraBuffers::default();
         let refused = || {
             ReconError::invalid(
                 "tile writer",
@@ -967,19 +1003,18 @@ impl<'a> Tiled<'a> {
             st.read += t1.elapsed().as_secs_f64();
             job.check()?;
             let t2 = Instant::now();
-            let (x, _, it) = self.solve(&d, alpha)?;
+            let it = self.solve_in_place(&mut d, alpha, &mut bufs)?;
             st.solve += t2.elapsed().as_secs_f64();
             st.iterations = st.iterations.max(it);
             job.check()?;
             let o = layout.overlap();
-            let core = x
+            let core = d[0]
                 .slice(s![
                     ..,
                     o[0]..o[0] + t.core_shape[0],
                     o[1]..o[1] + t.core_shape[1]
                 ])
                 .to_owned();
-            drop(x);
             let t3 = Instant::now();
             tx.send((idx, Some(core))).map_err(|_| refused())?;
             st.wait += t3.elapsed().as_secs_f64();
