@@ -16,128 +16,16 @@ use qobm_core::{Grid, Volume};
 /// Fine bins per plane.
 const FINE: usize = 1 << 14;
 
-/// Accumulates a downsampled copy and per-plane histograms of a streamed volume.
+/// The fine per-plane histograms: bins of one width from one start, shared by every plane.
 #[derive(Debug, Clone)]
-pub struct StreamStats {
-    grid: Grid,
-    factor: usize,
-    sum: Array3<f64>,
-    count: Array3<u32>,
-    /// Start and width of the fine bins (shared by every plane).
+struct Fine {
+    /// Start and width of the fine bins.
     lo: f64,
     width: f64,
     hist: Vec<Vec<u32>>,
-    min: f32,
-    max: f32,
 }
 
-impl StreamStats {
-    /// For a volume on `grid`, downsampled laterally so the preview is at most `max_side`
-    /// voxels on a side (factor a power of two, so it divides the 64-voxel block pitch).
-    /// Allocates `nz × (ny/f) × (nx/f) × 12` bytes and `nz × 64` KiB of histograms.
-    pub fn new(grid: Grid, max_side: usize) -> StreamStats {
-        let [nz, ny, nx] = grid.shape();
-        let mut f = 1;
-        while ny.max(nx).div_ceil(f) > max_side.max(1) {
-            f *= 2;
-        }
-        let (py, px) = (ny.div_ceil(f), nx.div_ceil(f));
-        StreamStats {
-            grid,
-            factor: f,
-            sum: Array3::zeros((nz, py, px)),
-            count: Array3::zeros((nz, py, px)),
-            lo: 0.0,
-            width: 0.0,
-            hist: vec![vec![0; FINE]; nz],
-            min: f32::INFINITY,
-            max: f32::NEG_INFINITY,
-        }
-    }
-
-    /// The lateral downsampling factor.
-    pub fn factor(&self) -> usize {
-        self.factor
-    }
-
-    /// Adds a block at `origin` (`[z, y, x]`) of the volume. Errors on a NaN/Inf value.
-    pub fn add(&mut self, origin: [usize; 3], data: ArrayView3<f32>) -> Result<()> {
-        let f = self.factor;
-        let [nz, ny, nx] = self.grid.shape();
-        let (bz, by, bx) = data.dim();
-        if origin[0] + bz > nz || origin[1] + by > ny || origin[2] + bx > nx {
-            return Err(ReconError::ShapeMismatch {
-                context: format!("streamed statistics: block at {origin:?} does not fit"),
-                expected: vec![nz, ny, nx],
-                got: vec![origin[0] + bz, origin[1] + by, origin[2] + bx],
-            });
-        }
-        // Voxels in raster order (z, y, x), as the histogram's range grows in that order.
-        let mut row = vec![0f32; bx];
-        for (z, plane) in data.outer_iter().enumerate() {
-            let gz = origin[0] + z;
-            for (y, line) in plane.outer_iter().enumerate() {
-                let gy = origin[1] + y;
-                let vals: &[f32] = match line.as_slice() {
-                    Some(v) => v,
-                    None => {
-                        row.iter_mut().zip(line.iter()).for_each(|(d, &v)| *d = v);
-                        &row
-                    }
-                };
-                if let Some(x) = vals.iter().position(|v| !v.is_finite()) {
-                    return Err(ReconError::NonFinite {
-                        source_name: "streamed dn".into(),
-                        plane: gz,
-                        y: gy,
-                        x: origin[2] + x,
-                        value: vals[x],
-                    });
-                }
-                {
-                    let mut sum = self.sum.slice_mut(ndarray::s![gz, gy / f, ..]);
-                    let mut count = self.count.slice_mut(ndarray::s![gz, gy / f, ..]);
-                    // rows of the owned (standard-layout) accumulators are contiguous
-                    let (Some(sum), Some(count)) = (sum.as_slice_mut(), count.as_slice_mut())
-                    else {
-                        return Err(ReconError::invalid(
-                            "streamed statistics",
-                            "layout",
-                            "accumulator rows are not contiguous",
-                        ));
-                    };
-                    for (x, &v) in vals.iter().enumerate() {
-                        let gx = (origin[2] + x) / f;
-                        sum[gx] += v as f64;
-                        count[gx] += 1;
-                    }
-                    for &v in vals {
-                        self.min = self.min.min(v);
-                        self.max = self.max.max(v);
-                    }
-                }
-                for &v in vals {
-                    self.bin(gz, v as f64);
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// Adds the block at `origin` with `shape` read back from `sink`
-    /// ([`BlockSink::read_block`]): a tile a resumed run skips enters the previews and the
-    /// entropy as if it had been solved again. Allocates the block (`shape` × 4 bytes).
-    pub fn add_from_sink(
-        &mut self,
-        sink: &dyn BlockSink,
-        origin: [usize; 3],
-        shape: [usize; 3],
-    ) -> Result<()> {
-        let mut block = Array3::<f32>::zeros(shape);
-        sink.read_block(origin, block.view_mut())?;
-        self.add(origin, block.view())
-    }
-
+impl Fine {
     fn bin(&mut self, z: usize, v: f64) {
         if self.width == 0.0 {
             // first value: a range of ±1e-3 around it (Δn units), widened as needed
@@ -169,6 +57,129 @@ impl StreamStats {
         }
         self.width *= 2.0;
     }
+}
+
+/// Accumulates a downsampled copy and per-plane histograms of a streamed volume.
+#[derive(Debug, Clone)]
+pub struct StreamStats {
+    grid: Grid,
+    factor: usize,
+    sum: Array3<f64>,
+    count: Array3<u32>,
+    fine: Fine,
+    min: f32,
+    max: f32,
+}
+
+impl StreamStats {
+    /// For a volume on `grid`, downsampled laterally so the preview is at most `max_side`
+    /// voxels on a side (factor a power of two, so it divides the 64-voxel block pitch).
+    /// Allocates `nz × (ny/f) × (nx/f) × 12` bytes and `nz × 64` KiB of histograms.
+    pub fn new(grid: Grid, max_side: usize) -> StreamStats {
+        let [nz, ny, nx] = grid.shape();
+        let mut f = 1;
+        while ny.max(nx).div_ceil(f) > max_side.max(1) {
+            f *= 2;
+        }
+        let (py, px) = (ny.div_ceil(f), nx.div_ceil(f));
+        StreamStats {
+            grid,
+            factor: f,
+            sum: Array3::zeros((nz, py, px)),
+            count: Array3::zeros((nz, py, px)),
+            fine: Fine {
+                lo: 0.0,
+                width: 0.0,
+                hist: vec![vec![0; FINE]; nz],
+            },
+            min: f32::INFINITY,
+            max: f32::NEG_INFINITY,
+        }
+    }
+
+    /// The lateral downsampling factor.
+    pub fn factor(&self) -> usize {
+        self.factor
+    }
+
+    /// Adds a block at `origin` (`[z, y, x]`) of the volume. Errors on a NaN/Inf value.
+    pub fn add(&mut self, origin: [usize; 3], data: ArrayView3<f32>) -> Result<()> {
+        let f = self.factor;
+        let [nz, ny, nx] = self.grid.shape();
+        let (bz, by, bx) = data.dim();
+        if origin[0] + bz > nz || origin[1] + by > ny || origin[2] + bx > nx {
+            return Err(ReconError::ShapeMismatch {
+                context: format!("streamed statistics: block at {origin:?} does not fit"),
+                expected: vec![nz, ny, nx],
+                got: vec![origin[0] + bz, origin[1] + by, origin[2] + bx],
+            });
+        }
+        // Voxels in raster order (z, y, x), as the histogram's range grows in that order;
+        // one pass per row: the finite check, min/max, the pooled sums (f columns per
+        // output cell, counted rather than divided) and the histogram.
+        let mut row = vec![0f32; bx];
+        for (z, plane) in data.outer_iter().enumerate() {
+            let gz = origin[0] + z;
+            for (y, line) in plane.outer_iter().enumerate() {
+                let gy = origin[1] + y;
+                let vals: &[f32] = match line.as_slice() {
+                    Some(v) => v,
+                    None => {
+                        row.iter_mut().zip(line.iter()).for_each(|(d, &v)| *d = v);
+                        &row
+                    }
+                };
+                let mut sum = self.sum.slice_mut(ndarray::s![gz, gy / f, ..]);
+                let mut count = self.count.slice_mut(ndarray::s![gz, gy / f, ..]);
+                // rows of the owned (standard-layout) accumulators are contiguous
+                let (Some(sum), Some(count)) = (sum.as_slice_mut(), count.as_slice_mut()) else {
+                    return Err(ReconError::invalid(
+                        "streamed statistics",
+                        "layout",
+                        "accumulator rows are not contiguous",
+                    ));
+                };
+                let (mut gx, mut left) = (origin[2] / f, f - origin[2] % f);
+                let (mut lo, mut hi) = (self.min, self.max);
+                for (x, &v) in vals.iter().enumerate() {
+                    if !v.is_finite() {
+                        return Err(ReconError::NonFinite {
+                            source_name: "streamed dn".into(),
+                            plane: gz,
+                            y: gy,
+                            x: origin[2] + x,
+                            value: v,
+                        });
+                    }
+                    sum[gx] += v as f64;
+                    count[gx] += 1;
+                    left -= 1;
+                    if left == 0 {
+                        (gx, left) = (gx + 1, f);
+                    }
+                    lo = lo.min(v);
+                    hi = hi.max(v);
+                    self.fine.bin(gz, v as f64);
+                }
+                (self.min, self.max) = (lo, hi);
+            }
+        }
+        Ok(())
+    }
+
+    /// Adds the block at `origin` with `shape` read back from `sink`
+    /// ([`BlockSink::read_block`]): a tile a resumed run skips enters the previews and the
+    /// entropy as if it had been solved again. Allocates the block (`shape` × 4 bytes).
+    pub fn add_from_sink(
+        &mut self,
+        sink: &dyn BlockSink,
+        origin: [usize; 3],
+        shape: [usize; 3],
+    ) -> Result<()> {
+        let mut block = Array3::<f32>::zeros(shape);
+        sink.read_block(origin, block.view_mut())?;
+        self.add(origin, block.view())
+    }
 
     /// The downsampled volume (mean of each f × f cell), its voxel size scaled by f.
     pub fn preview(&self) -> Result<Volume<f32>> {
@@ -189,7 +200,8 @@ impl StreamStats {
     pub fn entropy(&self, bins: usize) -> Vec<f64> {
         let bins = bins.max(1);
         let (lo, hi) = (self.min as f64, self.max as f64);
-        self.hist
+        self.fine
+            .hist
             .iter()
             .map(|h| {
                 if hi.is_nan() || lo.is_nan() || hi <= lo {
@@ -198,7 +210,7 @@ impl StreamStats {
                 let mut coarse = vec![0u64; bins];
                 let mut n = 0u64;
                 for (i, &c) in h.iter().enumerate().filter(|(_, &c)| c > 0) {
-                    let centre = self.lo + (i as f64 + 0.5) * self.width;
+                    let centre = self.fine.lo + (i as f64 + 0.5) * self.fine.width;
                     let k = ((centre - lo) / (hi - lo) * bins as f64).floor().max(0.0) as usize;
                     coarse[k.min(bins - 1)] += c as u64;
                     n += c as u64;
@@ -334,5 +346,49 @@ mod tests {
             assert!((w - g).abs() <= 1e-3 * w, "{w} vs {g}");
             assert!((w - o).abs() < 0.02 * o, "{w} vs the whole volume's {o}");
         }
+    }
+
+    #[test]
+    fn blocks_off_the_pooling_grid_pool_into_the_right_cells() {
+        // Column strips starting at x = 0, 6, 13, 40 (factor 4: cells cut by the strips)
+        // against one whole-volume block, and against the mean of each cell directly.
+        let g = Grid::new([2, 40, 56], [0.5, 0.1, 0.1]).unwrap();
+        let a = Array3::from_shape_fn((2, 40, 56), |(z, y, x)| {
+            1e-3 * ((x * 13 + y * 7 + z * 5) % 17) as f32 - 4e-3
+        });
+        let mut whole = StreamStats::new(g, 14);
+        assert_eq!(whole.factor(), 4);
+        whole.add([0, 0, 0], a.view()).unwrap();
+        let mut strips = StreamStats::new(g, 14);
+        let cuts = [0, 6, 13, 40, 56];
+        for w in cuts.windows(2) {
+            strips
+                .add([0, 0, w[0]], a.slice(s![.., .., w[0]..w[1]]))
+                .unwrap();
+        }
+        let (pw, ps) = (whole.preview().unwrap(), strips.preview().unwrap());
+        assert_eq!(pw.shape(), [2, 10, 14]);
+        for ((z, y, x), &v) in pw.view().indexed_iter() {
+            let cell = a
+                .slice(s![z, 4 * y..4 * y + 4, 4 * x..4 * x + 4])
+                .iter()
+                .map(|&v| v as f64)
+                .sum::<f64>()
+                / 16.0;
+            assert!(
+                (v as f64 - cell).abs() < 1e-9,
+                "whole ({z}, {y}, {x}): {v} vs {cell}"
+            );
+            let s = ps.view()[[z, y, x]];
+            assert!(
+                (s as f64 - cell).abs() < 1e-9,
+                "strips ({z}, {y}, {x}): {s} vs {cell}"
+            );
+        }
+        assert_eq!((whole.min, whole.max), (strips.min, strips.max));
+        let mut bad = a.slice(s![.., 0..3, 5..9]).to_owned();
+        bad[[1, 2, 3]] = f32::INFINITY;
+        let e = strips.add([0, 0, 5], bad.view()).unwrap_err().to_string();
+        assert!(e.contains("streamed dn"), "{e}");
     }
 }
