@@ -219,7 +219,12 @@ fn bench(a: &Args, dir: &Path, g: &crate::Global) -> anyhow::Result<()> {
         let peak = crate::cmd::reconstruct::peak_rss_kb().unwrap_or(0);
         let prov: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.dir.join("provenance.json"))?)?;
-        prov_overlap = prov["tiling"]["overlap_yx"][0].as_u64().map(|v| v as usize);
+        // the tile pad covers the larger of the two overlaps (one is 0 when the field is
+        // a single tile across)
+        prov_overlap = prov["tiling"]["overlap_yx"]
+            .as_array()
+            .and_then(|v| v.iter().filter_map(|x| x.as_u64()).max())
+            .map(|v| v as usize);
         tile_shape = prov["tiling"]["tile_shape_zyx"]
             .as_array()
             .map(|v| v.iter().filter_map(|x| x.as_u64()).map(|x| x as usize).collect::<Vec<_>>());
