@@ -66,7 +66,11 @@ pub(crate) fn finite_range(
         (r, ok)
     }
     let (range, finite) = match data.as_slice() {
-        Some(s) => scan(s.iter()),
+        Some(s) => match lane_scan(s) {
+            // a zero extreme: its sign is what the sequential scan gives
+            (r, _) if r[0] == 0.0 || r[1] == 0.0 => scan(s.iter()),
+            done => done,
+        },
         None => scan(data.iter()),
     };
     if finite {
@@ -85,6 +89,42 @@ pub(crate) fn finite_range(
         )),
         None => Ok(range),
     }
+}
+
+/// [`finite_range`]'s scan of a contiguous block in independent lanes of plain comparisons
+/// (which the compiler vectorises): the same extremes as the sequential `min`/`max` scan
+/// whenever they are not zero (a nonzero value has one bit pattern; NaN is skipped by both),
+/// and whether every value is finite (v·0 is 0 exactly for finite v).
+fn lane_scan(s: &[f32]) -> ([f32; 2], bool) {
+    const L: usize = 16;
+    let (mut lo, mut hi, mut z) = ([f32::INFINITY; L], [f32::NEG_INFINITY; L], [0f32; L]);
+    let chunks = s.chunks_exact(L);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for i in 0..L {
+            let v = c[i];
+            lo[i] = if v < lo[i] { v } else { lo[i] };
+            hi[i] = if v > hi[i] { v } else { hi[i] };
+            z[i] += v * 0.0;
+        }
+    }
+    let mut r = [f32::INFINITY, f32::NEG_INFINITY];
+    let mut zero = 0f32;
+    for &v in rest {
+        r = [
+            if v < r[0] { v } else { r[0] },
+            if v > r[1] { v } else { r[1] },
+        ];
+        zero += v * 0.0;
+    }
+    for i in 0..L {
+        r = [
+            if lo[i] < r[0] { lo[i] } else { r[0] },
+            if hi[i] > r[1] { hi[i] } else { r[1] },
+        ];
+        zero += z[i];
+    }
+    (r, zero == 0.0)
 }
 
 /// Which blocks of one output are on disk and verified: those written by this run and
@@ -224,5 +264,62 @@ impl Ledger {
             .fold([f32::INFINITY, f32::NEG_INFINITY], |r, (_, _, b)| {
                 [r[0].min(b[0]), r[1].max(b[1])]
             }))
+    }
+}
+
+#[cfg(test)]
+mod range_tests {
+    use super::*;
+
+    /// The sequential scan finite_range used before the lane scan.
+    fn sequential(s: &[f32]) -> ([u32; 2], bool) {
+        let mut r = [f32::INFINITY, f32::NEG_INFINITY];
+        for &v in s {
+            r = [r[0].min(v), r[1].max(v)];
+        }
+        (
+            [r[0].to_bits(), r[1].to_bits()],
+            s.iter().all(|v| v.is_finite()),
+        )
+    }
+
+    #[test]
+    fn range_is_the_sequential_scans_bits_and_non_finite_values_are_named() {
+        let mut x = 0x2545_f491u32;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            (x as f32 / u32::MAX as f32) - 0.5
+        };
+        let base: Vec<f32> = (0..1000).map(|_| next()).collect();
+        let nonneg: Vec<f32> = base.iter().map(|v| v.abs()).collect();
+        let mut zeros = nonneg.clone();
+        zeros[3] = -0.0;
+        zeros[500] = 0.0;
+        let mut signed_zero_max: Vec<f32> = nonneg.iter().map(|v| -v).collect();
+        signed_zero_max[7] = 0.0;
+        signed_zero_max[8] = -0.0;
+        for (name, v) in [
+            ("mixed", base.clone()),
+            ("short", base[..13].to_vec()),
+            ("empty", Vec::new()),
+            ("zero min", zeros),
+            ("zero max", signed_zero_max),
+        ] {
+            let a = ndarray::Array3::from_shape_vec((1, 1, v.len()), v.clone()).unwrap();
+            let r = finite_range(&a.view(), [0, 0, 0], "t").unwrap();
+            let (want, _) = sequential(&v);
+            assert_eq!([r[0].to_bits(), r[1].to_bits()], want, "{name}");
+        }
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut v = base.clone();
+            v[997] = bad;
+            let a = ndarray::Array3::from_shape_vec((1, 10, 100), v).unwrap();
+            let e = finite_range(&a.view(), [2, 30, 40], "dn.tif")
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("dn.tif") && e.contains("[2, 39, 137]"), "{e}");
+        }
     }
 }
