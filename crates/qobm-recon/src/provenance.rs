@@ -356,9 +356,6 @@ impl Provenance {
     }
 }
 
-/// A file's SHA-256 (hex) and size in bytes, or why it could not be read.
-type FileHash = std::io::Result<(String, u64)>;
-
 /// SHA-256 of a run's input files computed on a background thread while the run reads and
 /// solves ([`BackgroundHashes::start`]), so the whole-file hashes the provenance records do
 /// not cost a pass over the inputs after the run. The hash is of each whole file as on
@@ -368,7 +365,7 @@ type FileHash = std::io::Result<(String, u64)>;
 pub struct BackgroundHashes {
     paths: Vec<PathBuf>,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    handle: Option<std::thread::JoinHandle<Vec<FileHash>>>,
+    handle: Option<std::thread::JoinHandle<Vec<std::io::Result<(String, u64)>>>>,
 }
 
 impl BackgroundHashes {
@@ -390,7 +387,7 @@ impl BackgroundHashes {
 
     /// The hashes in the order of the paths, after the thread finishes; `None` when the
     /// paths are not the ones started with or the thread panicked (hash them again).
-    fn join(mut self, paths: &[PathBuf]) -> Option<Vec<FileHash>> {
+    fn join(mut self, paths: &[PathBuf]) -> Option<Vec<std::io::Result<(String, u64)>>> {
         if self.paths != paths {
             return None;
         }
