@@ -39,25 +39,11 @@ fn hex(b: &[u8]) -> String {
 
 /// Streams a file through SHA-256 (constant memory). Returns (hex digest, size in bytes).
 pub fn sha256_file(path: &Path) -> std::io::Result<(String, u64)> {
-    sha256_file_until(path, &std::sync::atomic::AtomicBool::new(false))
-}
-
-/// [`sha256_file`], giving up (an `Interrupted` error) once `stop` is set.
-fn sha256_file_until(
-    path: &Path,
-    stop: &std::sync::atomic::AtomicBool,
-) -> std::io::Result<(String, u64)> {
     let mut f = std::fs::File::open(path)?;
     let mut h = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     let mut n = 0u64;
     loop {
-        if stop.load(std::sync::atomic::Ordering::Relaxed) {
-            return Err(std::io::Error::new(
-                std::io::ErrorKind::Interrupted,
-                "hashing stopped: the run it was for ended",
-            ));
-        }
         let k = f.read(&mut buf)?;
         if k == 0 {
             break;
@@ -250,32 +236,10 @@ impl Provenance {
         inputs: &[std::path::PathBuf],
         outputs: &[std::path::PathBuf],
     ) -> std::result::Result<(), (std::path::PathBuf, std::io::Error)> {
-        self.files_with(inputs, None, outputs)
-    }
-
-    /// [`Provenance::files`] with the inputs hashed beforehand by `inputs_hashed` (a
-    /// [`BackgroundHashes`] of exactly `inputs`, joined here), or here when `None`.
-    pub fn files_with(
-        &mut self,
-        inputs: &[std::path::PathBuf],
-        inputs_hashed: Option<BackgroundHashes>,
-        outputs: &[std::path::PathBuf],
-    ) -> std::result::Result<(), (std::path::PathBuf, std::io::Error)> {
         use rayon::prelude::*;
-        let pre = inputs_hashed.and_then(|b| b.join(inputs));
-        let all: Vec<&std::path::PathBuf> = match pre {
-            Some(_) => outputs.iter().collect(),
-            None => inputs.iter().chain(outputs).collect(),
-        };
+        let all: Vec<&std::path::PathBuf> = inputs.iter().chain(outputs).collect();
         let hashed: Vec<std::io::Result<(String, u64)>> =
             all.par_iter().map(|p| sha256_file(p)).collect();
-        let (all, hashed): (Vec<_>, Vec<_>) = match pre {
-            Some(h) => (
-                inputs.iter().chain(all).collect(),
-                h.into_iter().chain(hashed).collect(),
-            ),
-            None => (all, hashed),
-        };
         for (i, (p, h)) in all.into_iter().zip(hashed).enumerate() {
             let (sha256, bytes) = h.map_err(|e| (p.clone(), e))?;
             let rec = FileRecord {
@@ -353,99 +317,5 @@ impl Provenance {
         let text = serde_json::to_string_pretty(self)
             .map_err(|e| ReconError::invalid("provenance", path.display(), e.to_string()))?;
         Ok(qobm_core::atomic::write_bytes(path, text.as_bytes())?)
-    }
-}
-
-/// SHA-256 of a run's input files computed on a background thread while the run reads and
-/// solves ([`BackgroundHashes::start`]), so the whole-file hashes the provenance records do
-/// not cost a pass over the inputs after the run. The hash is of each whole file as on
-/// disk when it was read (inputs are not written during a run). Dropping it stops the
-/// thread between 1 MiB reads.
-#[derive(Debug)]
-pub struct BackgroundHashes {
-    paths: Vec<PathBuf>,
-    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    handle: Option<std::thread::JoinHandle<Vec<std::io::Result<(String, u64)>>>>,
-}
-
-impl BackgroundHashes {
-    /// Starts hashing `paths` one after the other on a new thread; `None` if no thread
-    /// could be started (the caller hashes them itself).
-    pub fn start(paths: &[PathBuf]) -> Option<BackgroundHashes> {
-        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let (p, s) = (paths.to_vec(), stop.clone());
-        let handle = std::thread::Builder::new()
-            .name("qobm-hash-inputs".into())
-            .spawn(move || p.iter().map(|f| sha256_file_until(f, &s)).collect())
-            .ok()?;
-        Some(BackgroundHashes {
-            paths: paths.to_vec(),
-            stop,
-            handle: Some(handle),
-        })
-    }
-
-    /// The hashes in the order of the paths, after the thread finishes; `None` when the
-    /// paths are not the ones started with or the thread panicked (hash them again).
-    fn join(mut self, paths: &[PathBuf]) -> Option<Vec<std::io::Result<(String, u64)>>> {
-        if self.paths != paths {
-            return None;
-        }
-        self.handle.take()?.join().ok()
-    }
-}
-
-impl Drop for BackgroundHashes {
-    fn drop(&mut self) {
-        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// SHA-256 test vectors (FIPS 180-2): "abc", and one million 'a's.
-    const ABC: &str = "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad";
-    const MILLION_A: &str = "cdc76e5c9914fb9281a1c7e284d73e67f1809a48a497200e046d39ccc7112cd0";
-
-    #[test]
-    fn background_hashes_are_the_files_sha256_as_recorded_by_files() {
-        let dir = std::env::temp_dir().join(format!("qobm-prov-bg-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let (a, m, o) = (dir.join("abc"), dir.join("million"), dir.join("out"));
-        std::fs::write(&a, b"abc").unwrap();
-        std::fs::write(&m, vec![b'a'; 1_000_000]).unwrap();
-        std::fs::write(&o, b"abc").unwrap();
-        let inputs = vec![a.clone(), m.clone()];
-        let mut bg = Provenance::new("0", "x");
-        let hashes = BackgroundHashes::start(&inputs);
-        assert!(hashes.is_some());
-        bg.files_with(&inputs, hashes, std::slice::from_ref(&o))
-            .unwrap();
-        let mut fg = Provenance::new("0", "x");
-        fg.files(&inputs, std::slice::from_ref(&o)).unwrap();
-        let got: Vec<_> = bg
-            .inputs
-            .iter()
-            .map(|r| (r.sha256.as_str(), r.bytes))
-            .collect();
-        assert_eq!(got, [(ABC, 3), (MILLION_A, 1_000_000)]);
-        assert_eq!(bg.outputs[0].sha256, ABC);
-        let fgi: Vec<_> = fg.inputs.iter().map(|r| (&r.path, &r.sha256)).collect();
-        let bgi: Vec<_> = bg.inputs.iter().map(|r| (&r.path, &r.sha256)).collect();
-        assert_eq!(fgi, bgi);
-        // Started for other paths: hashed again, not taken; a missing input names itself.
-        let mut other = Provenance::new("0", "x");
-        let wrong = BackgroundHashes::start(std::slice::from_ref(&o));
-        other.files_with(&inputs, wrong, &[]).unwrap();
-        assert_eq!(other.inputs[1].sha256, MILLION_A);
-        let gone = dir.join("gone");
-        let bad = BackgroundHashes::start(std::slice::from_ref(&gone));
-        let e = Provenance::new("0", "x")
-            .files_with(std::slice::from_ref(&gone), bad, &[])
-            .unwrap_err();
-        assert_eq!(e.0, gone);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

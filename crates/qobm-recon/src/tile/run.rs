@@ -1237,8 +1237,7 @@ pub struct TiledOutput {
 /// voxels a side), `entropy.csv/.png` accumulated per plane, and `provenance.json` last.
 /// `None` when `req` needs no tiling (the caller runs the untiled pipeline). An error or a
 /// cancellation leaves no `dn`/`ri` that looks complete (the sinks are finished only after
-/// every tile) and no provenance. The inputs' hashes are computed on a background thread
-/// while the run reads and solves ([`crate::provenance::BackgroundHashes`]).
+/// every tile) and no provenance.
 pub fn reconstruct_to_dir(
     acq_dir: &std::path::Path,
     opts: &ReconOptions,
@@ -1254,12 +1253,6 @@ pub fn reconstruct_to_dir(
             acq_dir.display()
         );
     }
-    let inputs: Vec<_> = (0..acq.leds.len())
-        .filter_map(|i| acq.led_path(i))
-        .collect();
-    // The inputs' whole-file hashes for the provenance, computed while the run works
-    // (stopped when it returns early).
-    let input_hashes = crate::provenance::BackgroundHashes::start(&inputs);
     let Some(mut t) = Tiled::prepare(&acq, opts, req, model, job)? else {
         return Ok(None);
     };
@@ -1327,9 +1320,11 @@ pub fn reconstruct_to_dir(
         v => prov.param("parameters", v.clone()),
     }
     let t1 = Instant::now();
+    let inputs: Vec<_> = (0..acq.leds.len())
+        .filter_map(|i| acq.led_path(i))
+        .collect();
     let outputs: Vec<_> = files.iter().filter(|f| f.is_file()).cloned().collect();
-    prov.files_with(&inputs, input_hashes, &outputs)
-        .map_err(|(p, e)| io(&p)(e))?;
+    prov.files(&inputs, &outputs).map_err(|(p, e)| io(&p)(e))?;
     r.timings
         .push(("provenance hashes".into(), t1.elapsed().as_secs_f64()));
     for (step, s) in &r.timings {
