@@ -516,6 +516,12 @@ pub(crate) fn azimuths_json(azimuths: &[PairAzimuth]) -> serde_json::Value {
         .collect::<Vec<_>>())
 }
 
+/// Planes the manifest-azimuth check ([`AzimuthSource::Manifest`]) estimates from at most:
+/// every k-th plane of a deeper stack (k the smallest that keeps them within this). The
+/// check only warns past [`crate::azimuth::AZIMUTH_WARN_DEG`], far above the estimate's
+/// standard error on this many planes; `--azimuth estimate` uses every plane.
+pub const AZIMUTH_CHECK_PLANES: usize = 64;
+
 /// Estimates one pair's azimuth, compares it with the manifest's and picks the one
 /// `opts.azimuth` asks for; returns it with the warnings. A failed estimate is a warning
 /// with the manifest's azimuth, or the error itself when the estimate was asked for.
@@ -533,6 +539,33 @@ pub(crate) fn pair_azimuth(
     use crate::azimuth::{estimate_azimuth, pair_sum, wrap_deg, AzimuthOptions, AZIMUTH_WARN_DEG};
     let mut warnings = Vec::new();
     let pair = format!("{}-{}", leds.0, leds.1);
+    // Checking the manifest needs no more than AZIMUTH_CHECK_PLANES planes; an estimate that
+    // is used takes them all.
+    let step = match opts.azimuth {
+        AzimuthSource::Estimate => 1,
+        AzimuthSource::Manifest => d.shape()[0].div_ceil(AZIMUTH_CHECK_PLANES).max(1),
+    };
+    let every = |v: &Volume<f32>| -> Result<Volume<f32>> {
+        let sub = v
+            .view()
+            .slice(ndarray::s![step / 2..;step, .., ..])
+            .to_owned();
+        let g = v.grid();
+        let [_, ny, nx] = g.shape();
+        let vz = g.voxel_um();
+        let grid = Grid::new(
+            [sub.shape()[0], ny, nx],
+            [vz[0] * step as f64, vz[1], vz[2]],
+        )?;
+        Ok(Volume::new(grid, sub)?)
+    };
+    let sub;
+    let (a, b, d) = if step == 1 {
+        (a, b, d)
+    } else {
+        sub = (every(a)?, every(b)?, every(d)?);
+        (&sub.0, &sub.1, &sub.2)
+    };
     let est = pair_sum(a, b)
         .and_then(|s| estimate_azimuth(d, Some(&s), &AzimuthOptions::for_optics(optics), job));
     let est = match est {

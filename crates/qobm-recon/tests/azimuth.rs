@@ -204,23 +204,7 @@ fn manifest_wrong_by_20_degrees_is_warned_and_the_estimate_fixes_it() {
     let dir = tmp.join("acq");
     write_acquisition(&r, &dir, &Job::silent()).unwrap();
     // the LED ring is 20° off what the manifest says
-    let man = dir.join("acquisition.toml");
-    let text = std::fs::read_to_string(&man).unwrap();
-    let mut out = String::new();
-    for line in text.lines() {
-        match line.trim().strip_prefix("azimuth_deg = ") {
-            Some(v) => {
-                let a: f64 = v.parse().unwrap();
-                out.push_str(&format!("azimuth_deg = {:.1}\n", a - 20.0));
-            }
-            None => {
-                out.push_str(line);
-                out.push('\n');
-            }
-        }
-    }
-    assert_ne!(out, text);
-    std::fs::write(&man, out).unwrap();
+    shift_manifest(&dir, -20.0);
     let g = *r.truth.grid();
     let bead = Bead {
         center_um: qobm_sim::phantom::center_of(&g),
@@ -228,14 +212,7 @@ fn manifest_wrong_by_20_degrees_is_warned_and_the_estimate_fixes_it() {
         dn: 0.01,
     };
     let want = projected_opl(r.truth.view(), &g, &bead);
-    let run = |az| {
-        let o = ReconOptions {
-            cache: None,
-            azimuth: az,
-            ..Default::default()
-        };
-        reconstruct(&dir, &o, &Job::silent()).unwrap()
-    };
+    let run = |az| reconstruct_with_azimuth(&dir, az);
     let wrong = run(AzimuthSource::Manifest);
     let fixed = run(AzimuthSource::Estimate);
     let warned: Vec<_> = wrong
@@ -275,6 +252,95 @@ fn manifest_wrong_by_20_degrees_is_warned_and_the_estimate_fixes_it() {
         "estimate {ef} vs wrong manifest {ew}"
     );
     std::fs::remove_dir_all(&tmp).ok();
+}
+
+/// Adds `deg` to every LED azimuth the manifest in `dir` names.
+fn shift_manifest(dir: &std::path::Path, deg: f64) {
+    let man = dir.join("acquisition.toml");
+    let text = std::fs::read_to_string(&man).unwrap();
+    let mut out = String::new();
+    for line in text.lines() {
+        match line.trim().strip_prefix("azimuth_deg = ") {
+            Some(v) => {
+                let a: f64 = v.parse().unwrap();
+                out.push_str(&format!("azimuth_deg = {:.1}\n", a + deg));
+            }
+            None => {
+                out.push_str(line);
+                out.push('\n');
+            }
+        }
+    }
+    assert_ne!(out, text);
+    std::fs::write(&man, out).unwrap();
+}
+
+/// A stack deeper than [`qobm_recon::pipeline::AZIMUTH_CHECK_PLANES`]: the manifest check
+/// estimates from every other plane, still finds a manifest 20° off (one warning per pair),
+/// and agrees with the every-plane estimate within their combined uncertainty.
+#[test]
+fn the_manifest_check_on_a_deep_stack_uses_fewer_planes_and_still_finds_a_wrong_manifest() {
+    // its own folder: the other tests remove theirs when they end
+    let tmp = std::env::temp_dir().join(format!("qobm-azimuth-deep-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let grid = qobm_core::Grid::new([96, 96, 96], [0.25, 0.15, 0.15]).unwrap();
+    assert!(grid.shape()[0] > qobm_recon::pipeline::AZIMUTH_CHECK_PLANES);
+    let sc = qobm_sim::simulate::Scene {
+        name: "deep weak bead".into(),
+        dn: qobm_sim::phantom::sphere(&grid, qobm_sim::phantom::center_of(&grid), 1.5, 0.01),
+        optics: qobm_core::Optics::new(0.72, 1.533, 0.7).unwrap(),
+        description: "3 um bead, dn 0.01, 96 planes of 0.25 um".into(),
+    };
+    let o = SimOptions {
+        model: Model::Born,
+        azimuths_deg: vec![30.0, 120.0, 210.0, 300.0],
+        stride: 1,
+        ..SimOptions::default()
+    };
+    let r = simulate(&sc, &o, &Job::silent()).unwrap();
+    let dir = tmp.join("acq");
+    write_acquisition(&r, &dir, &Job::silent()).unwrap();
+    shift_manifest(&dir, -20.0);
+    let run = |az| reconstruct_with_azimuth(&dir, az);
+    let check = run(AzimuthSource::Manifest);
+    let full = run(AzimuthSource::Estimate);
+    let warned = check
+        .warnings
+        .iter()
+        .filter(|w| w.contains("manifest azimuth"))
+        .count();
+    assert_eq!(warned, 2, "{:?}", check.warnings);
+    for (c, f) in check.azimuths.iter().zip(&full.azimuths) {
+        let (ec, ef) = (c.estimate.as_ref().unwrap(), f.estimate.as_ref().unwrap());
+        let truth = c.manifest_deg + 20.0;
+        eprintln!(
+            "truth {truth}°: check {:.2}° ± {:.2}°, every plane {:.2}° ± {:.2}°",
+            ec.azimuth_deg, ec.sigma_deg, ef.azimuth_deg, ef.sigma_deg
+        );
+        assert!(
+            wrap_deg(ec.azimuth_deg - truth).abs() <= 3.0 * ec.sigma_deg,
+            "{c:?}"
+        );
+        let both = (ec.sigma_deg.powi(2) + ef.sigma_deg.powi(2)).sqrt();
+        assert!(
+            wrap_deg(ec.azimuth_deg - ef.azimuth_deg).abs() <= 3.0 * both,
+            "{c:?} vs {f:?}"
+        );
+    }
+    std::fs::remove_dir_all(&tmp).ok();
+}
+
+/// The untiled reconstruction of `dir` (no OTF cache) with the azimuths `az` asks for.
+fn reconstruct_with_azimuth(
+    dir: &std::path::Path,
+    az: AzimuthSource,
+) -> qobm_recon::pipeline::Reconstruction {
+    let o = ReconOptions {
+        cache: None,
+        azimuth: az,
+        ..Default::default()
+    };
+    reconstruct(dir, &o, &Job::silent()).unwrap()
 }
 
 /// A fresh temporary folder for this test process.
