@@ -477,6 +477,33 @@ fn otf3d_columns(
     width: Option<usize>,
     job: &Job,
 ) -> Result<(Array3<C32>, Otf)> {
+    let ev = evaluate(grid, optics, illum, opts, width, job)?;
+    let pad = ev.head.pad;
+    let nxw = width.unwrap_or(pad[2]).min(pad[2]);
+    let mut data = Array3::<C32>::zeros((pad[0], pad[1], nxw));
+    if let Some((cols, scale)) = &ev.cols {
+        scatter(&ev.lat, cols, pad[0], *scale, &mut data);
+    }
+    Ok((data, ev.head))
+}
+
+/// The support columns of an OTF before they are placed on a grid: the lattice (support
+/// restricted to the requested q_x columns), the columns `[support][q_z]` with their common
+/// scale (`None` when no source weight is inside the pupil), and the OTF's description.
+struct Evaluated {
+    lat: Lattice,
+    cols: Option<(Vec<C32>, f64)>,
+    head: Otf,
+}
+
+fn evaluate(
+    grid: &Grid,
+    optics: &Optics,
+    illum: &Illumination,
+    opts: &OtfOptions,
+    width: Option<usize>,
+    job: &Job,
+) -> Result<Evaluated> {
     let pad = padded_shape(grid, optics, opts);
     let pgrid = grid.with_shape(pad)?;
     check_sources(grid, &pgrid, illum);
@@ -485,12 +512,12 @@ fn otf3d_columns(
     let pair = matches!(illum, Illumination::Pair(..));
     let nxw = width.unwrap_or(pad[2]).min(pad[2]);
     lat.support.retain(|s| s.ix < nxw);
-    let mut data = Array3::<C32>::zeros((pad[0], pad[1], nxw));
-    if i0 <= 0.0 {
+    let cols = if i0 <= 0.0 {
         tracing::warn!(
             "otf3d: no source weight inside the pupil (NA {}): the OTF is zero",
             optics.na()
         );
+        None
     } else {
         let target_factor = match opts.target {
             Target::V => 1.0,
@@ -499,11 +526,11 @@ fn otf3d_columns(
         };
         let factor = target_factor / i0;
         let dz = pgrid.voxel_um()[0];
-        match opts.method {
-            Method::Fast => fast(&lat, &src, pad[0], dz, factor, &mut data, job)?,
-            Method::Reference => reference(&lat, &src, pad[0], dz, factor, &mut data, job)?,
-        }
-    }
+        Some(match opts.method {
+            Method::Fast => fast(&lat, &src, pad[0], dz, factor, job)?,
+            Method::Reference => reference(&lat, &src, pad[0], dz, factor, job)?,
+        })
+    };
     let head = Otf {
         grid: pgrid,
         data: Array3::zeros((0, 0, 0)),
@@ -514,7 +541,73 @@ fn otf3d_columns(
         pair,
         i0,
     };
-    Ok((data, head))
+    Ok(Evaluated { lat, cols, head })
+}
+
+/// A 3D OTF on its lateral support only: the half-spectrum columns (q_y, q_x) with
+/// |q⊥| ≤ 2·NA/λ0 and q_x index `< px/2 + 1`, each along all of q_z. Everywhere else in the
+/// half spectrum the OTF is exactly 0. For band-limited solvers that keep only these
+/// columns of their data's spectra.
+#[derive(Debug, Clone)]
+pub struct SupportOtf {
+    /// Half-spectrum slot `iy · (px/2 + 1) + ix` of each column, strictly ascending.
+    pub slots: Vec<usize>,
+    /// T along q_z (FFT order) of each column: column `c` is `data[c·pz .. (c + 1)·pz]`.
+    pub data: Vec<C32>,
+    /// The padded (full) shape `[pz, py, px]`.
+    pub pad: [usize; 3],
+    /// The rest of the OTF's description; its `data` is empty.
+    pub head: Otf,
+}
+
+/// As [`otf3d_half`], but keeps only the support columns ([`SupportOtf`]): bit for bit the
+/// values of [`otf3d_half`]'s result at [`SupportOtf::slots`] (which is 0 elsewhere), while
+/// no array of the padded size is allocated. Allocates O(Nz · support / 2).
+pub fn otf3d_support(
+    grid: &Grid,
+    optics: &Optics,
+    illum: &Illumination,
+    opts: &OtfOptions,
+    job: &Job,
+) -> Result<SupportOtf> {
+    let pad = padded_shape(grid, optics, opts);
+    let ph = pad[2] / 2 + 1;
+    let ev = evaluate(grid, optics, illum, opts, Some(ph), job)?;
+    let nz = pad[0];
+    let lat = &ev.lat;
+    // Support points in slot order (stable: points aliasing to one Nyquist slot keep the
+    // order in which `scatter` adds them).
+    let mut order: Vec<usize> = (0..lat.support.len()).collect();
+    let slot_of = |i: usize| lat.support[i].iy * ph + lat.support[i].ix;
+    order.sort_by_key(|&i| (slot_of(i), i));
+    let mut slots: Vec<usize> = order.iter().map(|&i| slot_of(i)).collect();
+    slots.dedup();
+    let mut starts = Vec::with_capacity(slots.len() + 1);
+    for (k, &i) in order.iter().enumerate() {
+        if k == 0 || slot_of(i) != slot_of(order[k - 1]) {
+            starts.push(k);
+        }
+    }
+    starts.push(order.len());
+    let mut data = vec![C32::default(); slots.len() * nz];
+    if let Some((cols, scale)) = &ev.cols {
+        data.par_chunks_mut(nz.max(1))
+            .enumerate()
+            .for_each(|(u, out)| {
+                for &s in &order[starts[u]..starts[u + 1]] {
+                    let w = (scale * lat.support[s].w) as f32;
+                    for (o, v) in out.iter_mut().zip(&cols[s * nz..(s + 1) * nz]) {
+                        *o += *v * w;
+                    }
+                }
+            });
+    }
+    Ok(SupportOtf {
+        slots,
+        data,
+        pad,
+        head: ev.head,
+    })
 }
 
 /// Plans and buffers of the serial 2D box FFTs (one per rayon task).
@@ -656,16 +749,16 @@ fn cis(cycles: f64) -> C32 {
     C32::new(c as f32, s as f32)
 }
 
-/// The fast evaluation (module docs): writes factor·T into `data`.
+/// The fast evaluation (module docs): the support columns `[support][q_z]` of T before
+/// their lateral weights, and the scale that gives factor·T.
 fn fast(
     lat: &Lattice,
     src: &[(LatPt, f64)],
     nz: usize,
     dz: f64,
     factor: f64,
-    data: &mut Array3<C32>,
     job: &Job,
-) -> Result<()> {
+) -> Result<(Vec<C32>, f64)> {
     let bf = BoxFft::new(lat.my, lat.mx);
     let nsup = lat.support.len();
     let nplanes = nz / 2 + 1;
@@ -729,9 +822,8 @@ fn fast(
     }
     // T = Δz · FFT_z, the correlation's 1/(My·Mx), the target factor, Nyquist weights.
     let scale = dz * factor / (lat.my * lat.mx) as f64;
-    scatter(lat, &cols, nz, scale, data);
     job.finish();
-    Ok(())
+    Ok((cols, scale))
 }
 
 fn scatter(lat: &Lattice, cols: &[C32], nz: usize, scale: f64, data: &mut Array3<C32>) {
@@ -754,9 +846,8 @@ fn reference(
     nz: usize,
     dz: f64,
     factor: f64,
-    data: &mut Array3<C32>,
     job: &Job,
-) -> Result<()> {
+) -> Result<(Vec<C32>, f64)> {
     let dqz = 1.0 / (nz as f64 * dz);
     let c = 1.0 / (4.0 * PI);
     job.start("otf3d (reference)", lat.support.len() as u64);
@@ -802,9 +893,8 @@ fn reference(
             cols[s * nz + k] = C32::new(v.re as f32, v.im as f32);
         }
     }
-    scatter(lat, &cols, nz, factor, data);
     job.finish();
-    Ok(())
+    Ok((cols, factor))
 }
 
 /// Which thin-object model a 2D OTF uses.

@@ -1,12 +1,14 @@
 //! `otf3d_half` builds, bit for bit, the columns `..px/2 + 1` of `otf3d` — for even and odd
 //! axes, pairs and single sources, both methods, the u-domain-padded (coarse) case — and
-//! `otf3d_half_cached` gives the same values whether the entry fits the cache or not.
+//! `otf3d_half_cached` gives the same values whether the entry fits the cache or not;
+//! `otf3d_support` holds, bit for bit, the half spectrum's nonzero columns and no others.
 
 use ndarray::s;
 use qobm_core::progress::Job;
 use qobm_core::{Grid, Optics};
 use qobm_optics::{
-    otf3d, otf3d_half, otf3d_half_cached, pair, Illumination, Method, OtfCache, OtfOptions, Source,
+    otf3d, otf3d_half, otf3d_half_cached, otf3d_support, pair, Illumination, Method, OtfCache,
+    OtfOptions, Source,
 };
 
 fn check(g: &Grid, o: &Optics, il: &Illumination, opts: &OtfOptions) {
@@ -40,6 +42,65 @@ fn check(g: &Grid, o: &Optics, il: &Illumination, opts: &OtfOptions) {
         )
     );
     assert_eq!(h.grid.shape(), full.grid.shape());
+    check_support(g, o, il, opts, &half.data);
+}
+
+/// `otf3d_support` against the half spectrum: its columns are the half's at its slots bit
+/// for bit, the half is 0 on every other column, and the slots lie inside |q⊥| ≤ 2 NA/λ0.
+fn check_support(
+    g: &Grid,
+    o: &Optics,
+    il: &Illumination,
+    opts: &OtfOptions,
+    half: &ndarray::Array3<qobm_core::C32>,
+) {
+    let sup = otf3d_support(g, o, il, opts, &Job::silent()).unwrap();
+    let (pz, py, ph) = half.dim();
+    assert_eq!(sup.data.len(), sup.slots.len() * pz);
+    assert!(
+        sup.slots.windows(2).all(|w| w[0] < w[1]),
+        "slots not ascending"
+    );
+    let mut in_support = vec![false; py * ph];
+    let v = g.voxel_um();
+    let cut = 2.0 * o.na() / o.wavelength_um() * (1.0 + 1e-9);
+    for (c, &slot) in sup.slots.iter().enumerate() {
+        in_support[slot] = true;
+        let (iy, ix) = (slot / ph, slot % ph);
+        let fy = if iy < py.div_ceil(2) {
+            iy as f64
+        } else {
+            iy as f64 - py as f64
+        } / (py as f64 * v[1]);
+        let fx = ix as f64 / (sup.pad[2] as f64 * v[2]);
+        // Nyquist slots hold the ±N/2 aliases: allow the folded frequency
+        let fy_alt = if py % 2 == 0 && iy == py / 2 {
+            fy.abs()
+        } else {
+            fy
+        };
+        assert!(
+            (fy_alt * fy_alt + fx * fx).sqrt() <= cut,
+            "slot ({iy}, {ix}) outside the support"
+        );
+        for z in 0..pz {
+            let (a, b) = (sup.data[c * pz + z], half[[z, iy, ix]]);
+            assert!(
+                a.re.to_bits() == b.re.to_bits() && a.im.to_bits() == b.im.to_bits(),
+                "{opts:?}: column ({iy}, {ix}) plane {z}: {a} vs {b}"
+            );
+        }
+    }
+    for (slot, &inside) in in_support.iter().enumerate() {
+        if !inside {
+            let (iy, ix) = (slot / ph, slot % ph);
+            assert!(
+                (0..pz).all(|z| half[[z, iy, ix]].norm() == 0.0),
+                "{opts:?}: the half spectrum is nonzero at ({iy}, {ix}) outside the slots"
+            );
+        }
+    }
+    assert!(sup.data.iter().any(|v| v.norm() > 0.0));
 }
 
 #[test]

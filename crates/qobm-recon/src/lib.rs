@@ -6,6 +6,8 @@
 //! * [`subtract`] — (a − b)/(a + b) after the camera offset, guarded where a + b ≈ 0;
 //! * [`TikhonovPlan`] — direct inversion (seed Eq. 17) over any number of stacks, α fixed
 //!   or automatic ([`Alpha::Gcv`], the default, or [`Alpha::Discrepancy`]);
+//! * [`BandedPlan`] — the same solve for a whole field streamed plane by plane, on the
+//!   OTF's lateral band only (exact, a fraction of the memory);
 //! * [`tv`] — TV-regularised, sign-constrained ADMM, warm-started from Tikhonov; the plane
 //!   means, which difference data do not see, are fixed by an explicit rule
 //!   ([`PlaneMeans`]), logged and returned with the result;
@@ -37,6 +39,7 @@
 #![warn(missing_docs)]
 
 pub mod azimuth;
+mod banded;
 mod error;
 pub mod metrics;
 pub mod pipeline;
@@ -49,6 +52,7 @@ pub mod tile;
 mod tv;
 mod util;
 
+pub use banded::{BandedPlan, BandedSpectra, PlaneFill, PLANE_BATCH};
 pub use error::{source_name, ReconError};
 pub use ri::{born_warnings, dn_from_v, to_ri, v_from_n, Quantity, BORN_PHASE_LIMIT_RAD};
 pub use stack2d::{effective_slice_um, stack2d};

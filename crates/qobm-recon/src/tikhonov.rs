@@ -539,114 +539,14 @@ impl TikhonovPlan {
 
     /// Chooses α for the back-projected data `sp` by `rule`.
     pub fn choose_alpha(&self, sp: &Spectra, rule: Alpha) -> Result<AlphaChoice> {
-        let noise_power = if sp.noise_count > 0.0 {
-            sp.noise_sum / sp.noise_count
-        } else {
-            0.0
+        let stats = AlphaStats {
+            s_max: self.s_max,
+            stacks: self.half.len(),
+            energy: sp.energy,
+            noise_sum: sp.noise_sum,
+            noise_count: sp.noise_count,
         };
-        let mk = |alpha: f64, curve| AlphaChoice {
-            alpha,
-            alpha_rel: alpha / self.s_max,
-            rule,
-            noise_power,
-            curve,
-        };
-        match rule {
-            Alpha::Fixed(a) => {
-                if !(a.is_finite() && a >= 0.0) {
-                    return Err(ReconError::invalid("alpha", a, "must be finite and >= 0"));
-                }
-                Ok(mk(a, Vec::new()))
-            }
-            Alpha::Relative(r) => {
-                if !(r.is_finite() && r >= 0.0) {
-                    return Err(ReconError::invalid(
-                        "alpha_rel",
-                        r,
-                        "must be finite and >= 0",
-                    ));
-                }
-                Ok(mk(r * self.s_max, Vec::new()))
-            }
-            Alpha::Gcv => {
-                // GCV restricted to the OTF's support (Σ|T|² > SUPPORT_REL·max): outside it the
-                // residual does not depend on α and the influence matrix is 0, and counting
-                // those samples makes the GCV denominator ≈ 1, so its minimum runs to α → 0.
-                let h = Histogram::new(self, sp);
-                let e_in = sp.energy - sp.noise_sum;
-                let m = h.count * self.half.len() as f64;
-                let f = |a: f64| {
-                    let (fit, tr) = h.fit_and_trace(a);
-                    let resid = (e_in - fit).max(0.0);
-                    let den = 1.0 - tr / m;
-                    (resid / m) / (den * den)
-                };
-                let (a, curve) = minimise_log(f, self.s_max * 1e-10, self.s_max * 10.0);
-                tracing::info!(
-                    alpha = a,
-                    alpha_rel = a / self.s_max,
-                    "Tikhonov: alpha by GCV"
-                );
-                Ok(mk(a, curve))
-            }
-            Alpha::Discrepancy { tau } => {
-                if !(tau.is_finite() && tau > 0.0) {
-                    return Err(ReconError::invalid("tau", tau, "must be finite and > 0"));
-                }
-                if sp.noise_count <= 0.0 || noise_power <= 0.0 {
-                    return Err(ReconError::invalid(
-                        "alpha",
-                        "discrepancy",
-                        "no frequencies outside the OTF support to measure the noise",
-                    ));
-                }
-                // Over the support: residual energy = τ × the noise energy expected there.
-                let h = Histogram::new(self, sp);
-                let target = tau * h.count * noise_power;
-                let e_in = sp.energy - sp.noise_sum;
-                let g = |a: f64| (e_in - h.fit_and_trace(a).0) / target;
-                let (lo, hi) = (self.s_max * 1e-10, self.s_max * 10.0);
-                let mut curve = Vec::new();
-                let (mut l, mut u) = (lo.ln(), hi.ln());
-                for i in 0..=55 {
-                    let a = (l + (u - l) * i as f64 / 55.0).exp();
-                    curve.push((a, g(a)));
-                }
-                if g(lo) >= 1.0 {
-                    // The model cannot fit the data to the noise level (e.g. an object beyond
-                    // first Born): the principle has no solution; α → 0 would only amplify
-                    // the model error, so GCV decides instead.
-                    tracing::warn!(
-                        misfit_over_noise = g(lo),
-                        "discrepancy principle: the residual exceeds the noise level even at the smallest alpha (model error above the noise); using GCV"
-                    );
-                    let mut c = self.choose_alpha(sp, Alpha::Gcv)?;
-                    c.rule = rule;
-                    return Ok(c);
-                }
-                let a = if g(hi) <= 1.0 {
-                    tracing::warn!("discrepancy principle: residual below the noise level even at the largest alpha");
-                    hi
-                } else {
-                    for _ in 0..80 {
-                        let mid = 0.5 * (l + u);
-                        if g(mid.exp()) > 1.0 {
-                            u = mid;
-                        } else {
-                            l = mid;
-                        }
-                    }
-                    (0.5 * (l + u)).exp()
-                };
-                tracing::info!(
-                    alpha = a,
-                    alpha_rel = a / self.s_max,
-                    noise_power,
-                    "Tikhonov: alpha by discrepancy"
-                );
-                Ok(mk(a, curve))
-            }
-        }
+        choose_alpha(&stats, || Histogram::new(self, sp), rule)
     }
 
     /// Seed Eq. 17 for back-projected data: x = F⁻¹{ b / (Σ|T|² + α) }, cropped to the data
@@ -741,12 +641,140 @@ impl TikhonovPlan {
     }
 }
 
+/// What the α rules need of a solve's back-projected spectra besides their histogram.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct AlphaStats {
+    /// max Σ|T|².
+    pub s_max: f64,
+    /// Number of stacks K.
+    pub stacks: usize,
+    /// Σ_q Σ_k |D_k(q)|² over the full spectrum.
+    pub energy: f64,
+    /// The same over out-of-support frequencies, and their (full-spectrum) count.
+    pub noise_sum: f64,
+    pub noise_count: f64,
+}
+
+/// Chooses α by `rule` from a solve's statistics and the histogram `hist` builds (only
+/// built for the rules that need it).
+pub(crate) fn choose_alpha(
+    sp: &AlphaStats,
+    hist: impl Fn() -> Histogram,
+    rule: Alpha,
+) -> Result<AlphaChoice> {
+    let s_max = sp.s_max;
+    let noise_power = if sp.noise_count > 0.0 {
+        sp.noise_sum / sp.noise_count
+    } else {
+        0.0
+    };
+    let mk = |alpha: f64, curve| AlphaChoice {
+        alpha,
+        alpha_rel: alpha / s_max,
+        rule,
+        noise_power,
+        curve,
+    };
+    match rule {
+        Alpha::Fixed(a) => {
+            if !(a.is_finite() && a >= 0.0) {
+                return Err(ReconError::invalid("alpha", a, "must be finite and >= 0"));
+            }
+            Ok(mk(a, Vec::new()))
+        }
+        Alpha::Relative(r) => {
+            if !(r.is_finite() && r >= 0.0) {
+                return Err(ReconError::invalid(
+                    "alpha_rel",
+                    r,
+                    "must be finite and >= 0",
+                ));
+            }
+            Ok(mk(r * s_max, Vec::new()))
+        }
+        Alpha::Gcv => {
+            // GCV restricted to the OTF's support (Σ|T|² > SUPPORT_REL·max): outside it the
+            // residual does not depend on α and the influence matrix is 0, and counting
+            // those samples makes the GCV denominator ≈ 1, so its minimum runs to α → 0.
+            let h = hist();
+            let e_in = sp.energy - sp.noise_sum;
+            let m = h.count * sp.stacks as f64;
+            let f = |a: f64| {
+                let (fit, tr) = h.fit_and_trace(a);
+                let resid = (e_in - fit).max(0.0);
+                let den = 1.0 - tr / m;
+                (resid / m) / (den * den)
+            };
+            let (a, curve) = minimise_log(f, s_max * 1e-10, s_max * 10.0);
+            tracing::info!(alpha = a, alpha_rel = a / s_max, "Tikhonov: alpha by GCV");
+            Ok(mk(a, curve))
+        }
+        Alpha::Discrepancy { tau } => {
+            if !(tau.is_finite() && tau > 0.0) {
+                return Err(ReconError::invalid("tau", tau, "must be finite and > 0"));
+            }
+            if sp.noise_count <= 0.0 || noise_power <= 0.0 {
+                return Err(ReconError::invalid(
+                    "alpha",
+                    "discrepancy",
+                    "no frequencies outside the OTF support to measure the noise",
+                ));
+            }
+            // Over the support: residual energy = τ × the noise energy expected there.
+            let h = hist();
+            let target = tau * h.count * noise_power;
+            let e_in = sp.energy - sp.noise_sum;
+            let g = |a: f64| (e_in - h.fit_and_trace(a).0) / target;
+            let (lo, hi) = (s_max * 1e-10, s_max * 10.0);
+            let mut curve = Vec::new();
+            let (mut l, mut u) = (lo.ln(), hi.ln());
+            for i in 0..=55 {
+                let a = (l + (u - l) * i as f64 / 55.0).exp();
+                curve.push((a, g(a)));
+            }
+            if g(lo) >= 1.0 {
+                // The model cannot fit the data to the noise level (e.g. an object beyond
+                // first Born): the principle has no solution; α → 0 would only amplify
+                // the model error, so GCV decides instead.
+                tracing::warn!(
+                    misfit_over_noise = g(lo),
+                    "discrepancy principle: the residual exceeds the noise level even at the smallest alpha (model error above the noise); using GCV"
+                );
+                let mut c = choose_alpha(sp, hist, Alpha::Gcv)?;
+                c.rule = rule;
+                return Ok(c);
+            }
+            let a = if g(hi) <= 1.0 {
+                tracing::warn!("discrepancy principle: residual below the noise level even at the largest alpha");
+                hi
+            } else {
+                for _ in 0..80 {
+                    let mid = 0.5 * (l + u);
+                    if g(mid.exp()) > 1.0 {
+                        u = mid;
+                    } else {
+                        l = mid;
+                    }
+                }
+                (0.5 * (l + u)).exp()
+            };
+            tracing::info!(
+                alpha = a,
+                alpha_rel = a / s_max,
+                noise_power,
+                "Tikhonov: alpha by discrepancy"
+            );
+            Ok(mk(a, curve))
+        }
+    }
+}
+
 /// The data plane that padded plane `z` holds: `PadMode::Zero` zero-pads every axis (None
 /// past the data); any other mode mirrors along z only (numpy 'symmetric', period 2·nz) and
 /// zero-pads laterally (an opposed pair's PSF is even in z, so a mirrored object gives
 /// mirrored data, while the difference signal is odd along the shear, so a lateral mirror
 /// would flip its sign).
-fn source_plane(z: usize, nz: usize, mode: PadMode) -> Option<usize> {
+pub(crate) fn source_plane(z: usize, nz: usize, mode: PadMode) -> Option<usize> {
     match mode {
         PadMode::Zero => (z < nz).then_some(z),
         _ => {
@@ -897,7 +925,7 @@ pub(crate) fn hermitian_deviation(t: &ArrayView3<C32>) -> f64 {
 }
 
 /// Σ_q w·|b|² and Σ_q w binned by log Σ|T|²: the α rules then cost O(bins) per α.
-struct Histogram {
+pub(crate) struct Histogram {
     /// (S at bin centre, Σ w·B, Σ w) per bin.
     bins: Vec<(f64, f64, f64)>,
     /// Σ w over the support (number of full-spectrum frequencies in it).
@@ -909,14 +937,28 @@ const DECADES: f64 = 5.0;
 
 impl Histogram {
     fn new(plan: &TikhonovPlan, sp: &Spectra) -> Histogram {
-        let nb = (BINS_PER_DECADE * DECADES) as usize;
-        let lmax = plan.s_max.log10();
-        let lmin = lmax - DECADES;
         let px = plan.pad_shape[2];
         let ph = px / 2 + 1;
         let ss = plan.s.as_slice().unwrap_or(&[]);
         let bs = sp.b.as_slice().unwrap_or(&[]);
-        let thr = plan.support_rel * plan.s_max;
+        Histogram::build(plan.s_max, plan.support_rel, ss.len(), |i| {
+            (ss[i], bs[i], half_weight(i % ph, px))
+        })
+    }
+
+    /// The histogram of `n` samples `sample(i) = (Σ|T|², b, full-spectrum weight)`: samples
+    /// with Σ|T|² ≤ `support_rel · s_max` are left out. Deterministic for any thread count:
+    /// fixed chunks of consecutive indices, partial histograms summed in chunk order.
+    pub(crate) fn build(
+        s_max: f64,
+        support_rel: f64,
+        n: usize,
+        sample: impl Fn(usize) -> (f32, C32, f64) + Sync,
+    ) -> Histogram {
+        let nb = (BINS_PER_DECADE * DECADES) as usize;
+        let lmax = s_max.log10();
+        let lmin = lmax - DECADES;
+        let thr = support_rel * s_max;
         let bin_of = |s: f64| -> Option<usize> {
             if s <= thr {
                 return None;
@@ -924,17 +966,15 @@ impl Histogram {
             let l = s.log10();
             Some((((l - lmin) * BINS_PER_DECADE).floor().max(0.0) as usize).min(nb - 1))
         };
-        // Deterministic: fixed chunks, partial histograms summed in chunk order.
-        let parts: Vec<Vec<(f64, f64)>> = ss
-            .par_chunks(CHUNK * 16)
-            .enumerate()
-            .map(|(c, ch)| {
+        let chunk = CHUNK * 16;
+        let parts: Vec<Vec<(f64, f64)>> = (0..n.div_ceil(chunk))
+            .into_par_iter()
+            .map(|c| {
                 let mut h = vec![(0f64, 0f64); nb];
-                for (j, &s) in ch.iter().enumerate() {
-                    let i = c * CHUNK * 16 + j;
+                for i in c * chunk..((c + 1) * chunk).min(n) {
+                    let (s, b, w) = sample(i);
                     if let Some(k) = bin_of(s as f64) {
-                        let w = half_weight(i % ph, px);
-                        h[k].0 += w * bs[i].norm_sqr() as f64;
+                        h[k].0 += w * b.norm_sqr() as f64;
                         h[k].1 += w;
                     }
                 }
