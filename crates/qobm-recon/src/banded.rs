@@ -181,11 +181,13 @@ impl BandedPlan {
     /// Bytes of the plan (K OTFs and Σ|T|² on the band) plus what a solve adds: K band
     /// spectra and the plane batches of the forward and inverse passes.
     pub fn solve_bytes(&self) -> u64 {
-        let k = self.t.len() as u64;
-        let band = (self.slots.len() * self.pad_shape[0]) as u64;
-        let [_, ny, nx] = self.data_shape;
-        let batch = (PLANE_BATCH * (ny * nx * 4 + self.pad_shape[1] * self.width * 8)) as u64;
-        band * (8 * k + 4 + 8 * k) + k * batch
+        bytes_of(
+            self.data_shape,
+            self.pad_shape,
+            self.slots.len(),
+            self.width,
+            self.t.len(),
+        )
     }
 
     /// The band spectra of K difference stacks streamed plane by plane: `fill(z, bufs)`
@@ -509,6 +511,47 @@ impl BandedPlan {
         self.solve_spectra(sp, c.alpha, &mut put, job)?;
         Ok((x, c))
     }
+}
+
+fn bytes_of(data: [usize; 3], pad: [usize; 3], columns: usize, width: usize, k: usize) -> u64 {
+    let k = k as u64;
+    let band = (columns * pad[0]) as u64;
+    let batch = (PLANE_BATCH * (data[1] * data[2] * 4 + pad[1] * width * 8)) as u64;
+    band * (8 * k + 4 + 8 * k) + k * batch
+}
+
+/// [`BandedPlan::solve_bytes`] predicted before any OTF is built: a `data` field on the
+/// padded grid `pad` of voxel `voxel_um`, K = `k` stacks, the band counted on the lattice
+/// (|q⊥| ≤ 2·NA/λ0, half spectrum).
+pub fn predicted_bytes(
+    data: [usize; 3],
+    pad: [usize; 3],
+    voxel_um: [f64; 3],
+    optics: &qobm_core::Optics,
+    k: usize,
+) -> u64 {
+    let [_, py, px] = pad;
+    let fc = 2.0 * optics.na() / optics.wavelength_um();
+    let (fy, fx) = (
+        1.0 / (py as f64 * voxel_um[1]),
+        1.0 / (px as f64 * voxel_um[2]),
+    );
+    let (mut columns, mut width) = (0, 1);
+    for iy in 0..py {
+        let ky = if iy < py.div_ceil(2) {
+            iy as f64
+        } else {
+            iy as f64 - py as f64
+        };
+        let q2 = fc * fc - (ky * fy).powi(2);
+        if q2 < 0.0 {
+            continue;
+        }
+        let n = ((q2.sqrt() / fx).floor() as usize + 1).min(px / 2 + 1);
+        columns += n;
+        width = width.max(n);
+    }
+    bytes_of(data, pad, columns, width, k)
 }
 
 /// Copies `planes` into `dst` from plane `z0` on.

@@ -3,8 +3,10 @@
 //! Writes a four-LED 16-bit (Big)TIFF acquisition of a periodic bead scene — first Born on
 //! one periodic cell (OTF without lateral padding, so the cell's data are exactly periodic),
 //! the cell repeated laterally, shot noise added, streamed page by page with `StackWriter` —
-//! then reconstructs it tiled with Tikhonov (and with `--tv`, TV) through
-//! `tile::run::reconstruct_to_dir`, and prints wall time by stage, peak RSS (VmHWM, reset
+//! then reconstructs it with Tikhonov (and with `--tv`, TV) through
+//! `tile::run::reconstruct_to_dir` — in the `--tile` cores, or with `--auto` as
+//! `qobm reconstruct` chooses (Tikhonov on the whole field's lateral band when it fits) —
+//! and prints wall time by stage, peak RSS (VmHWM, reset
 //! before each run through /proc/self/clear_refs), voxels per second, and the wall time in
 //! units of one complex 3D FFT of a padded tile and of one read of the whole input, both
 //! measured in this process. The acquisition and outputs are deleted unless `--keep`.
@@ -43,6 +45,11 @@ pub struct Args {
     /// Force this overlap (voxels per side) instead of the estimator's data-weighted reach.
     #[arg(long)]
     pub overlap: Option<usize>,
+    /// Let the reconstruction choose as `qobm reconstruct` does: Tikhonov on the whole
+    /// field's lateral band when that fits the budget, else tiles. `--tile` (with
+    /// `--overlap`, default 128) then only sets the tile whose FFT is the time unit.
+    #[arg(long)]
+    pub auto: bool,
     /// Largest side (voxels) of the central region α and the overlap are measured on.
     #[arg(long, default_value_t = qobm_recon::tile::run::PROBE_MAX)]
     pub probe: usize,
@@ -200,9 +207,9 @@ fn bench(a: &Args, dir: &Path, g: &crate::Global) -> anyhow::Result<()> {
             ..Default::default()
         };
         let req = TileRequest {
-            core: Some(core),
+            core: (!a.auto).then_some(core),
             probe_max: a.probe,
-            overlap: a.overlap,
+            overlap: if a.auto { None } else { a.overlap },
             ..TileRequest::with_budget(budget)
         };
         let out = TiledOutput {
@@ -213,21 +220,29 @@ fn bench(a: &Args, dir: &Path, g: &crate::Global) -> anyhow::Result<()> {
         // best effort: without clear_refs the peak includes what came before
         let _ = std::fs::write("/proc/self/clear_refs", "5");
         let t = Instant::now();
-        let (r, _) = reconstruct_to_dir(&acq, &opts, &req, &out, None, &g.job)?
-            .context("the forced tiling was not applied")?;
+        let (r, _) = reconstruct_to_dir(&acq, &opts, &req, &out, None, &g.job)?.context(
+            "the field fits the budget untiled: this bench measures the tiled or band-limited path (lower --max-memory)",
+        )?;
         let wall = t.elapsed().as_secs_f64();
         let peak = crate::cmd::reconstruct::peak_rss_kb().unwrap_or(0);
         let prov: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.dir.join("provenance.json"))?)?;
         // the tile pad covers the larger of the two overlaps (one is 0 when the field is
         // a single tile across)
-        prov_overlap = prov["tiling"]["overlap_yx"]
-            .as_array()
-            .and_then(|v| v.iter().filter_map(|x| x.as_u64()).max())
-            .map(|v| v as usize);
-        tile_shape = prov["tiling"]["tile_shape_zyx"]
-            .as_array()
-            .map(|v| v.iter().filter_map(|x| x.as_u64()).map(|x| x as usize).collect::<Vec<_>>());
+        if prov["tiling"]["whole_field_band_limited"] == true {
+            // no tile was solved: the unit is the tile --tile and --overlap describe
+            let ov = a.overlap.unwrap_or(128);
+            prov_overlap = prov_overlap.or(Some(ov));
+            tile_shape = tile_shape.or(Some(vec![a.planes, core[0] + 2 * ov, core[1] + 2 * ov]));
+        } else {
+            prov_overlap = prov["tiling"]["overlap_yx"]
+                .as_array()
+                .and_then(|v| v.iter().filter_map(|x| x.as_u64()).max())
+                .map(|v| v as usize);
+            tile_shape = prov["tiling"]["tile_shape_zyx"].as_array().map(|v| {
+                v.iter().filter_map(|x| x.as_u64()).map(|x| x as usize).collect::<Vec<_>>()
+            });
+        }
         rows.push((m, wall, peak, r.timings.clone(), prov["tiling"].clone(), r.seam_ratio));
     }
     // one complex 3D FFT of a padded tile

@@ -61,10 +61,17 @@ pub fn run(args: Args, g: &crate::Global) -> anyhow::Result<()> {
         let tiled = reconstruct_to_dir(&args.acq_dir, &opts, &req, &out, Some(&mc_model_source), &g.job)
             .with_context(|| format!("reconstructing {} (tiled)", args.acq_dir.display()))?;
         if let Some((r, files)) = tiled {
-            let note = format!(
-                ", tiled: {} tiles written, {} resumed",
-                r.tiles_written, r.tiles_skipped
-            );
+            let note = if r.banded {
+                format!(
+                    ", whole field on the OTF's lateral band (the exact untiled solve): {} blocks written, {} resumed",
+                    r.tiles_written, r.tiles_skipped
+                )
+            } else {
+                format!(
+                    ", tiled: {} tiles written, {} resumed",
+                    r.tiles_written, r.tiles_skipped
+                )
+            };
             report(g, &args, r.alpha, &note, &r.warnings, &r.timings, files)?;
             if !g.quiet {
                 if let Some(kb) = peak_rss_kb() {

@@ -12,7 +12,8 @@ use std::time::Instant;
 use ndarray::{s, Array2, Array3, ArrayView3};
 
 use super::stats::StreamStats;
-use super::{plan_tiling, SeamMeter, TileLayout, TilingPlan};
+use super::{plan_tiling, SeamMeter, Tile, TileLayout, TilingPlan};
+use crate::banded::BandedPlan;
 use crate::pipeline::{
     acquisition_source, manifest_azimuths, opposed_pairs, pair_azimuth, Method, ModelSource,
     PairAzimuth, ReconOptions,
@@ -25,7 +26,9 @@ use qobm_core::blocks::{create_sink, BlockSink, MemSink, OutputFormat, SinkSpec}
 use qobm_core::progress::Job;
 use qobm_core::tiff::StackReader;
 use qobm_core::{Grid, Optics, Volume, C32};
-use qobm_optics::{otf2d, otf3d_cached, otf3d_half_cached, pair, OtfOptions, Source, Target};
+use qobm_optics::{
+    otf2d, otf3d_cached, otf3d_half_cached, otf3d_support, pair, OtfOptions, Source, Target,
+};
 
 /// What the caller asks of the tiling.
 #[derive(Debug, Clone, PartialEq)]
@@ -62,6 +65,9 @@ impl TileRequest {
 /// The solver built once for every tile.
 enum Solver {
     Plan(TikhonovPlan),
+    /// Tikhonov on the whole field's lateral band ([`BandedPlan`]): no tiles are solved,
+    /// the layout's tiles are only the blocks the sinks are written in.
+    Banded(BandedPlan),
     Stack2d {
         otf: Vec<Array2<C32>>,
         slice_um: f64,
@@ -114,6 +120,9 @@ pub struct TiledResult {
     /// The seam metric ([`super::SeamMeter`]) over the borders between tiles written in this
     /// run; `None` when there is no such border.
     pub seam_ratio: Option<f64>,
+    /// Whether the field was solved whole on the OTF's lateral band ([`BandedPlan`]); its
+    /// "tiles" are then only the blocks written.
+    pub banded: bool,
 }
 
 /// [`plan_tiling`] of a `shape` field of `acq` solved by `opts` within `req`'s budget.
@@ -251,6 +260,11 @@ impl<'a> Tiled<'a> {
         if req.core.is_none() && !untiled.layout.is_tiled() {
             return Ok(None);
         }
+        let banded =
+            (opts.method == Method::Tikhonov && req.core.is_none() && req.overlap.is_none())
+                .then(|| banded_plan_of(acq, opts, req, shape, pairs.len()))
+                .transpose()?
+                .flatten();
         let t0 = Instant::now();
         let mut me = Tiled {
             acq,
@@ -272,6 +286,11 @@ impl<'a> Tiled<'a> {
             az_warnings: Vec::new(),
         };
         let mut sources = SourceMemo::new();
+        if let Some(plan) = banded {
+            me.prepare_banded(plan, req, &mut sources, model, job)?;
+            me.otf_seconds = stage_done("otf (total)", t0);
+            return Ok(Some(me));
+        }
         let (alpha, radius, probe) = me.probe(req, &mut sources, model, job)?;
         let overlap = req.overlap.unwrap_or(radius.ceil() as usize);
         let plan = plan_for(req.core, overlap, radius)?;
@@ -318,6 +337,89 @@ impl<'a> Tiled<'a> {
         me.alpha = alpha;
         me.otf_seconds = stage_done("otf (total)", t0);
         Ok(Some(me))
+    }
+
+    /// The whole-field band-limited Tikhonov set-up: each pair's azimuth estimated on the
+    /// central region the probe would use (as the tiled path does), the source on the
+    /// field's padded lateral grid and the band OTFs on it, exactly the untiled pipeline's.
+    /// α is chosen in [`Tiled::run`] from the whole field's spectra.
+    fn prepare_banded(
+        &mut self,
+        plan: TilingPlan,
+        req: &TileRequest,
+        sources: &mut SourceMemo,
+        model: Option<ModelSource<'_>>,
+        job: &Job,
+    ) -> Result<()> {
+        let shape = self.probe_shape(req)?;
+        let [_, ny, nx] = self.field.shape();
+        let (y0, x0) = ((ny - shape[1]) / 2, (nx - shape[2]) / 2);
+        drop(self.estimate_azimuths(y0..y0 + shape[1], x0..x0 + shape[2], job)?);
+        let (acq, opts) = (self.acq, self.opts);
+        let pad_xy = opts.lateral_pad.pad_xy();
+        let t = Instant::now();
+        let (src, source) = tile_source(acq, opts, &self.field, pad_xy, sources, model, job)?;
+        stage_done("field source", t);
+        let t = Instant::now();
+        let az: Vec<f64> = self.azimuths.iter().map(|p| p.used_deg).collect();
+        let o = OtfOptions {
+            target: Target::Dn,
+            pad_z: opts.otf_pad_z,
+            pad_xy,
+            ..Default::default()
+        };
+        let field = self.field;
+        let bp = BandedPlan::from_support_fn(az.len(), field.shape(), opts.pad, |k| {
+            Ok(otf3d_support(
+                &field,
+                &acq.optics,
+                &pair(&src, az[k]),
+                &o,
+                job,
+            )?)
+        })?;
+        stage_done("field band OTFs", t);
+        tracing::info!(
+            blocks = plan.layout.count(),
+            block_yx = ?plan.layout.core(),
+            padded = ?bp.pad_shape(),
+            band_columns = bp.columns(),
+            band_fraction = bp.columns() as f64 / (bp.pad_shape()[1] * (bp.pad_shape()[2] / 2 + 1)) as f64,
+            expected_peak_bytes = plan.tile_bytes,
+            untiled_peak_bytes = plan.untiled_bytes,
+            budget_bytes = plan.budget,
+            "whole-field Tikhonov on the OTF's lateral band (no tiles: the exact untiled solve)"
+        );
+        self.plan = plan;
+        self.solver = Solver::Banded(bp);
+        self.source = source;
+        Ok(())
+    }
+
+    /// Whether the field is solved whole on the OTF's lateral band ([`BandedPlan`]) rather
+    /// than in tiles; the layout's tiles are then only the blocks written.
+    pub fn is_banded(&self) -> bool {
+        matches!(self.solver, Solver::Banded(_))
+    }
+
+    /// The shape of the central region the probe measures on: at most
+    /// [`TileRequest::probe_max`] a side and what an untiled solve of it fits in the budget.
+    fn probe_shape(&self, req: &TileRequest) -> Result<[usize; 3]> {
+        let [nz, ny, nx] = self.field.shape();
+        let v = self.field.voxel_um();
+        let m = super::MemoryModel::of(Method::Tikhonov);
+        let mut side = req.probe_max.max(super::CORE_ALIGN);
+        let fits = |side: usize| -> Result<bool> {
+            let p = [nz, ny.min(side), nx.min(side)];
+            Ok(m.bytes(
+                p,
+                super::solve_shape(p, v, &self.acq.optics, self.opts.otf_pad_z)?,
+            ) <= req.budget)
+        };
+        while side > super::CORE_ALIGN && !fits(side)? {
+            side -= super::CORE_ALIGN;
+        }
+        Ok([nz, ny.min(side), nx.min(side)])
     }
 
     /// The OTFs of every pair on `grid` from `src`, as the method's solver; `what` names the
@@ -523,13 +625,13 @@ impl<'a> Tiled<'a> {
         let mut masked = 0;
         for (k, full) in out.iter_mut().enumerate() {
             let dst = full.slice_mut(s![.., at[0]..at[0] + rows.len(), at[1]..at[1] + cols.len()]);
-            masked += self.pair_into(k, &rows, &cols, flat.as_ref(), dst)?;
+            masked += self.pair_into(k, 0, &rows, &cols, flat.as_ref(), dst)?;
         }
         Ok(masked)
     }
 
-    /// Pair `k`'s normalised difference over field rows × cols written into `dst`
-    /// (`[nz, rows, cols]`): each plane of both stacks read into a plane buffer, the camera
+    /// Pair `k`'s normalised difference over field rows × cols of planes `z0..` written into
+    /// `dst` (`[planes, rows, cols]`): each plane of both stacks read into a plane buffer, the camera
     /// offset subtracted in f32 (as [`Tiled::read_region`] does), then [`subtract`]'s
     /// per-pixel rule row by row — the same bits as `subtract` on the read regions. The
     /// planes are shared among rayon's threads, each with its own readers
@@ -538,6 +640,7 @@ impl<'a> Tiled<'a> {
     fn pair_into(
         &self,
         k: usize,
+        z0: usize,
         rows: &Range<usize>,
         cols: &Range<usize>,
         flat: Option<&Volume<f32>>,
@@ -569,7 +672,7 @@ impl<'a> Tiled<'a> {
                 let mut row = vec![0f32; nc];
                 let mut masked = 0u64;
                 for (dz, mut out) in chunk.outer_iter_mut().enumerate() {
-                    let z = c * per + dz;
+                    let z = z0 + c * per + dz;
                     let t = Instant::now();
                     for (rd, plane) in r.iter_mut().zip(planes.iter_mut()) {
                         rd.read_region_into::<f32>(0, z, rows.clone(), cols.clone(), plane)?;
@@ -706,19 +809,7 @@ impl<'a> Tiled<'a> {
     ) -> Result<((f64, f64), f64, [usize; 3])> {
         let [nz, ny, nx] = self.field.shape();
         let v = self.field.voxel_um();
-        let m = super::MemoryModel::of(Method::Tikhonov);
-        let mut side = req.probe_max.max(super::CORE_ALIGN);
-        let fits = |side: usize| -> Result<bool> {
-            let p = [nz, ny.min(side), nx.min(side)];
-            Ok(m.bytes(
-                p,
-                super::solve_shape(p, v, &self.acq.optics, self.opts.otf_pad_z)?,
-            ) <= req.budget)
-        };
-        while side > super::CORE_ALIGN && !fits(side)? {
-            side -= super::CORE_ALIGN;
-        }
-        let shape = [nz, ny.min(side), nx.min(side)];
+        let shape = self.probe_shape(req)?;
         let (y0, x0) = ((ny - shape[1]) / 2, (nx - shape[2]) / 2);
         let pg = Grid::new(shape, v)?;
         // One read of the probe region serves the azimuth estimates and the probe's solve.
@@ -755,6 +846,7 @@ impl<'a> Tiled<'a> {
                 stage_done("probe tail radius", t);
                 (plan, (c.alpha, c.alpha_rel), tail)
             }
+            Solver::Banded(_) => return Err(not_tiled()),
             Solver::Stack2d { otf, slice_um } => {
                 let o: Vec<_> = otf.iter().map(|a| a.view()).collect();
                 let (_, c) = stack2d(
@@ -840,6 +932,7 @@ impl<'a> Tiled<'a> {
         let views: Vec<ArrayView3<f32>> = d.iter().map(|a| a.view()).collect();
         let quiet = Job::silent();
         match &self.solver {
+            Solver::Banded(_) => Err(not_tiled()),
             Solver::Stack2d { otf, slice_um } => {
                 let o: Vec<_> = otf.iter().map(|a| a.view()).collect();
                 let (x, c) = stack2d(&views, &o, alpha, self.acq.optics.k0(), *slice_um, &quiet)?;
@@ -1030,6 +1123,7 @@ impl<'a> Tiled<'a> {
             tiles_written: count - skipped,
             tiles_skipped: skipped,
             seam_ratio,
+            banded: self.is_banded(),
         })
     }
 
@@ -1042,6 +1136,9 @@ impl<'a> Tiled<'a> {
         tx: &std::sync::mpsc::SyncSender<(usize, Option<Array3<f32>>)>,
         job: &Job,
     ) -> Result<SolveStats> {
+        if matches!(self.solver, Solver::Banded(_)) {
+            return self.solve_banded(layout, have, tx, job);
+        }
         let alpha = Alpha::Fixed(self.alpha.0);
         let mut st = SolveStats::default();
         // The differences' arrays, reused from tile to tile (the first also for x), and the
@@ -1088,6 +1185,149 @@ impl<'a> Tiled<'a> {
         Ok(st)
     }
 }
+
+impl Tiled<'_> {
+    /// [`Tiled::solve_tiles`] of the whole-field band-limited solve: every plane of every
+    /// pair read and subtracted in batches into the band spectra, α by the options' rule
+    /// on the whole field (as the untiled pipeline chooses it), the solution rebuilt plane
+    /// by plane into one field volume, then handed to the writer block by block. Blocks the
+    /// sinks hold (`have`) are not handed over again; when they hold every block nothing is
+    /// solved.
+    fn solve_banded(
+        &mut self,
+        layout: &TileLayout,
+        have: &[bool],
+        tx: &std::sync::mpsc::SyncSender<(usize, Option<Array3<f32>>)>,
+        job: &Job,
+    ) -> Result<SolveStats> {
+        let mut st = SolveStats::default();
+        let refused = || {
+            ReconError::invalid(
+                "tile writer",
+                "stopped",
+                "the writer stopped before the last block",
+            )
+        };
+        let mut x = None;
+        if have.iter().any(|h| !h) {
+            let Solver::Banded(plan) = &self.solver else {
+                return Err(not_tiled());
+            };
+            let [nz, ny, nx] = self.field.shape();
+            let flat = self.flat_region(&(0..ny), &(0..nx))?;
+            let t = Instant::now();
+            let (mut read, mut masked) = (0.0, 0);
+            let me = &*self;
+            let mut fill = |zs: Range<usize>, bufs: &mut [Array3<f32>]| -> Result<()> {
+                let t = Instant::now();
+                for (k, b) in bufs.iter_mut().enumerate() {
+                    masked +=
+                        me.pair_into(k, zs.start, &(0..ny), &(0..nx), flat.as_ref(), b.view_mut())?;
+                }
+                read += t.elapsed().as_secs_f64();
+                Ok(())
+            };
+            let sp = plan.spectra(&mut fill, job)?;
+            let c = plan.choose_alpha(&sp, self.opts.alpha)?;
+            // The solution held as the blocks it is written in (full-width strips of rows),
+            // each handed over whole: the field in memory once.
+            let blocks: Vec<Tile> = (0..layout.count()).map(|i| layout.tile(i)).collect();
+            let mut out: Vec<Option<Array3<f32>>> = blocks
+                .iter()
+                .map(|t| Some(Array3::zeros((nz, t.core_shape[0], t.core_shape[1]))))
+                .collect();
+            let mut put = |z0: usize, p: ndarray::ArrayView3<f32>| -> Result<()> {
+                for (t, b) in blocks.iter().zip(out.iter_mut()) {
+                    let (o, c) = (t.core_origin, t.core_shape);
+                    if let Some(b) = b {
+                        let src = p.slice(s![.., o[0]..o[0] + c[0], o[1]..o[1] + c[1]]);
+                        crate::banded::place(b.view_mut(), z0, src);
+                    }
+                }
+                Ok(())
+            };
+            plan.solve_spectra(sp, c.alpha, &mut put, job)?;
+            st.read = read;
+            st.solve = t.elapsed().as_secs_f64() - read;
+            st.masked = masked;
+            self.alpha = (c.alpha, c.alpha_rel);
+            tracing::info!(
+                alpha = c.alpha,
+                alpha_rel = c.alpha_rel,
+                read_s = st.read,
+                solve_s = st.solve,
+                "whole-field band-limited Tikhonov solved"
+            );
+            x = Some(out);
+        }
+        for (idx, &h) in have.iter().enumerate() {
+            job.check()?;
+            let core = match (&mut x, h) {
+                (Some(x), false) => x[idx].take(),
+                _ => None,
+            };
+            let t3 = Instant::now();
+            tx.send((idx, core)).map_err(|_| refused())?;
+            st.wait += t3.elapsed().as_secs_f64();
+        }
+        Ok(st)
+    }
+}
+
+/// The error of a tile-solving call on a whole-field band-limited run (a programming
+/// error: such a run solves no tiles).
+fn not_tiled() -> ReconError {
+    ReconError::invalid(
+        "tile",
+        "whole field",
+        "this run solves the whole field on the OTF's lateral band, not in tiles",
+    )
+}
+
+/// The whole-field band-limited plan of a Tikhonov `shape` field with `pairs` opposed
+/// pairs when its predicted peak fits `req`'s budget (`None` otherwise): the sinks' blocks
+/// (strips of [`BANDED_BLOCK`] rows, the field's width), the band spectra and OTFs, the
+/// field's solution (4 bytes a voxel) and one block's n = n0 + Δn being written.
+fn banded_plan_of(
+    acq: &Acquisition,
+    opts: &ReconOptions,
+    req: &TileRequest,
+    shape: [usize; 3],
+    pairs: usize,
+) -> Result<Option<TilingPlan>> {
+    let g = Grid::new(shape, acq.voxel_um)?;
+    let o = OtfOptions {
+        pad_z: opts.otf_pad_z,
+        pad_xy: opts.lateral_pad.pad_xy(),
+        ..Default::default()
+    };
+    let pad = qobm_optics::padded_shape(&g, &acq.optics, &o);
+    let pv = g.with_shape(pad)?.voxel_um();
+    let layout = TileLayout::new(shape, [BANDED_BLOCK, shape[2].max(1)], [0; 2])?;
+    let [by, bx] = layout.core();
+    let bytes = crate::banded::predicted_bytes(shape, pad, pv, &acq.optics, pairs)
+        + 4 * (shape[0] * shape[1] * shape[2]) as u64
+        + 4 * (shape[0] * by * bx) as u64;
+    let untiled = super::MemoryModel::of(Method::Tikhonov).bytes(shape, pad);
+    if bytes > req.budget {
+        tracing::info!(
+            banded_bytes = bytes,
+            budget_bytes = req.budget,
+            "whole-field band-limited Tikhonov does not fit the budget: tiling"
+        );
+        return Ok(None);
+    }
+    Ok(Some(TilingPlan {
+        layout,
+        untiled_bytes: untiled,
+        tile_bytes: bytes,
+        budget: req.budget,
+        kernel_radius_px: 0.0,
+    }))
+}
+
+/// Rows of the full-width blocks a whole-field band-limited run writes.
+pub const BANDED_BLOCK: usize = 256;
 
 /// Seconds between successive calls (for the debug log of the writer's stages).
 struct Laps(Instant);
@@ -1264,13 +1504,17 @@ pub fn reconstruct_in_memory(
     let l = &t.plan().layout;
     dn.set_meta(
         "tiles",
-        format!(
-            "{}x{} core {:?} overlap {:?}",
-            l.counts()[0],
-            l.counts()[1],
-            l.core(),
-            l.overlap()
-        ),
+        if t.is_banded() {
+            "none: the whole field on the OTF's lateral band".to_string()
+        } else {
+            format!(
+                "{}x{} core {:?} overlap {:?}",
+                l.counts()[0],
+                l.counts()[1],
+                l.core(),
+                l.overlap()
+            )
+        },
     );
     Ok(Some(crate::pipeline::Reconstruction {
         dn,
@@ -1406,6 +1650,7 @@ pub fn reconstruct_to_dir(
         serde_json::json!({
             "tile_shape_zyx": l.tile_shape(), "core_yx": l.core(), "overlap_yx": l.overlap(),
             "tiles": l.count(), "tiles_written": r.tiles_written, "tiles_resumed": r.tiles_skipped,
+            "whole_field_band_limited": t.is_banded(),
             "kernel_radius_px": t.plan().kernel_radius_px, "expected_peak_bytes": t.plan().tile_bytes,
             "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.plan().budget,
             "preview_downsampling": stats.factor(),
