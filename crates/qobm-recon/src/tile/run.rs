@@ -532,13 +532,22 @@ impl<'a> Tiled<'a> {
         rows: &Range<usize>,
         cols: &Range<usize>,
     ) -> Result<Volume<f32>> {
+        use rayon::prelude::*;
         let nz = self.field.shape()[0];
         let (nr, nc) = (rows.len(), cols.len());
         let mut v = vec![0f32; nz * nr * nc];
-        let r = &mut self.readers[led];
-        for (z, plane) in v.chunks_exact_mut(nr * nc).enumerate() {
-            r.read_region_into::<f32>(0, z, rows.clone(), cols.clone(), plane)?;
-        }
+        let r = &self.readers[led];
+        // Planes shared among rayon's threads, each with its own reader.
+        let per = nz.div_ceil(rayon::current_num_threads().max(1) * 2).max(1);
+        v.par_chunks_mut((per * nr * nc).max(1))
+            .enumerate()
+            .try_for_each(|(c, chunk)| -> Result<()> {
+                let mut rd = r.try_clone()?;
+                for (dz, plane) in chunk.chunks_exact_mut((nr * nc).max(1)).enumerate() {
+                    rd.read_region_into::<f32>(0, c * per + dz, rows.clone(), cols.clone(), plane)?;
+                }
+                Ok(())
+            })?;
         if let Some(off) = self.acq.camera_offset_adu.filter(|&o| o != 0.0) {
             v.iter_mut().for_each(|x| *x -= off as f32);
         }
