@@ -64,6 +64,7 @@ pub enum Kind {
     /// Cost (FFT-equivalents) and peak memory (bytes per voxel) of one Tikhonov solve
     Tikhonov(super::bench_tikhonov::Args),
     /// The seed's field size end to end: a periodic-bead BigTIFF acquisition reconstructed tiled
+    /// (or, with --auto, as `qobm reconstruct` chooses: the whole field on the OTF's band)
     Wide(bench_wide::Args),
     /// Fast otf3d against one complex 3D FFT of the same size, and fast vs reference accuracy
     Otf {

@@ -375,7 +375,7 @@ pub fn reconstruct_spec() -> PrimitiveSpec {
     .option(OptionSpec::new("pad_z", OptType::Int, "planes added along z against wrap-around (0: the periodic model, measured best)").default(0).min(0.0))
     .option(OptionSpec::new("flat", OptType::Any("Volume"), "flat field dividing every LED frame after the camera offset ([1, ny, nx] or the stacks' shape)"))
     .option(OptionSpec::new("profile_at_um", OptType::Vec3, "point [z, y, x] µm from voxel 0 the Δn line profiles pass through (default: the largest |Δn|)").unit("µm"))
-    .option(OptionSpec::new("max_memory", OptType::Str, "memory budget of the solve, e.g. 8G or 512M (K/M/G/T = powers of 1024); the field is tiled laterally when the untiled solve would exceed it (default: half of MemTotal)"))
+    .option(OptionSpec::new("max_memory", OptType::Str, "memory budget of the solve, e.g. 8G or 512M (K/M/G/T = powers of 1024); when the in-memory solve would exceed it, tikhonov solves the whole field on the OTF's lateral band if that fits (the exact untiled answer), and otherwise the field is tiled laterally (default: half of MemTotal)"))
     .option(OptionSpec::new("tile", OptType::Str, "force lateral tiling with cores of \"Y,X\" voxels (multiples of 64)"))
     .option(OptionSpec::new("overlap", OptType::Int, "tiled: force this overlap (voxels on each side of a core) instead of the one measured from the estimator's reach on the central probe").min(0.0))
     .option(OptionSpec::new("resume", OptType::Bool, "tiled: keep the tiles an interrupted run of the same output already wrote and verified").default(false))
