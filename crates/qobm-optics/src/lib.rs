@@ -42,8 +42,8 @@ pub use cache::{
 pub use error::{OpticsError, Result};
 pub use focal::{focal_shift, FocalShift};
 pub use otf::{
-    depth_of_field_um, otf2d, otf2d_born, otf3d, otf3d_half, otf3d_support, padded_shape, HalfOtf,
-    Method, Otf, OtfOptions, SupportOtf, Target,
+    depth_of_field_um, fold_plane, otf2d, otf2d_born, otf3d, otf3d_folded, otf3d_half,
+    otf3d_support, padded_shape, HalfOtf, Method, Otf, OtfOptions, SupportOtf, Target,
 };
 pub use pupil::Pupil;
 pub use source::{pair, Illumination, LobeShape, Source, SourcePoint, DEFAULT_LOBE};

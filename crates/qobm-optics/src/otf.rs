@@ -610,6 +610,173 @@ pub fn otf3d_support(
     })
 }
 
+/// One plane `t` (`[1, py, px]`, FFT order) of a lateral transfer function carried to the
+/// lateral grid `yx` by folding its point-spread function: inverse 2D FFT, each PSF sample
+/// placed by its signed coordinate modulo `yx` (summed where an axis shrinks, zero-extended
+/// where it grows), forward 2D FFT. Returns the plane and (PSF energy, PSF energy outside
+/// the window carried without ambiguity: the new grid's central `yx` on an axis that
+/// shrinks, the middle half of the old grid on one that grows).
+pub fn fold_plane(mut t: Array3<C32>, yx: [usize; 2]) -> (Array3<C32>, [f64; 2]) {
+    let (_, py, px) = t.dim();
+    let inside = |s: i64, n: usize| {
+        let n = n as i64;
+        s >= -(n / 2) && s < n - n / 2
+    };
+    let win = [
+        if yx[0] < py { yx[0] } else { py / 2 },
+        if yx[1] < px { yx[1] } else { px / 2 },
+    ];
+    fft::fft2_planes(&mut t, Direction::Inverse);
+    let mut f = Array3::<C32>::zeros((1, yx[0], yx[1]));
+    let (mut total, mut outside) = (0.0f64, 0.0f64);
+    for ((_, y, x), v) in t.indexed_iter() {
+        let (sy, sx) = (signed(y, py), signed(x, px));
+        let e = v.norm_sqr() as f64;
+        total += e;
+        if !(inside(sy, win[0]) && inside(sx, win[1])) {
+            outside += e;
+        }
+        let (ty, tx) = (sy.rem_euclid(yx[0] as i64), sx.rem_euclid(yx[1] as i64));
+        f[[0, ty as usize, tx as usize]] += *v;
+    }
+    fft::fft2_planes(&mut f, Direction::Forward);
+    (f, [total, outside])
+}
+
+/// The 3D OTF of `illum` on `grid` padded by `opts` (as [`otf3d`]), carried to a grid of
+/// the same planes and lateral size `yx` by folding its point-spread function one focus
+/// plane at a time ([`fold_plane`]), as the half spectrum `[pz, yx[0], yx[1]/2 + 1]`: the
+/// transfer function, on a smaller (or larger) grid, of the same PSF — e.g. a tile's solve
+/// sharing the whole field's forward model, where an OTF computed on the tile's own
+/// lattice would be another quadrature of the pupil. Fast evaluation only. Memory is one
+/// plane of `grid`'s padded lateral size per thread plus the result. Returns it and the
+/// fold's leak, √(PSF energy outside the unambiguous window / total), summed over all
+/// planes.
+pub fn otf3d_folded(
+    grid: &Grid,
+    optics: &Optics,
+    illum: &Illumination,
+    opts: &OtfOptions,
+    yx: [usize; 2],
+    job: &Job,
+) -> Result<(HalfOtf, f64)> {
+    if opts.method != Method::Fast {
+        return Err(OpticsError::invalid(
+            "otf3d_folded method",
+            format!("{:?}", opts.method),
+            "only the fast evaluation is folded",
+        ));
+    }
+    let pad = padded_shape(grid, optics, opts);
+    let [nz, py, px] = pad;
+    if yx[0] == 0 || yx[1] == 0 || yx[0] > 2 * py || yx[1] > 2 * px {
+        return Err(OpticsError::invalid(
+            "otf3d_folded grid",
+            format!("{yx:?}"),
+            format!("must be non-empty and at most twice the OTF's lateral grid [{py}, {px}]"),
+        ));
+    }
+    let pgrid = grid.with_shape(pad)?;
+    check_sources(grid, &pgrid, illum);
+    let lat = Lattice::new(&pgrid, optics);
+    let (src, i0) = source_on_lattice(&lat, illum, &pgrid)?;
+    let th = yx[1] / 2 + 1;
+    let mut data = Array3::<C32>::zeros((nz, yx[0], th));
+    let mut sums = [0f64; 2];
+    let head = Otf {
+        grid: grid.with_shape([nz, yx[0], yx[1]])?,
+        data: Array3::zeros((0, 0, 0)),
+        target: opts.target,
+        pad: [nz, yx[0], yx[1]],
+        input_shape: grid.shape(),
+        method: opts.method,
+        pair: matches!(illum, Illumination::Pair(..)),
+        i0,
+    };
+    if i0 <= 0.0 {
+        tracing::warn!(
+            "otf3d: no source weight inside the pupil (NA {}): the OTF is zero",
+            optics.na()
+        );
+        let h = HalfOtf {
+            data,
+            pad: head.pad,
+            head,
+        };
+        return Ok((h, 0.0));
+    }
+    let target_factor = match opts.target {
+        Target::V => 1.0,
+        Target::Dn => -2.0 * optics.k0().powi(2) * optics.n0(),
+    };
+    let dz = pgrid.voxel_um()[0];
+    let scale = dz * target_factor / i0 / (lat.my * lat.mx) as f64;
+    let bf = BoxFft::new(lat.my, lat.mx);
+    let nsup = lat.support.len();
+    let nplanes = nz / 2 + 1;
+    job.start("otf3d (fast, folded)", nplanes as u64);
+    // Field plane of support values (lateral Nyquist weights as `scatter`), folded.
+    let fold = |vals: &mut dyn Iterator<Item = C32>| {
+        let mut f = Array3::<C32>::zeros((1, py, px));
+        for (sp, v) in lat.support.iter().zip(vals) {
+            f[[0, sp.iy, sp.ix]] += v * (sp.w as f32);
+        }
+        let (t, e) = fold_plane(f, yx);
+        (t.slice(ndarray::s![0, .., ..th]).to_owned(), e)
+    };
+    type Planes = Vec<(usize, Array2<C32>, [f64; 2])>;
+    let parts: Vec<Result<Planes>> = (0..nplanes)
+        .into_par_iter()
+        .map_init(
+            || bf.work(),
+            |w, j| -> Result<Planes> {
+                job.check()?;
+                let out = plane_pair(&bf, w, &lat, &src, j as f64 * dz);
+                let (hp, hm) = (&out[..nsup], &out[nsup..]);
+                // epi-mode: plane +z_j holds H(q, −z_j), −z_j holds H(q, +z_j); the unpaired
+                // planes their average (as `fast`)
+                let r = if j == 0 || (nz.is_multiple_of(2) && j == nz / 2) {
+                    let (t, e) = fold(&mut hp.iter().zip(hm).map(|(a, b)| (*a + *b) * 0.5));
+                    vec![(j, t, e)]
+                } else {
+                    let (tm, em) = fold(&mut hm.iter().copied());
+                    let (tp, ep) = fold(&mut hp.iter().copied());
+                    vec![(j, tm, em), (nz - j, tp, ep)]
+                };
+                job.inc(1);
+                Ok(r)
+            },
+        )
+        .collect();
+    for part in parts {
+        for (z, t, e) in part? {
+            data.slice_mut(ndarray::s![z, .., ..]).assign(&t);
+            sums[0] += e[0];
+            sums[1] += e[1];
+        }
+    }
+    let buf = data.as_slice_mut().ok_or_else(|| {
+        OpticsError::invalid("otf3d_folded", "layout", "the result is not contiguous")
+    })?;
+    if nz > 1 {
+        fft::fft_axis_raw(buf, [nz, yx[0], th], 0, Direction::Forward);
+    }
+    let sc = scale as f32;
+    buf.par_iter_mut().for_each(|v| *v *= sc);
+    job.finish();
+    let leak = if sums[0] > 0.0 {
+        (sums[1] / sums[0]).sqrt()
+    } else {
+        0.0
+    };
+    let h = HalfOtf {
+        data,
+        pad: head.pad,
+        head,
+    };
+    Ok((h, leak))
+}
+
 /// Plans and buffers of the serial 2D box FFTs (one per rayon task).
 struct BoxFft {
     my: usize,
@@ -749,6 +916,33 @@ fn cis(cycles: f64) -> C32 {
     C32::new(c as f32, s as f32)
 }
 
+/// H on the support at the planes ±`z` (fast evaluation, before the common scale):
+/// `[H(q, +z) for each support point, then H(q, −z)]`.
+fn plane_pair(bf: &BoxFft, w: &mut Work, lat: &Lattice, src: &[(LatPt, f64)], z: f64) -> Vec<C32> {
+    let minus_i_4pi = C32::new(0.0, -(1.0 / (4.0 * PI)) as f32);
+    w.a.fill(C32::default());
+    w.b.fill(C32::default());
+    // a(u) = S P e^{−2πiη(u)z}, b(f) = P e^{2πiη(f)z}/η(f) (common phase removed)
+    for (p, s) in src {
+        w.a[p.b] = cis(-p.eta_rel * z) * (*s as f32);
+    }
+    for p in &lat.pupil_pts {
+        w.b[p.b] = cis(p.eta_rel * z) * ((1.0 / p.eta) as f32);
+    }
+    // c = (1/M) G2(F2(b) · G2(a)), G = unnormalised inverse: c(q) = Σ a(u) b(u+q)
+    bf.correlate(w, lat.ry);
+    let c = &w.a;
+    let mut out = Vec::with_capacity(2 * lat.support.len());
+    // H(q, +z) = −(i/4π)[C(q,z) − conj C(−q,z)], H(q, −z) = −(i/4π)[conj C(q,z) − C(−q,z)]
+    for s in &lat.support {
+        out.push(minus_i_4pi * (c[s.b] - c[s.nb].conj()));
+    }
+    for s in &lat.support {
+        out.push(minus_i_4pi * (c[s.b].conj() - c[s.nb]));
+    }
+    out
+}
+
 /// The fast evaluation (module docs): the support columns `[support][q_z]` of T before
 /// their lateral weights, and the scale that gives factor·T.
 fn fast(
@@ -763,34 +957,13 @@ fn fast(
     let nsup = lat.support.len();
     let nplanes = nz / 2 + 1;
     job.start("otf3d (fast)", nplanes as u64);
-    let minus_i_4pi = C32::new(0.0, -(1.0 / (4.0 * PI)) as f32);
     let planes: Vec<Result<Vec<C32>>> = (0..nplanes)
         .into_par_iter()
         .map_init(
             || bf.work(),
             |w, j| -> Result<Vec<C32>> {
                 job.check()?;
-                let z = j as f64 * dz;
-                w.a.fill(C32::default());
-                w.b.fill(C32::default());
-                // a(u) = S P e^{−2πiη(u)z}, b(f) = P e^{2πiη(f)z}/η(f) (common phase removed)
-                for (p, s) in src {
-                    w.a[p.b] = cis(-p.eta_rel * z) * (*s as f32);
-                }
-                for p in &lat.pupil_pts {
-                    w.b[p.b] = cis(p.eta_rel * z) * ((1.0 / p.eta) as f32);
-                }
-                // c = (1/M) G2(F2(b) · G2(a)), G = unnormalised inverse: c(q) = Σ a(u) b(u+q)
-                bf.correlate(w, lat.ry);
-                let c = &w.a;
-                let mut out = Vec::with_capacity(2 * nsup);
-                // H(q, +z) = −(i/4π)[C(q,z) − conj C(−q,z)], H(q, −z) = −(i/4π)[conj C(q,z) − C(−q,z)]
-                for s in &lat.support {
-                    out.push(minus_i_4pi * (c[s.b] - c[s.nb].conj()));
-                }
-                for s in &lat.support {
-                    out.push(minus_i_4pi * (c[s.b].conj() - c[s.nb]));
-                }
+                let out = plane_pair(&bf, w, lat, src, j as f64 * dz);
                 job.inc(1);
                 Ok(out)
             },

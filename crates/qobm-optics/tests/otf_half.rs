@@ -158,3 +158,42 @@ fn cached_half_is_the_same_in_and_over_the_limit() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `otf3d_folded` against the full OTF: onto its own lateral size it is the half spectrum
+/// (the fold is the identity); onto other sizes it is `fold_plane` applied to each q_z plane
+/// of the full `otf3d` (folding is lateral and linear, so it commutes with the transform
+/// along z that the folded evaluation applies last).
+#[test]
+fn folded_otf_is_the_full_otf_folded_plane_by_plane() {
+    use qobm_optics::{fold_plane, otf3d_folded};
+    let o = Optics::new(0.72, 1.4, 0.7).unwrap();
+    let g = Grid::new([6, 40, 36], [0.4, 0.15, 0.15]).unwrap();
+    let il = pair(&Source::lobe(&g, &o, 0.5, 0.0, 0.2).unwrap(), 30.0);
+    let opts = OtfOptions {
+        pad_z: Some(0),
+        pad_xy: Some(8),
+        ..Default::default()
+    };
+    let full = otf3d(&g, &o, &il, &opts, &Job::silent()).unwrap();
+    let [pz, py, px] = full.pad;
+    let peak = full.data.iter().fold(0f32, |m, v| m.max(v.norm()));
+    for yx in [[py, px], [30, 28], [64, 50], [25, 33]] {
+        let (f, leak) = otf3d_folded(&g, &o, &il, &opts, yx, &Job::silent()).unwrap();
+        assert_eq!(f.pad, [pz, yx[0], yx[1]]);
+        let th = yx[1] / 2 + 1;
+        let mut worst = 0f32;
+        for z in 0..pz {
+            let plane = full.data.slice(s![z..z + 1, .., ..]).to_owned();
+            let (want, _) = fold_plane(plane, yx);
+            for y in 0..yx[0] {
+                for x in 0..th {
+                    worst = worst.max((f.data[[z, y, x]] - want[[0, y, x]]).norm());
+                }
+            }
+        }
+        assert!(worst <= 1e-5 * peak, "{yx:?}: max |diff| {worst} of {peak}");
+        assert!(leak.is_finite() && leak < 1.0, "{yx:?}: leak {leak}");
+    }
+    // a grid more than twice the OTF's is refused
+    assert!(otf3d_folded(&g, &o, &il, &opts, [2 * py + 1, px], &Job::silent()).is_err());
+}

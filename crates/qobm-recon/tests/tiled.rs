@@ -16,9 +16,8 @@ use qobm_core::progress::Job;
 use qobm_core::tiff::PixelFormat;
 use qobm_core::{Grid, Optics, Volume};
 use qobm_optics::{otf3d, pair, OtfOptions, Target};
-use qobm_recon::pipeline::{default_source, reconstruct, LateralPad, Method, ReconOptions};
+use qobm_recon::pipeline::{default_source, reconstruct, Method, ReconOptions};
 use qobm_recon::tile::run::{TileRequest, Tiled};
-use qobm_recon::tile::tile_pad_xy;
 use qobm_recon::{Alpha, TvOptions};
 use qobm_sim::simulate::{simulate, write_acquisition as sim_write, Model, Scene, SimOptions};
 
@@ -158,33 +157,11 @@ fn tmp(name: &str) -> PathBuf {
     std::env::temp_dir().join(format!("qobm-tiled-{name}-{}", std::process::id()))
 }
 
-/// The untiled reference on the tiles' frequency lattice: the pipeline padded so its
-/// padded lateral size is the tile's ([`LateralPad::Voxels`]), α fixed. Panics when the
-/// tiles' padded grid is smaller than the field (no untiled solve shares their lattice).
-fn same_lattice(dir: &Path, t: &Tiled, method: Method, alpha: f64) -> Volume<f32> {
-    let l = &t.plan().layout;
-    let ts = l.tile_shape();
-    let pad = tile_pad_xy(ts, VOXEL, &optics(), Some(0), l.overlap()[0]).unwrap();
-    let field = t.grid().shape()[1];
-    let p = (ts[1] + pad)
-        .checked_sub(field)
-        .expect("the tiles' padded grid must cover the field for a same-lattice reference");
-    let o = ReconOptions {
-        lateral_pad: LateralPad::Voxels(p),
-        ..base_opts(method, Alpha::Fixed(alpha))
-    };
-    reconstruct(dir, &o, &Job::silent()).unwrap().dn
-}
-
-/// Tiled against untiled at the same α, the overlap from the estimator's data-weighted
-/// tail at [`qobm_recon::tile::DEFAULT_TOLERANCE`], each tile padded by at least the
-/// overlap. The reference is the untiled solve on the tiles' padded lateral size (the same
-/// OTF lattice and source sampling): the difference is then the tiles' truncation alone,
-/// which the overlap is sized for, and is held to the tolerance. Against the pipeline's
-/// default, padded by the PSF's extent only, the difference also holds the default solve's
-/// own error: its periodic images lie within the estimator's reach (here the overlap is
-/// far wider than the PSF padding), and its OTF is a quadrature on another lattice; that
-/// comparison is held to 1e-2, with the two untiled solves' own difference printed.
+/// Tiled against the default untiled pipeline at the same α, the overlap from the
+/// estimator's data-weighted tail at [`qobm_recon::tile::DEFAULT_TOLERANCE`], each tile
+/// padded by at least the overlap and its OTFs the field's folded onto the tile grid (one
+/// PSF for tiles and field): the difference is the tiles' truncation, which the overlap is
+/// sized for, and is held to the tolerance. Half the overlap must do measurably worse.
 #[test]
 fn tiled_tikhonov_matches_untiled_and_less_overlap_matches_worse() {
     let grid = Grid::new([32, 512, 512], VOXEL).unwrap();
@@ -211,29 +188,23 @@ fn tiled_tikhonov_matches_untiled_and_less_overlap_matches_worse() {
         t.plan().layout.tile_shape()
     );
     assert!((32..256).contains(&ov), "{ov}");
-    let reference = same_lattice(&dir, &t, Method::Tikhonov, alpha);
-    let err = rel_l2(tiled_dn.view(), reference.view(), ov);
-    let err_psf = rel_l2(tiled_dn.view(), untiled.dn.view(), ov);
+    let err = rel_l2(tiled_dn.view(), untiled.dn.view(), ov);
     // the run's seam metric against the same ratio of the untiled volume (whole field)
     let borders = [128, 256, 384];
     let seam_u = seam_ratio(untiled.dn.view(), &borders, 0);
     let seam_t = res.seam_ratio.unwrap();
     let seam_direct = seam_ratio(tiled_dn.view(), &borders, 0);
     eprintln!(
-        "Tikhonov 32x512x512, cores 128, overlap {ov}: rel L2 tiled vs untiled on the tiles' \
-         lattice {err:.2e}, vs the PSF-padded pipeline {err_psf:.2e} (the two untiled {:.2e}); \
-         vs truth: tiled {:.4e}, untiled same-lattice {:.4e}, PSF-padded {:.4e}; \
+        "Tikhonov 32x512x512, cores 128, overlap {ov}: rel L2 tiled vs untiled {err:.2e}; \
+         vs truth: tiled {:.4e}, untiled {:.4e}; \
          seam ratio untiled {seam_u:.4}, tiled {seam_t:.4} (recomputed {seam_direct:.4})",
-        rel_l2(reference.view(), untiled.dn.view(), ov),
         rel_l2(tiled_dn.view(), truth.view(), 0),
-        rel_l2(reference.view(), truth.view(), 0),
         rel_l2(untiled.dn.view(), truth.view(), 0),
     );
     // (seam_ratio leaves out the pairs of the first row and column: close, not equal)
     assert!((seam_t - seam_direct).abs() < 2e-3 * seam_direct);
     let tol = qobm_recon::tile::DEFAULT_TOLERANCE;
     assert!(err <= tol, "{err}");
-    assert!(err_psf <= 1e-2, "{err_psf}");
     assert!(seam_t <= 1.1 * seam_u, "{seam_t} vs {seam_u}");
     // ri is n0 + dn, tile by tile
     let d = (tiled_ri.view()[[8, 200, 200]] - 1.4) - tiled_dn.view()[[8, 200, 200]];
@@ -245,7 +216,7 @@ fn tiled_tikhonov_matches_untiled_and_less_overlap_matches_worse() {
         ..forced(128)
     });
     let narrow = reconstruct(&dir, &o, &job).unwrap();
-    let err_less = rel_l2(narrow.dn.view(), reference.view(), ov);
+    let err_less = rel_l2(narrow.dn.view(), untiled.dn.view(), ov);
     eprintln!("overlap {less}: rel L2 {err_less:.2e}");
     assert!(err_less > 1.5 * err, "{err_less} vs {err}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -274,10 +245,9 @@ fn multislice_acquisition(name: &str, grid: Grid, n: usize, seed: u64) -> PathBu
     dir
 }
 
-/// Tiled Tikhonov (cores `core`, the default overlap rule) against the untiled solve on the
-/// tiles' lattice at the pipeline's GCV α; returns that difference and the one against the
-/// PSF-padded pipeline.
-fn tiled_vs_same_lattice(dir: &Path, core: usize, what: &str) -> (f64, f64) {
+/// Tiled Tikhonov (cores `core`, the default overlap rule) against the default untiled
+/// pipeline at its GCV α, over the volume less one overlap.
+fn tiled_vs_untiled(dir: &Path, core: usize, what: &str) -> f64 {
     let job = Job::silent();
     let untiled = reconstruct(dir, &base_opts(Method::Tikhonov, Alpha::Gcv), &job).unwrap();
     let o = ReconOptions {
@@ -290,41 +260,36 @@ fn tiled_vs_same_lattice(dir: &Path, core: usize, what: &str) -> (f64, f64) {
         .unwrap();
     let tiled = reconstruct(dir, &o, &job).unwrap();
     let ov = t.plan().layout.overlap()[0];
-    let reference = same_lattice(dir, &t, Method::Tikhonov, untiled.alpha.0);
-    let err = rel_l2(tiled.dn.view(), reference.view(), ov);
-    let err_psf = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
+    let err = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
     eprintln!(
-        "{what}, cores {core}, tiles {}, tile {:?}, overlap {ov}: rel L2 tiled vs untiled on the \
-         tiles' lattice {err:.2e}, vs the PSF-padded pipeline {err_psf:.2e}",
+        "{what}, cores {core}, tiles {}, tile {:?}, overlap {ov}: rel L2 tiled vs untiled {err:.2e}",
         t.plan().layout.count(),
         t.plan().layout.tile_shape()
     );
     assert!(t.plan().layout.count() >= 4);
-    (err, err_psf)
+    err
 }
 
-/// Multi-slice data (qobm-sim): the source comes from `source.tif` on the field's grid and
-/// is resampled once onto each solve's padded grid, so a tile and the untiled solve on its
-/// lattice share the source; tiled within the tolerance of that solve.
+/// Multi-slice data (qobm-sim, an independent forward model): the source comes from
+/// `source.tif`, resampled onto the untiled solve's padded grid, whose OTFs the tiles fold;
+/// tiled within the tolerance of the untiled solve.
 #[test]
 fn multislice_scene_tiled_tikhonov_matches_untiled() {
     let grid = Grid::new([8, 384, 384], VOXEL).unwrap();
     let dir = multislice_acquisition("ms", grid, 200, 77);
-    let (err, err_psf) = tiled_vs_same_lattice(&dir, 192, "multi-slice 8x384x384");
+    let err = tiled_vs_untiled(&dir, 192, "multi-slice 8x384x384");
     assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
-    assert!(err_psf <= 1e-2, "{err_psf}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// A held-out scene (not looked at while choosing any rule, default or bound): first-Born
-/// data of another bead field, tiled within the tolerance of the untiled solve on the
-/// tiles' lattice.
+/// data of another bead field, tiled within the tolerance of the untiled solve.
 #[test]
 fn held_out_scene_tiled_tikhonov_matches_untiled() {
     let grid = Grid::new([12, 384, 384], VOXEL).unwrap();
     let truth = bead_field(&grid, 160, 4242);
     let dir = write_acquisition(&tmp("heldout"), &truth);
-    let (err, _) = tiled_vs_same_lattice(&dir, 192, "held-out first-Born 12x384x384");
+    let err = tiled_vs_untiled(&dir, 192, "held-out first-Born 12x384x384");
     assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
     let _ = std::fs::remove_dir_all(&dir);
 }

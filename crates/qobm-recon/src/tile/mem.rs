@@ -32,7 +32,7 @@ use crate::tikhonov::{Alpha, TikhonovPlan};
 use crate::tv::{tv, TvOptions};
 use crate::{ReconError, Result};
 use qobm_core::blocks::{BlockSink, MemSink};
-use qobm_core::fft::{self, Direction, PadMode};
+use qobm_core::fft::PadMode;
 use qobm_core::progress::Job;
 use qobm_core::{Grid, C32};
 use qobm_optics::Otf;
@@ -130,27 +130,12 @@ pub fn fold_otfs(otfs: &[ArrayView3<C32>], yx: [usize; 2]) -> Result<FoldedOtfs>
         }
         let mut out = Array3::<C32>::zeros((nz, yx[0], yx[1]));
         let (mut total, mut outside) = (0.0f64, 0.0f64);
-        let win = [
-            if yx[0] < py { yx[0] } else { py / 2 },
-            if yx[1] < px { yx[1] } else { px / 2 },
-        ];
         for z in 0..nz {
-            let mut h = t.slice(s![z..z + 1, .., ..]).to_owned();
-            fft::fft2_planes(&mut h, Direction::Inverse);
-            let mut f = out.slice_mut(s![z..z + 1, .., ..]);
-            for ((_, y, x), v) in h.indexed_iter() {
-                let (sy, sx) = (signed(y, py), signed(x, px));
-                let e = v.norm_sqr() as f64;
-                total += e;
-                if !(in_window(sy, win[0]) && in_window(sx, win[1])) {
-                    outside += e;
-                }
-                let (ty, tx) = (wrap(sy, yx[0]), wrap(sx, yx[1]));
-                f[[0, ty, tx]] += *v;
-            }
-            let mut plane = f.to_owned();
-            fft::fft2_planes(&mut plane, Direction::Forward);
-            f.assign(&plane);
+            let h = t.slice(s![z..z + 1, .., ..]).to_owned();
+            let (plane, e) = qobm_optics::fold_plane(h, yx);
+            out.slice_mut(s![z..z + 1, .., ..]).assign(&plane);
+            total += e[0];
+            outside += e[1];
         }
         if total > 0.0 {
             leak = leak.max((outside / total).sqrt());
@@ -158,25 +143,6 @@ pub fn fold_otfs(otfs: &[ArrayView3<C32>], yx: [usize; 2]) -> Result<FoldedOtfs>
         data.push(out);
     }
     Ok(FoldedOtfs { data, leak })
-}
-
-/// Signed coordinate of FFT-order index `i` on an axis of `n`.
-fn signed(i: usize, n: usize) -> i64 {
-    if i < n.div_ceil(2) {
-        i as i64
-    } else {
-        i as i64 - n as i64
-    }
-}
-
-/// Whether signed coordinate `s` is on an axis of `n` without wrapping.
-fn in_window(s: i64, n: usize) -> bool {
-    let n = n as i64;
-    s >= -(n / 2) && s < n - n / 2
-}
-
-fn wrap(s: i64, n: usize) -> usize {
-    s.rem_euclid(n as i64) as usize
 }
 
 /// The lateral solve grid of a `shape` region: its size plus the OTF's lateral padding

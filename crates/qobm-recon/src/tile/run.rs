@@ -27,7 +27,8 @@ use qobm_core::progress::Job;
 use qobm_core::tiff::StackReader;
 use qobm_core::{Grid, Optics, Volume, C32};
 use qobm_optics::{
-    otf2d, otf3d_cached, otf3d_half_cached, otf3d_support, pair, OtfOptions, Source, Target,
+    otf2d, otf3d_cached, otf3d_folded, otf3d_half_cached, otf3d_support, pair, OtfOptions, Source,
+    Target,
 };
 
 /// What the caller asks of the tiling.
@@ -92,6 +93,8 @@ pub struct Tiled<'a> {
     azimuths: Vec<PairAzimuth>,
     /// Warnings of the azimuth estimates.
     az_warnings: Vec<String>,
+    /// Whether the tiles' OTFs are the field's folded onto the tile grid.
+    folded: bool,
 }
 
 impl std::fmt::Debug for Tiled<'_> {
@@ -212,6 +215,29 @@ fn pair_otf(
     })
 }
 
+/// Largest share of a tile's predicted peak the folded tile OTFs' transient may take
+/// ([`fold_transient_bytes`]); past it, tiles build their OTFs on their own lattice.
+pub const FOLD_SHARE: f64 = 0.5;
+
+/// The transient (bytes) of folding the field's OTFs onto a tile grid ([`otf3d_folded`]),
+/// which scales with the field's padded lateral area, not the tile's: per rayon thread the
+/// five box buffers of the field lattice's correlation (4·NA/λ0 wide) and two field planes.
+pub fn fold_transient_bytes(field: &Grid, optics: &Optics, opts: &ReconOptions) -> u64 {
+    let o = OtfOptions {
+        pad_z: opts.otf_pad_z,
+        pad_xy: opts.lateral_pad.pad_xy(),
+        ..Default::default()
+    };
+    let [_, py, px] = qobm_optics::padded_shape(field, optics, &o);
+    let v = field.voxel_um();
+    let fc = optics.na() / optics.wavelength_um();
+    let side = |n: usize, d: f64| {
+        qobm_core::fft::next_smooth(4 * (fc * n as f64 * d).floor() as usize + 1) as u64
+    };
+    let per_thread = 8 * (5 * side(py, v[1]) * side(px, v[2]) + 2 * (py * px) as u64);
+    per_thread * rayon::current_num_threads().max(1) as u64
+}
+
 /// Largest side (voxels) of the central probe region α and the overlap are measured on.
 pub const PROBE_MAX: usize = 1024;
 
@@ -284,6 +310,7 @@ impl<'a> Tiled<'a> {
             radii: (0.0, 0.0),
             azimuths: manifest_azimuths(acq)?,
             az_warnings: Vec::new(),
+            folded: false,
         };
         let mut sources = SourceMemo::new();
         if let Some(plan) = banded {
@@ -328,13 +355,36 @@ impl<'a> Tiled<'a> {
         // the untiled solve's PSF padding, as tiles matched it better so (also against an
         // untiled solve on the padded-by-overlap tiles' lattice).
         let pad = (opts.method == Method::Tikhonov).then_some(pad_xy);
-        let (src, source) = tile_source(acq, opts, &tg, pad, &mut sources, model, job)?;
-        stage_done("tile source", t);
-        let solver = me.build_solver(&tg, &src, pad, "tile", job)?;
+        let fold_bytes = fold_transient_bytes(&me.field, &acq.optics, opts);
+        let fold = opts.method == Method::Tikhonov
+            && fold_bytes as f64 <= FOLD_SHARE * plan.tile_bytes as f64
+            && plan.tile_bytes + fold_bytes <= req.budget;
+        if opts.method == Method::Tikhonov {
+            tracing::info!(
+                fold,
+                fold_transient_bytes = fold_bytes,
+                tile_bytes = plan.tile_bytes,
+                "tiled Tikhonov: tile OTFs folded from the field's (one PSF with the untiled solve) when that transient is within {:.0} % of a tile's peak and the budget, else on the tile's own lattice",
+                100.0 * FOLD_SHARE
+            );
+        }
+        let (solver, source) = if fold {
+            // The field's OTFs (source on the untiled solve's padded grid) folded onto the
+            // tile's padded grid: tiles and the untiled solve share one PSF.
+            let fp = opts.lateral_pad.pad_xy();
+            let (src, source) = tile_source(acq, opts, &me.field, fp, &mut sources, model, job)?;
+            stage_done("field source", t);
+            (me.folded_solver(&tg, pad_xy, &src, job)?, source)
+        } else {
+            let (src, source) = tile_source(acq, opts, &tg, pad, &mut sources, model, job)?;
+            stage_done("tile source", t);
+            (me.build_solver(&tg, &src, pad, "tile", job)?, source)
+        };
         me.plan = plan;
         me.solver = solver;
         me.source = source;
         me.alpha = alpha;
+        me.folded = fold;
         me.otf_seconds = stage_done("otf (total)", t0);
         Ok(Some(me))
     }
@@ -396,6 +446,13 @@ impl<'a> Tiled<'a> {
         Ok(())
     }
 
+    /// Whether the tiles' OTFs are the whole field's folded onto the tile grid
+    /// ([`otf3d_folded`]; Tikhonov when its transient fits, see [`FOLD_SHARE`]) rather
+    /// than computed on the tile's own lattice.
+    pub fn tile_otfs_folded(&self) -> bool {
+        self.folded
+    }
+
     /// Whether the field is solved whole on the OTF's lateral band ([`BandedPlan`]) rather
     /// than in tiles; the layout's tiles are then only the blocks written.
     pub fn is_banded(&self) -> bool {
@@ -420,6 +477,69 @@ impl<'a> Tiled<'a> {
             side -= super::CORE_ALIGN;
         }
         Ok([nz, ny.min(side), nx.min(side)])
+    }
+
+    /// The Tikhonov solver of tiles on `tile` padded laterally by `pad_xy`: each pair's OTF
+    /// of the whole field from `src` (on the untiled solve's padded grid) carried to the
+    /// tile's padded grid by folding its PSF, one focus plane at a time ([`otf3d_folded`]:
+    /// memory of one field plane per thread). A tile then inverts the untiled
+    /// solve's forward model: each grid's own OTF is a lattice sum over the pupil whose
+    /// values depend on the lattice, and two such estimators differ by a few 1e-3 relative
+    /// across the band, more than the tiles' truncation. Logs the PSF energy folding leaves
+    /// ambiguous (outside the tile grid's window).
+    fn folded_solver(&self, tile: &Grid, pad_xy: usize, src: &Source, job: &Job) -> Result<Solver> {
+        let t0 = Instant::now();
+        let (acq, opts) = (self.acq, self.opts);
+        let tpad = qobm_optics::padded_shape(
+            tile,
+            &acq.optics,
+            &OtfOptions {
+                pad_z: opts.otf_pad_z,
+                pad_xy: Some(pad_xy),
+                ..Default::default()
+            },
+        );
+        let o = OtfOptions {
+            target: Target::Dn,
+            pad_z: opts.otf_pad_z,
+            pad_xy: opts.lateral_pad.pad_xy(),
+            ..Default::default()
+        };
+        let az: Vec<f64> = self.azimuths.iter().map(|p| p.used_deg).collect();
+        let mut leak: f64 = 0.0;
+        let mut halves = Vec::with_capacity(az.len());
+        for &a in &az {
+            job.check()?;
+            let (h, l) = otf3d_folded(
+                &self.field,
+                &acq.optics,
+                &pair(src, a),
+                &o,
+                [tpad[1], tpad[2]],
+                job,
+            )?;
+            if h.pad != tpad {
+                return Err(ReconError::ShapeMismatch {
+                    context: "tiled Tikhonov: the field's OTF folded onto the tile grid".into(),
+                    expected: tpad.to_vec(),
+                    got: h.pad.to_vec(),
+                });
+            }
+            leak = leak.max(l);
+            halves.push(h.data);
+        }
+        let mut it = halves.into_iter();
+        let plan = TikhonovPlan::from_half_fn(az.len(), tile.shape(), tpad, opts.pad, |_| {
+            it.next()
+                .ok_or_else(|| ReconError::invalid("otfs", 0, "fewer folded OTFs than pairs"))
+        })?;
+        tracing::info!(
+            stage = "tile OTFs (the field's, folded)",
+            seconds = t0.elapsed().as_secs_f64(),
+            fold_leak = leak,
+            "tiled otf stage: sub-stage done"
+        );
+        Ok(Solver::Plan(plan))
     }
 
     /// The OTFs of every pair on `grid` from `src`, as the method's solver; `what` names the
@@ -1659,7 +1779,7 @@ pub fn reconstruct_to_dir(
         serde_json::json!({
             "tile_shape_zyx": l.tile_shape(), "core_yx": l.core(), "overlap_yx": l.overlap(),
             "tiles": l.count(), "tiles_written": r.tiles_written, "tiles_resumed": r.tiles_skipped,
-            "whole_field_band_limited": t.is_banded(),
+            "whole_field_band_limited": t.is_banded(), "tile_otfs_folded": t.tile_otfs_folded(),
             "kernel_radius_px": t.plan().kernel_radius_px, "expected_peak_bytes": t.plan().tile_bytes,
             "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.plan().budget,
             "preview_downsampling": stats.factor(),
