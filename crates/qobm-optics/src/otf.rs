@@ -725,34 +725,39 @@ pub fn otf3d_folded(
         (t.slice(ndarray::s![0, .., ..th]).to_owned(), e)
     };
     type Planes = Vec<(usize, Array2<C32>, [f64; 2])>;
-    let parts: Vec<Result<Planes>> = (0..nplanes)
-        .into_par_iter()
-        .map_init(
-            || bf.work(),
-            |w, j| -> Result<Planes> {
-                job.check()?;
-                let out = plane_pair(&bf, w, &lat, &src, j as f64 * dz);
-                let (hp, hm) = (&out[..nsup], &out[nsup..]);
-                // epi-mode: plane +z_j holds H(q, −z_j), −z_j holds H(q, +z_j); the unpaired
-                // planes their average (as `fast`)
-                let r = if j == 0 || (nz.is_multiple_of(2) && j == nz / 2) {
-                    let (t, e) = fold(&mut hp.iter().zip(hm).map(|(a, b)| (*a + *b) * 0.5));
-                    vec![(j, t, e)]
-                } else {
-                    let (tm, em) = fold(&mut hm.iter().copied());
-                    let (tp, ep) = fold(&mut hp.iter().copied());
-                    vec![(j, tm, em), (nz - j, tp, ep)]
-                };
-                job.inc(1);
-                Ok(r)
-            },
-        )
-        .collect();
-    for part in parts {
-        for (z, t, e) in part? {
-            data.slice_mut(ndarray::s![z, .., ..]).assign(&t);
-            sums[0] += e[0];
-            sums[1] += e[1];
+    // In batches of planes, each batch placed into the result before the next: the folded
+    // planes in flight are one batch, not the whole OTF.
+    let batch = 2 * rayon::current_num_threads().max(1);
+    for j0 in (0..nplanes).step_by(batch) {
+        let parts: Vec<Result<Planes>> = (j0..(j0 + batch).min(nplanes))
+            .into_par_iter()
+            .map_init(
+                || bf.work(),
+                |w, j| -> Result<Planes> {
+                    job.check()?;
+                    let out = plane_pair(&bf, w, &lat, &src, j as f64 * dz);
+                    let (hp, hm) = (&out[..nsup], &out[nsup..]);
+                    // epi-mode: plane +z_j holds H(q, −z_j), −z_j holds H(q, +z_j); the
+                    // unpaired planes their average (as `fast`)
+                    let r = if j == 0 || (nz.is_multiple_of(2) && j == nz / 2) {
+                        let (t, e) = fold(&mut hp.iter().zip(hm).map(|(a, b)| (*a + *b) * 0.5));
+                        vec![(j, t, e)]
+                    } else {
+                        let (tm, em) = fold(&mut hm.iter().copied());
+                        let (tp, ep) = fold(&mut hp.iter().copied());
+                        vec![(j, tm, em), (nz - j, tp, ep)]
+                    };
+                    job.inc(1);
+                    Ok(r)
+                },
+            )
+            .collect();
+        for part in parts {
+            for (z, t, e) in part? {
+                data.slice_mut(ndarray::s![z, .., ..]).assign(&t);
+                sums[0] += e[0];
+                sums[1] += e[1];
+            }
         }
     }
     let buf = data.as_slice_mut().ok_or_else(|| {

@@ -385,3 +385,23 @@ fn a_request_that_needs_no_tiling_leaves_the_untiled_output_bitwise_the_same() {
     assert_eq!(t.plan().layout.core()[0] % 64, 0);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The issue's example size, 64 × 1024², first-Born data of a bead field not used for any
+/// rule or bound: tiled Tikhonov with 512² and 256² cores against the default untiled solve,
+/// over the volume less one overlap. Heavy for the suite (about 3 minutes in the test
+/// profile), so run on demand; BENCHMARKS records its figures.
+#[test]
+#[ignore = "issue-size benchmark, about 3 minutes: cargo test -p qobm-recon --test tiled -- --ignored --nocapture"]
+fn issue_size_tiled_tikhonov_matches_untiled() {
+    let grid = Grid::new([64, 1024, 1024], VOXEL).unwrap();
+    let truth = bead_field(&grid, 1500, 31337);
+    let dir = write_acquisition(&tmp("issue-size"), &truth);
+    for core in [512, 256] {
+        let err = tiled_vs_untiled(&dir, core, "first-Born 64x1024x1024");
+        assert!(
+            err <= qobm_recon::tile::DEFAULT_TOLERANCE,
+            "cores {core}: {err}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
