@@ -3,7 +3,7 @@
 //! A 3D OTF is exactly 0 outside the lateral band |q⊥| ≤ 2·NA/λ0, so the Tikhonov solution
 //! x = F⁻¹{Σ_k T_k* D_k / (Σ|T|² + α)} has no energy there either: only the spectra's
 //! columns (q_y, q_x) inside the band matter, a fraction π(2NA/λ0)²·Δy·Δx of the lateral
-//! spectrum (about a sixth at Nyquist sampling of 2NA/λ0 … of the seed's 0.119 µm pixels).
+//! spectrum (a sixth of it for the seed's 0.119 µm pixels at NA 0.7, λ0 0.72 µm).
 //! [`BandedPlan`] keeps the K OTFs on those columns only ([`qobm_optics::otf3d_support`])
 //! and solves a field streamed plane by plane:
 //!

@@ -484,9 +484,9 @@ impl<'a> Tiled<'a> {
     /// tile's padded grid by folding its PSF, one focus plane at a time ([`otf3d_folded`]:
     /// memory of one field plane per thread). A tile then inverts the untiled
     /// solve's forward model: each grid's own OTF is a lattice sum over the pupil whose
-    /// values depend on the lattice, and two such estimators differ by a few 1e-3 relative
-    /// across the band, more than the tiles' truncation. Logs the PSF energy folding leaves
-    /// ambiguous (outside the tile grid's window).
+    /// values depend on the lattice, and two such estimators differ across the band by more
+    /// than the tiles' truncation (BENCHMARKS.md, session 9). Logs the PSF energy folding
+    /// leaves ambiguous (outside the tile grid's window).
     fn folded_solver(&self, tile: &Grid, pad_xy: usize, src: &Source, job: &Job) -> Result<Solver> {
         let t0 = Instant::now();
         let (acq, opts) = (self.acq, self.opts);
