@@ -496,23 +496,25 @@ struct Evaluated {
     head: Otf,
 }
 
-fn evaluate(
-    grid: &Grid,
-    optics: &Optics,
-    illum: &Illumination,
-    opts: &OtfOptions,
-    width: Option<usize>,
-    job: &Job,
-) -> Result<Evaluated> {
+/// What every evaluation starts from: the padded grid, its lattice, the source on it, and
+/// the factor giving T from the correlation sums (`None`, with a warning, when no source
+/// weight is inside the pupil: the OTF is zero).
+struct Setup {
+    pad: [usize; 3],
+    pgrid: Grid,
+    lat: Lattice,
+    src: Vec<(LatPt, f64)>,
+    i0: f64,
+    factor: Option<f64>,
+}
+
+fn setup(grid: &Grid, optics: &Optics, illum: &Illumination, opts: &OtfOptions) -> Result<Setup> {
     let pad = padded_shape(grid, optics, opts);
     let pgrid = grid.with_shape(pad)?;
     check_sources(grid, &pgrid, illum);
-    let mut lat = Lattice::new(&pgrid, optics);
+    let lat = Lattice::new(&pgrid, optics);
     let (src, i0) = source_on_lattice(&lat, illum, &pgrid)?;
-    let pair = matches!(illum, Illumination::Pair(..));
-    let nxw = width.unwrap_or(pad[2]).min(pad[2]);
-    lat.support.retain(|s| s.ix < nxw);
-    let cols = if i0 <= 0.0 {
+    let factor = if i0 <= 0.0 {
         tracing::warn!(
             "otf3d: no source weight inside the pupil (NA {}): the OTF is zero",
             optics.na()
@@ -524,24 +526,69 @@ fn evaluate(
             // V ≈ −2 k0² n0 Δn (DESIGN.md units, seed Eq. 12 unscaled)
             Target::Dn => -2.0 * optics.k0().powi(2) * optics.n0(),
         };
-        let factor = target_factor / i0;
-        let dz = pgrid.voxel_um()[0];
-        Some(match opts.method {
-            Method::Fast => fast(&lat, &src, pad[0], dz, factor, job)?,
-            Method::Reference => reference(&lat, &src, pad[0], dz, factor, job)?,
-        })
+        Some(target_factor / i0)
     };
-    let head = Otf {
-        grid: pgrid,
-        data: Array3::zeros((0, 0, 0)),
-        target: opts.target,
+    Ok(Setup {
         pad,
-        input_shape: grid.shape(),
-        method: opts.method,
-        pair,
+        pgrid,
+        lat,
+        src,
         i0,
+        factor,
+    })
+}
+
+impl Setup {
+    /// The OTF's description (empty data) on `grid` (the padded or a folded grid) of an
+    /// evaluation of `input` with `opts`.
+    fn head(&self, grid: Grid, input: &Grid, illum: &Illumination, opts: &OtfOptions) -> Otf {
+        Otf {
+            grid,
+            data: Array3::zeros((0, 0, 0)),
+            target: opts.target,
+            pad: grid.shape(),
+            input_shape: input.shape(),
+            method: opts.method,
+            pair: matches!(illum, Illumination::Pair(..)),
+            i0: self.i0,
+        }
+    }
+}
+
+/// Whether focus plane `j` of `nz` has no partner −j (the plane 0 and, for even `nz`, the
+/// plane nz/2): it holds the average of H(±z_j).
+fn unpaired(j: usize, nz: usize) -> bool {
+    j == 0 || (nz.is_multiple_of(2) && j == nz / 2)
+}
+
+fn evaluate(
+    grid: &Grid,
+    optics: &Optics,
+    illum: &Illumination,
+    opts: &OtfOptions,
+    width: Option<usize>,
+    job: &Job,
+) -> Result<Evaluated> {
+    let mut st = setup(grid, optics, illum, opts)?;
+    let pad = st.pad;
+    let nxw = width.unwrap_or(pad[2]).min(pad[2]);
+    st.lat.support.retain(|s| s.ix < nxw);
+    let cols = match st.factor {
+        None => None,
+        Some(factor) => {
+            let dz = st.pgrid.voxel_um()[0];
+            Some(match opts.method {
+                Method::Fast => fast(&st.lat, &st.src, pad[0], dz, factor, job)?,
+                Method::Reference => reference(&st.lat, &st.src, pad[0], dz, factor, job)?,
+            })
+        }
     };
-    Ok(Evaluated { lat, cols, head })
+    let head = st.head(st.pgrid, grid, illum, opts);
+    Ok(Evaluated {
+        lat: st.lat,
+        cols,
+        head,
+    })
 }
 
 /// A 3D OTF on its lateral support only: the half-spectrum columns (q_y, q_x) with
@@ -676,41 +723,22 @@ pub fn otf3d_folded(
             format!("must be non-empty and at most twice the OTF's lateral grid [{py}, {px}]"),
         ));
     }
-    let pgrid = grid.with_shape(pad)?;
-    check_sources(grid, &pgrid, illum);
-    let lat = Lattice::new(&pgrid, optics);
-    let (src, i0) = source_on_lattice(&lat, illum, &pgrid)?;
+    let st = setup(grid, optics, illum, opts)?;
+    let (lat, src) = (&st.lat, &st.src);
     let th = yx[1] / 2 + 1;
     let mut data = Array3::<C32>::zeros((nz, yx[0], th));
     let mut sums = [0f64; 2];
-    let head = Otf {
-        grid: grid.with_shape([nz, yx[0], yx[1]])?,
-        data: Array3::zeros((0, 0, 0)),
-        target: opts.target,
-        pad: [nz, yx[0], yx[1]],
-        input_shape: grid.shape(),
-        method: opts.method,
-        pair: matches!(illum, Illumination::Pair(..)),
-        i0,
-    };
-    if i0 <= 0.0 {
-        tracing::warn!(
-            "otf3d: no source weight inside the pupil (NA {}): the OTF is zero",
-            optics.na()
-        );
+    let head = st.head(grid.with_shape([nz, yx[0], yx[1]])?, grid, illum, opts);
+    let Some(factor) = st.factor else {
         let h = HalfOtf {
             data,
             pad: head.pad,
             head,
         };
         return Ok((h, 0.0));
-    }
-    let target_factor = match opts.target {
-        Target::V => 1.0,
-        Target::Dn => -2.0 * optics.k0().powi(2) * optics.n0(),
     };
-    let dz = pgrid.voxel_um()[0];
-    let scale = dz * target_factor / i0 / (lat.my * lat.mx) as f64;
+    let dz = st.pgrid.voxel_um()[0];
+    let scale = dz * factor / (lat.my * lat.mx) as f64;
     let bf = BoxFft::new(lat.my, lat.mx);
     let nsup = lat.support.len();
     let nplanes = nz / 2 + 1;
@@ -735,11 +763,11 @@ pub fn otf3d_folded(
                 || bf.work(),
                 |w, j| -> Result<Planes> {
                     job.check()?;
-                    let out = plane_pair(&bf, w, &lat, &src, j as f64 * dz);
+                    let out = plane_pair(&bf, w, lat, src, j as f64 * dz);
                     let (hp, hm) = (&out[..nsup], &out[nsup..]);
                     // epi-mode: plane +z_j holds H(q, −z_j), −z_j holds H(q, +z_j); the
                     // unpaired planes their average (as `fast`)
-                    let r = if j == 0 || (nz.is_multiple_of(2) && j == nz / 2) {
+                    let r = if unpaired(j, nz) {
                         let (t, e) = fold(&mut hp.iter().zip(hm).map(|(a, b)| (*a + *b) * 0.5));
                         vec![(j, t, e)]
                     } else {
@@ -980,7 +1008,7 @@ fn fast(
     cols.par_chunks_mut(nz).enumerate().for_each(|(s, col)| {
         for (j, pl) in planes.iter().enumerate() {
             let (hp, hm) = (pl[s], pl[nsup + s]);
-            if j == 0 || (nz.is_multiple_of(2) && j == nz / 2) {
+            if unpaired(j, nz) {
                 col[j] = (hp + hm) * 0.5;
             } else {
                 col[j] = hm;

@@ -25,12 +25,12 @@ use std::ops::Range;
 use ndarray::{Array3, ArrayView3, ArrayViewMut3, Axis};
 use rayon::prelude::*;
 
-use crate::tikhonov::{choose_alpha, source_plane, AlphaStats, Histogram};
+use crate::tikhonov::{choose_alpha, divided, source_plane, AlphaStats, Histogram};
 use crate::util::half_weight;
 use crate::{Alpha, AlphaChoice, ReconError, Result, FLOOR_REL, SUPPORT_REL};
 use qobm_core::fft::{self, Direction, PadMode};
 use qobm_core::progress::Job;
-use qobm_core::C32;
+use qobm_core::{Grid, Optics, C32};
 use qobm_optics::SupportOtf;
 
 /// Writes data planes `z` (a range, at most [`PLANE_BATCH`]) of every stack k into
@@ -176,18 +176,6 @@ impl BandedPlan {
     /// Number of band columns (q_y, q_x) of the half spectrum.
     pub fn columns(&self) -> usize {
         self.slots.len()
-    }
-
-    /// Bytes of the plan (K OTFs and Σ|T|² on the band) plus what a solve adds: K band
-    /// spectra and the plane batches of the forward and inverse passes.
-    pub fn solve_bytes(&self) -> u64 {
-        bytes_of(
-            self.data_shape,
-            self.pad_shape,
-            self.slots.len(),
-            self.width,
-            self.t.len(),
-        )
     }
 
     /// The band spectra of K difference stacks streamed plane by plane: `fill(z, bufs)`
@@ -413,12 +401,7 @@ impl BandedPlan {
                 || vec![C32::default(); sl],
                 |scr, (col, s)| {
                     for (v, &sv) in col.iter_mut().zip(s) {
-                        let den = sv + a;
-                        *v = if den > floor {
-                            *v / den
-                        } else {
-                            C32::new(0.0, 0.0)
-                        };
+                        *v = divided(*v, sv, a, floor);
                     }
                     if pz > 1 {
                         plan.process_with_scratch(col, scr);
@@ -513,45 +496,27 @@ impl BandedPlan {
     }
 }
 
-fn bytes_of(data: [usize; 3], pad: [usize; 3], columns: usize, width: usize, k: usize) -> u64 {
-    let k = k as u64;
-    let band = (columns * pad[0]) as u64;
-    let batch = (PLANE_BATCH * (data[1] * data[2] * 4 + pad[1] * width * 8)) as u64;
-    band * (8 * k + 4 + 8 * k) + k * batch
-}
-
-/// [`BandedPlan::solve_bytes`] predicted before any OTF is built: a `data` field on the
-/// padded grid `pad` of voxel `voxel_um`, K = `k` stacks, the band counted on the lattice
-/// (|q⊥| ≤ 2·NA/λ0, half spectrum).
-pub fn predicted_bytes(
-    data: [usize; 3],
-    pad: [usize; 3],
-    voxel_um: [f64; 3],
-    optics: &qobm_core::Optics,
-    k: usize,
-) -> u64 {
-    let [_, py, px] = pad;
+/// The predicted peak (bytes) of a banded solve of a `data` field on the padded grid
+/// `padded` with K = `k` stacks, before any OTF is built: the plan (K OTFs and Σ|T|² on the
+/// band), K band spectra, and the plane batches of the forward and inverse passes, the band
+/// counted on the padded grid's lattice (|q⊥| ≤ 2·NA/λ0, half spectrum).
+pub fn predicted_bytes(data: [usize; 3], padded: &Grid, optics: &Optics, k: usize) -> u64 {
+    let [pz, py, px] = padded.shape();
     let fc = 2.0 * optics.na() / optics.wavelength_um();
-    let (fy, fx) = (
-        1.0 / (py as f64 * voxel_um[1]),
-        1.0 / (px as f64 * voxel_um[2]),
-    );
+    let fx = padded.freq_x();
     let (mut columns, mut width) = (0, 1);
-    for iy in 0..py {
-        let ky = if iy < py.div_ceil(2) {
-            iy as f64
-        } else {
-            iy as f64 - py as f64
-        };
-        let q2 = fc * fc - (ky * fy).powi(2);
-        if q2 < 0.0 {
-            continue;
-        }
-        let n = ((q2.sqrt() / fx).floor() as usize + 1).min(px / 2 + 1);
+    for f in padded.freq_y() {
+        let n = fx[..px / 2 + 1]
+            .iter()
+            .filter(|&&g| f * f + g * g <= fc * fc)
+            .count();
         columns += n;
         width = width.max(n);
     }
-    bytes_of(data, pad, columns, width, k)
+    let k = k as u64;
+    let band = (columns * pz) as u64;
+    let batch = (PLANE_BATCH * (data[1] * data[2] * 4 + py * width * 8)) as u64;
+    band * (8 * k + 4 + 8 * k) + k * batch
 }
 
 /// Copies `planes` into `dst` from plane `z0` on.

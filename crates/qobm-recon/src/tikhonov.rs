@@ -593,12 +593,7 @@ impl TikhonovPlan {
             .enumerate()
             .for_each(|(c, ch)| {
                 for (j, v) in ch.iter_mut().enumerate() {
-                    let den = ss[c * CHUNK + j] + a;
-                    *v = if den > floor {
-                        *v / den
-                    } else {
-                        C32::new(0.0, 0.0)
-                    };
+                    *v = divided(*v, ss[c * CHUNK + j], a, floor);
                 }
             });
     }
@@ -766,6 +761,18 @@ pub(crate) fn choose_alpha(
             );
             Ok(mk(a, curve))
         }
+    }
+}
+
+/// Seed Eq. 17 at one frequency: `b / (s + a)` with s = Σ|T|², 0 where the denominator is
+/// at or below `floor` (in f32, as every Tikhonov solve divides).
+#[inline]
+pub(crate) fn divided(b: C32, s: f32, a: f32, floor: f32) -> C32 {
+    let den = s + a;
+    if den > floor {
+        b / den
+    } else {
+        C32::new(0.0, 0.0)
     }
 }
 

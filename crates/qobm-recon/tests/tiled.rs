@@ -391,7 +391,7 @@ fn a_request_that_needs_no_tiling_leaves_the_untiled_output_bitwise_the_same() {
 /// over the volume less one overlap. Heavy for the suite (about 3 minutes in the test
 /// profile), so run on demand; BENCHMARKS records its figures.
 #[test]
-#[ignore = "issue-size benchmark, about 3 minutes: cargo test -p qobm-recon --test tiled -- --ignored --nocapture"]
+#[ignore = "the issue's own example size takes about 3 minutes, past the suite's CI time budget; run: cargo test -p qobm-recon --test tiled issue_size -- --ignored --nocapture"]
 fn issue_size_tiled_tikhonov_matches_untiled() {
     let grid = Grid::new([64, 1024, 1024], VOXEL).unwrap();
     let truth = bead_field(&grid, 1500, 31337);

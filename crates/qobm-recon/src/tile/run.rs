@@ -1,6 +1,8 @@
 //! The tiled solve: stacks read region by region, opposed pairs subtracted per tile, one
-//! solver plan (OTFs on the tile grid) for every tile, α chosen once on the central tile,
-//! each tile's core written to the `dn` and `ri` sinks.
+//! solver plan (OTFs on the tile grid, for Tikhonov the field's folded onto it) for every
+//! tile, α chosen once on the central region, each tile's core written to the `dn` and `ri`
+//! sinks. A Tikhonov field whose band-limited whole-field solve ([`BandedPlan`]) fits the
+//! budget is solved that way instead, and written in blocks through the same sinks.
 //!
 //! [`Tiled::prepare`] plans the tiling (PSF radius, memory budget) and builds the OTFs;
 //! the caller then opens its sinks with the core pitch as block pitch
@@ -223,12 +225,7 @@ pub const FOLD_SHARE: f64 = 0.5;
 /// which scales with the field's padded lateral area, not the tile's: per rayon thread the
 /// five box buffers of the field lattice's correlation (4·NA/λ0 wide) and two field planes.
 pub fn fold_transient_bytes(field: &Grid, optics: &Optics, opts: &ReconOptions) -> u64 {
-    let o = OtfOptions {
-        pad_z: opts.otf_pad_z,
-        pad_xy: opts.lateral_pad.pad_xy(),
-        ..Default::default()
-    };
-    let [_, py, px] = qobm_optics::padded_shape(field, optics, &o);
+    let [_, py, px] = qobm_optics::padded_shape(field, optics, &field_otf_options(opts));
     let v = field.voxel_um();
     let fc = optics.na() / optics.wavelength_um();
     let side = |n: usize, d: f64| {
@@ -236,6 +233,27 @@ pub fn fold_transient_bytes(field: &Grid, optics: &Optics, opts: &ReconOptions) 
     };
     let per_thread = 8 * (5 * side(py, v[1]) * side(px, v[2]) + 2 * (py * px) as u64);
     per_thread * rayon::current_num_threads().max(1) as u64
+}
+
+/// The Δn OTF options of the untiled solve of the field (`opts`' z padding and lateral
+/// padding): what the band-limited solve and the tiles' folded OTFs are built with.
+fn field_otf_options(opts: &ReconOptions) -> OtfOptions {
+    OtfOptions {
+        target: Target::Dn,
+        pad_z: opts.otf_pad_z,
+        pad_xy: opts.lateral_pad.pad_xy(),
+        ..Default::default()
+    }
+}
+
+/// The error of the solving side when the writer thread stopped first (its own error is
+/// the cause, reported instead).
+fn writer_stopped() -> ReconError {
+    ReconError::invalid(
+        "tile writer",
+        "stopped",
+        "the writer stopped before the last block",
+    )
 }
 
 /// Largest side (voxels) of the central probe region α and the overlap are measured on.
@@ -412,12 +430,7 @@ impl<'a> Tiled<'a> {
         stage_done("field source", t);
         let t = Instant::now();
         let az: Vec<f64> = self.azimuths.iter().map(|p| p.used_deg).collect();
-        let o = OtfOptions {
-            target: Target::Dn,
-            pad_z: opts.otf_pad_z,
-            pad_xy,
-            ..Default::default()
-        };
+        let o = field_otf_options(opts);
         let field = self.field;
         let bp = BandedPlan::from_support_fn(az.len(), field.shape(), opts.pad, |k| {
             Ok(otf3d_support(
@@ -499,12 +512,7 @@ impl<'a> Tiled<'a> {
                 ..Default::default()
             },
         );
-        let o = OtfOptions {
-            target: Target::Dn,
-            pad_z: opts.otf_pad_z,
-            pad_xy: opts.lateral_pad.pad_xy(),
-            ..Default::default()
-        };
+        let o = field_otf_options(opts);
         let az: Vec<f64> = self.azimuths.iter().map(|p| p.used_deg).collect();
         let mut leak: f64 = 0.0;
         let mut halves = Vec::with_capacity(az.len());
@@ -1274,18 +1282,11 @@ impl<'a> Tiled<'a> {
         // Tikhonov solve's half spectra.
         let mut d = Vec::new();
         let mut bufs = SpectraBuffers::default();
-        let refused = || {
-            ReconError::invalid(
-                "tile writer",
-                "stopped",
-                "the writer stopped before the last tile",
-            )
-        };
         for (idx, &h) in have.iter().enumerate() {
             job.check()?;
             if h {
                 let t = Instant::now();
-                tx.send((idx, None)).map_err(|_| refused())?;
+                tx.send((idx, None)).map_err(|_| writer_stopped())?;
                 st.wait += t.elapsed().as_secs_f64();
                 continue;
             }
@@ -1308,7 +1309,7 @@ impl<'a> Tiled<'a> {
                 ])
                 .to_owned();
             let t3 = Instant::now();
-            tx.send((idx, Some(core))).map_err(|_| refused())?;
+            tx.send((idx, Some(core))).map_err(|_| writer_stopped())?;
             st.wait += t3.elapsed().as_secs_f64();
         }
         Ok(st)
@@ -1319,7 +1320,7 @@ impl Tiled<'_> {
     /// [`Tiled::solve_tiles`] of the whole-field band-limited solve: every plane of every
     /// pair read and subtracted in batches into the band spectra, α by the options' rule
     /// on the whole field (as the untiled pipeline chooses it), the solution rebuilt plane
-    /// by plane into one field volume, then handed to the writer block by block. Blocks the
+    /// by plane into the blocks it is written in, then handed to the writer block by block. Blocks the
     /// sinks hold (`have`) are not handed over again; when they hold every block nothing is
     /// solved.
     fn solve_banded(
@@ -1330,13 +1331,6 @@ impl Tiled<'_> {
         job: &Job,
     ) -> Result<SolveStats> {
         let mut st = SolveStats::default();
-        let refused = || {
-            ReconError::invalid(
-                "tile writer",
-                "stopped",
-                "the writer stopped before the last block",
-            )
-        };
         let mut x = None;
         if have.iter().any(|h| !h) {
             let Solver::Banded(plan) = &self.solver else {
@@ -1396,7 +1390,7 @@ impl Tiled<'_> {
                 _ => None,
             };
             let t3 = Instant::now();
-            tx.send((idx, core)).map_err(|_| refused())?;
+            tx.send((idx, core)).map_err(|_| writer_stopped())?;
             st.wait += t3.elapsed().as_secs_f64();
         }
         Ok(st)
@@ -1425,16 +1419,10 @@ fn banded_plan_of(
     pairs: usize,
 ) -> Result<Option<TilingPlan>> {
     let g = Grid::new(shape, acq.voxel_um)?;
-    let o = OtfOptions {
-        pad_z: opts.otf_pad_z,
-        pad_xy: opts.lateral_pad.pad_xy(),
-        ..Default::default()
-    };
-    let pad = qobm_optics::padded_shape(&g, &acq.optics, &o);
-    let pv = g.with_shape(pad)?.voxel_um();
+    let pad = qobm_optics::padded_shape(&g, &acq.optics, &field_otf_options(opts));
     let layout = TileLayout::new(shape, [BANDED_BLOCK, shape[2].max(1)], [0; 2])?;
     let [by, bx] = layout.core();
-    let bytes = crate::banded::predicted_bytes(shape, pad, pv, &acq.optics, pairs)
+    let bytes = crate::banded::predicted_bytes(shape, &g.with_shape(pad)?, &acq.optics, pairs)
         + 4 * (shape[0] * shape[1] * shape[2]) as u64
         + 4 * (shape[0] * by * bx) as u64;
     let untiled = super::MemoryModel::of(Method::Tikhonov).bytes(shape, pad);
