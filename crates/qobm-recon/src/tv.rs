@@ -1,6 +1,6 @@
 //! Total-variation regularised, sign-constrained deconvolution by ADMM.
 //!
-//! Minimises J(x) = ½ Σ_k ‖T_k x − d_k‖² / S_max + ½ r ‖x‖² + ½ m Σ_z N⊥ mean_z(x)² +
+//! Minimises J(x) = ½ Σ_k ‖T_k x − d_k‖² / S_max + ½ r ‖x‖² + ½ m ‖G_σ ∗ x‖² +
 //! λ · TV(x) subject to the sign constraint, on the padded grid with periodic boundaries (so
 //! the data step is diagonal in Fourier space), where S_max = max Σ|T_k|² makes λ independent
 //! of the OTF's scale. TV(x) = Σ_voxels |∇_w x| with forward differences weighted by
@@ -43,8 +43,8 @@ pub enum Constraint {
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[non_exhaustive]
 pub enum PlaneMeans {
-    /// Only the ridge [`TvOptions::mean_ridge`] pulls each plane mean toward 0, at a rate
-    /// ≈ m/(m + ρ) per iteration; nothing fixes them exactly.
+    /// Only the ridge [`TvOptions::mean_ridge`] pulls the local means, and so each plane's
+    /// mean, toward 0, at a rate ≈ m/(m + ρ) per iteration; nothing fixes them exactly.
     Ridge,
     /// A background region of known Δn: x = `dn` on the lateral padding outside the measured
     /// field and on a rim `rim_um` wide inside its lateral edges, in every plane (a constraint
@@ -134,18 +134,30 @@ pub struct TvOptions {
     /// lands a bead's core on truth depends on the stack depth and the bead (BENCHMARKS "TV z
     /// weight"), so it is a knob, not a calibration.
     pub z_weight: f64,
-    /// Weight m of ½ m Σ_z N⊥ · mean_z(x)², a ridge on the plane means only (the q⊥ = 0
-    /// line of the spectrum, which a difference stack's OTF is zero on and TV does not see
-    /// either). Without it the sign constraint lifts every plane by its clipped noise and the
-    /// projected path of a bead grows with the number of empty planes; unlike `ridge` it
-    /// leaves every frequency the data see alone. Default 1e-3: it acts at a rate
-    /// ≈ m/(m + ρ) per iteration (9 % at ρ = 0.01). On the bench beads (20 it, plain ADMM) it takes
+    /// Weight m of ½ m ‖G_σ ∗ x‖², a ridge on the local lateral means of x: G_σ is a
+    /// normalised lateral Gaussian of σ = [`TvOptions::mean_ridge_um`], so the ridge acts
+    /// on the lowest lateral frequencies only (symbol m·exp(−4π²σ²|q⊥|²), m at q⊥ = 0, the
+    /// line a difference stack's OTF is zero on and TV does not see either). Without it the
+    /// sign constraint lifts every plane by its clipped noise and the projected path of a
+    /// bead grows with the number of empty planes; it leaves the frequencies the data see
+    /// well alone. Default 1e-3: it acts at a rate ≈ m/(m + ρ) per iteration (9 % at
+    /// ρ = 0.01). On the bench beads (20 it, plain ADMM, as a plane-mean ridge) it takes
     /// TV's projected-path error from +6.1 / +7.7 / +11.3 % to +0.7 / −0.5 / +3.0 % on 40
     /// planes, from +8.4 / +12.5 / +26.5 % to +3.4 / +3.8 / +10.6 % on 64, lowers the RMSE in
     /// all six cases and moves core Δn by ≤ 3.5 points; 1e-2 also pulls down the beads' own
-    /// plane means (6 µm core −25 %). It applies under every [`PlaneMeans`] rule; with
+    /// means (6 µm core −25 %). It applies under every [`PlaneMeans`] rule; with
     /// [`PlaneMeans::Ridge`] it is the only thing acting on the plane means.
     pub mean_ridge: f64,
+    /// σ (µm) of the lateral Gaussian window whose means [`TvOptions::mean_ridge`] pulls
+    /// toward 0; `f64::INFINITY`: the whole plane of the padded grid (½ m Σ_z N⊥ mean_z²).
+    /// A finite window makes the objective local: it does not depend on the field's size or
+    /// its lateral padding, so a tile of the field solves the field's objective (a plane
+    /// mean is a sum over the whole field, which no tile holds). Default 5 µm: the window's
+    /// area 4πσ² (314 µm²) is that of the padded plane of the bench scenes the weight was
+    /// set on (96² voxels of 0.12 µm, padded to 150²: 324 µm²), so there the two forms pull
+    /// alike (the window's symbol at the first non-zero frequency of that grid is 0.05). On
+    /// a wider field a plane-mean ridge weakens as 1 / the padded area; this one does not.
+    pub mean_ridge_um: f64,
     /// Over-relaxation α of the z- and u-updates (∇x and x replaced by α·(∇x, x) +
     /// (1 − α)·z of the previous iteration; Eckstein–Bertsekas), in (0, 2); 1 is plain ADMM.
     /// Default 1.5: on the six bench scenes (3 beads × 40 and 64 planes, λ 6e-6, 20 it) it
@@ -206,6 +218,7 @@ impl Default for TvOptions {
             ridge: 5e-5,
             z_weight: 1.0,
             mean_ridge: 1e-3,
+            mean_ridge_um: 5.0,
             relax: 1.5,
             plane_means: PlaneMeans::default(),
             window: None,
@@ -259,6 +272,13 @@ pub fn tv(
         if !(v.is_finite() && v >= 0.0) {
             return Err(ReconError::invalid(field, v, reason));
         }
+    }
+    if opts.mean_ridge_um.is_nan() || opts.mean_ridge_um <= 0.0 {
+        return Err(ReconError::invalid(
+            "mean_ridge_um",
+            opts.mean_ridge_um,
+            "must be > 0 µm (inf: the whole plane)",
+        ));
     }
     if let Some(sc) = opts.data_scale.filter(|v| !(v.is_finite() && *v > 0.0)) {
         return Err(ReconError::invalid(
@@ -366,6 +386,10 @@ fn admm(
             .collect()
     };
     let (lz, ly, lx) = (sym(pz, w[0]), sym(py, w[1]), sym(px, w[2]));
+    let (gy, gx) = (
+        mean_window(py, opts.voxel_um[1], opts.mean_ridge_um),
+        mean_window(px, opts.voxel_um[2], opts.mean_ridge_um),
+    );
     // State per voxel, 4 floats: the pre-shrink values v = (∇x + u₁ (3), x + u₂) of the last
     // step 3. z = (shrink(v₁..₃), Π(v₄)) and u = v − z follow from it, so z and u are
     // recomputed where needed instead of stored (16 instead of 32 bytes per voxel, the same
@@ -410,7 +434,7 @@ fn admm(
             for iy in 0..py {
                 for ix in 0..ph {
                     let i = iz * hplane + iy * ph + ix;
-                    let m = if iy == 0 && ix == 0 { mean_ridge } else { 0.0 };
+                    let m = mean_ridge * gy[iy] * gx[ix];
                     let den =
                         ss[i] as f64 / smax + ridge + m + rho1 * (lz[iz] + ly[iy] + lx[ix]) + rho2;
                     // zero mean per plane: the q⊥ = 0 line of x is 0 after every x-step
@@ -473,31 +497,35 @@ fn admm(
         // 2. data step, diagonal in Fourier space (one z plane of the half-spectrum per task)
         let bs = sp.b.as_slice().unwrap_or(&[]);
         fft::rfft3_into(r.view(), &mut spec);
-        let parts: Vec<f64> = std_slice(&mut spec)
+        let parts: Vec<[f64; 2]> = std_slice(&mut spec)
             .par_chunks_mut(hplane)
             .enumerate()
             .map(|(iz, sp_plane)| {
-                let mut acc = 0f64;
+                let mut acc = [0f64; 2];
                 let o = iz * hplane;
                 for (iy, rowv) in sp_plane.chunks_mut(ph).enumerate() {
-                    let mut rs = 0f32;
+                    let mut rs = [0f32; 2];
                     for (ix, v) in rowv.iter_mut().enumerate() {
                         let i = o + iy * ph + ix;
                         let b = bs[i] * inv_smax;
                         let xv = (b + *v) * inv_den[i];
                         *v = xv;
                         // ½‖Tx − d‖²/S_max in Fourier space: S|X|² − 2 Re(X b*) (+ ‖d‖², added
-                        // below); f32 per row, f64 across rows
-                        rs += half_weight(ix, px) as f32
-                            * (ss[i] * inv_smax * xv.norm_sqr()
-                                - 2.0 * (xv.re * b.re + xv.im * b.im));
+                        // below), and ‖G ∗ x‖² = Σ |Ĝ|²|X|²; f32 per row, f64 across rows
+                        let hw = half_weight(ix, px) as f32;
+                        let p2 = xv.norm_sqr();
+                        rs[0] += hw * (ss[i] * inv_smax * p2 - 2.0 * (xv.re * b.re + xv.im * b.im));
+                        rs[1] += hw * gy[iy] as f32 * gx[ix] as f32 * p2;
                     }
-                    acc += rs as f64;
+                    acc[0] += rs[0] as f64;
+                    acc[1] += rs[1] as f64;
                 }
                 acc
             })
             .collect();
-        let data_term = 0.5 * (parts.iter().sum::<f64>() + sp.energy / smax) / n as f64;
+        let sum2 = |a: usize| parts.iter().map(|p| p[a]).sum::<f64>();
+        let data_term = 0.5 * (sum2(0) + sp.energy / smax) / n as f64;
+        let mean_term = 0.5 * mean_ridge * sum2(1) / n as f64;
         std::mem::swap(&mut x, &mut r);
         fft::irfft3_into(&mut spec, &mut x);
         let xs: &[f32] = x.as_slice().unwrap_or(&[]);
@@ -505,13 +533,13 @@ fn admm(
         // 3. v = (∇x + u₁, x + u₂) with u from the previous v (the z-update and the dual
         //    update of scaled ADMM, z and u implied by v), TV(x), change
         let first = it == 0;
-        let parts: Vec<[f64; 5]> = state
+        let parts: Vec<[f64; 4]> = state
             .par_chunks_mut(4 * plane)
             .enumerate()
             .map(|(z, vp)| {
                 // f32 sums per row, f64 across rows (deterministic: fixed order)
-                let mut acc = [0f64; 5];
-                let mut row = [0f32; 5];
+                let mut acc = [0f64; 4];
+                let mut row = [0f32; 4];
                 for_grad_plane(xs, z, sh, wf, |j, g, last| {
                     let i = z * plane + j;
                     let v = &mut vp[4 * j..4 * j + 4];
@@ -544,26 +572,23 @@ fn admm(
                     row[1] += d * d;
                     row[2] += xp[i] * xp[i];
                     row[3] += xs[i] * xs[i];
-                    row[4] += xs[i];
                     if last {
-                        for a in 0..5 {
+                        for a in 0..4 {
                             acc[a] += row[a] as f64;
                         }
-                        row = [0.0; 5];
+                        row = [0.0; 4];
                     }
                 });
-                // the plane's share of Σ_z N⊥·mean_z² = Σ_z (plane sum)² / N⊥
-                acc[4] = acc[4] * acc[4] / plane as f64;
                 acc
             })
             .collect();
-        let mut tot = [0f64; 5];
+        let mut tot = [0f64; 4];
         for p in &parts {
-            for a in 0..5 {
+            for a in 0..4 {
                 tot[a] += p[a];
             }
         }
-        let obj = data_term + 0.5 * ridge * tot[3] + 0.5 * mean_ridge * tot[4] + lam * tot[0];
+        let obj = data_term + mean_term + 0.5 * ridge * tot[3] + lam * tot[0];
         let change = if tot[2] > 0.0 {
             (tot[1] / tot[2]).sqrt()
         } else {
@@ -656,6 +681,26 @@ fn lateral_background(data: [usize; 2], padded: [usize; 2], opts: &TvOptions) ->
         }
     }
     (m, dn as f32)
+}
+
+/// |Ĝ(q)|² of the mean ridge's lateral window on one axis of `n` padded voxels of `h` µm,
+/// in FFT order: exp(−4π²σ²q²) with σ = `sigma_um`, or for σ = ∞ (the plane mean) 1 at
+/// q = 0 and 0 elsewhere. The 2D window is the product of the two axes'.
+fn mean_window(n: usize, h: f64, sigma_um: f64) -> Vec<f64> {
+    (0..n)
+        .map(|k| {
+            if sigma_um.is_finite() {
+                let q = if k <= n / 2 {
+                    k as f64
+                } else {
+                    k as f64 - n as f64
+                } / (n as f64 * h);
+                (-4.0 * (std::f64::consts::PI * sigma_um * q).powi(2)).exp()
+            } else {
+                (k == 0) as u8 as f64
+            }
+        })
+        .collect()
 }
 
 #[inline]

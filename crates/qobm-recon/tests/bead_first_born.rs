@@ -249,6 +249,16 @@ fn tv_mean_ridge_removes_the_clipped_noise_from_the_plane_means() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("mean_ridge"), "{e}");
+    for w in [0.0, -1.0, f64::NAN] {
+        let bad = TvOptions {
+            mean_ridge_um: w,
+            ..Default::default()
+        };
+        let e = tv(&p, &views, &bad, &Job::silent())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("mean_ridge_um"), "{w}: {e}");
+    }
 }
 
 /// Over-relaxation speeds ADMM up: after the same number of iterations the objective is

@@ -248,11 +248,17 @@ fn multislice_acquisition(name: &str, grid: Grid, n: usize, seed: u64) -> PathBu
 /// Tiled Tikhonov (cores `core`, the default overlap rule) against the default untiled
 /// pipeline at its GCV α, over the volume less one overlap.
 fn tiled_vs_untiled(dir: &Path, core: usize, what: &str) -> f64 {
+    tiled_vs_untiled_by(dir, Method::Tikhonov, core, what).0
+}
+
+/// [`tiled_vs_untiled`] for `method`; also returns the seam ratios (untiled, tiled) across
+/// the core borders, over the volume less one overlap.
+fn tiled_vs_untiled_by(dir: &Path, method: Method, core: usize, what: &str) -> (f64, f64, f64) {
     let job = Job::silent();
-    let untiled = reconstruct(dir, &base_opts(Method::Tikhonov, Alpha::Gcv), &job).unwrap();
+    let untiled = reconstruct(dir, &base_opts(method, Alpha::Gcv), &job).unwrap();
     let o = ReconOptions {
         tiling: Some(forced(core)),
-        ..base_opts(Method::Tikhonov, Alpha::Fixed(untiled.alpha.0))
+        ..base_opts(method, Alpha::Fixed(untiled.alpha.0))
     };
     let acq = Acquisition::read(dir).unwrap();
     let t = Tiled::prepare(&acq, &o, &forced(core), None, &job)
@@ -261,13 +267,23 @@ fn tiled_vs_untiled(dir: &Path, core: usize, what: &str) -> f64 {
     let tiled = reconstruct(dir, &o, &job).unwrap();
     let ov = t.plan().layout.overlap()[0];
     let err = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
+    let ny = tiled.dn.view().dim().1;
+    let borders: Vec<usize> = (1..ny.div_ceil(core)).map(|i| i * core).collect();
+    let seams = (
+        seam_ratio(untiled.dn.view(), &borders, ov),
+        seam_ratio(tiled.dn.view(), &borders, ov),
+    );
     eprintln!(
-        "{what}, cores {core}, tiles {}, tile {:?}, overlap {ov}: rel L2 tiled vs untiled {err:.2e}",
+        "{what} ({method:?}), cores {core}, tiles {}, tile {:?}, overlap {ov} (radii: tail, energy {:?}; TV's own {:?}): rel L2 tiled vs untiled {err:.2e}; seam ratio untiled {:.4}, tiled {:.4}",
         t.plan().layout.count(),
-        t.plan().layout.tile_shape()
+        t.plan().layout.tile_shape(),
+        t.overlap_radii(),
+        t.tv_tail_radius(),
+        seams.0,
+        seams.1
     );
     assert!(t.plan().layout.count() >= 4);
-    err
+    (err, seams.0, seams.1)
 }
 
 /// Multi-slice data (qobm-sim, an independent forward model): the source comes from
@@ -322,40 +338,38 @@ fn alpha_on_the_central_region_agrees_with_alpha_on_the_whole_field() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// TV is bounded at 5e-3, not the tolerance: its overlap comes from the Tikhonov estimator
-/// at the warm-start α, but TV-ADMM is nonlinear, so no kernel reach bounds a tile's
-/// truncation. Tiles and the untiled solve run the same iterations (tol = 0), ρ and data
-/// scale (the probe's max Σ|T|², which is the field's here), and each tile pins only the
-/// voxels outside the field to the background ([`qobm_recon::tile::FieldWindow`]). What is
-/// left is TV's own dependence on the padded grid (two untiled TV solves that differ only
-/// in their lateral padding differ by about as much) and the ADMM transient spreading the
-/// warm start's difference.
+/// stack2d is bounded at 1e-2, not the tolerance: its overlap comes from a one-plane
+/// Tikhonov plan of its 2D OTFs on the middle plane, which does not weigh the other planes'
+/// data.
 #[test]
-fn tiled_tv_and_stack2d_match_untiled() {
+fn tiled_stack2d_matches_untiled() {
     let grid = Grid::new([16, 384, 384], VOXEL).unwrap();
     let truth = bead_field(&grid, 90, 11);
-    let dir = write_acquisition(&tmp("tv"), &truth);
-    let job = Job::silent();
-    for method in [Method::Stack2d, Method::Tv] {
-        let untiled = reconstruct(&dir, &base_opts(method, Alpha::Gcv), &job).unwrap();
-        let mut o = base_opts(method, Alpha::Fixed(untiled.alpha.0));
-        o.tiling = Some(forced(128));
-        let tiled = reconstruct(&dir, &o, &job).unwrap();
-        let acq = Acquisition::read(&dir).unwrap();
-        let t = Tiled::prepare(&acq, &o, &forced(128), None, &job)
-            .unwrap()
-            .unwrap();
-        let ov = t.plan().layout.overlap()[0].min(150);
-        let err = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
-        let seam_u = seam_ratio(untiled.dn.view(), &[128, 256], ov);
-        let seam_t = seam_ratio(tiled.dn.view(), &[128, 256], ov);
-        eprintln!("{method:?} 16x384x384, cores 128, overlap {}: rel L2 {err:.2e}; seam ratio untiled {seam_u:.4} tiled {seam_t:.4}", t.plan().layout.overlap()[0]);
-        let bound = if method == Method::Tv { 5e-3 } else { 1e-2 };
-        assert!(err <= bound, "{method:?}: {err}");
-        assert!(seam_t <= 1.1 * seam_u, "{method:?}: {seam_t} vs {seam_u}");
-    }
+    let dir = write_acquisition(&tmp("s2d"), &truth);
+    let (err, seam_u, seam_t) = tiled_vs_untiled_by(&dir, Method::Stack2d, 128, "16x384x384");
+    assert!(err <= 1e-2, "{err}");
+    assert!(seam_t <= 1.1 * seam_u, "{seam_t} vs {seam_u}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// TV tiled within the tolerance of the untiled TV solve. Tiles and the untiled solve run
+/// the same iterations (tol = 0), ρ and data scale (the probe's max Σ|T|², the field's
+/// here); each tile pins only the voxels outside the field to the background
+/// ([`qobm_recon::tile::FieldWindow`]), and the mean ridge acts on local means
+/// ([`TvOptions::mean_ridge_um`]), so every tile solves the field's objective. The overlap
+/// is the larger of the warm start's tail radius and TV's own truncation measured on the
+/// probe ([`qobm_recon::tile::tv_tail_radius_px`]).
+#[test]
+fn tiled_tv_matches_untiled() {
+    let grid = Grid::new([16, 768, 768], VOXEL).unwrap();
+    let truth = bead_field(&grid, 360, 11);
+    let dir = write_acquisition(&tmp("tv"), &truth);
+    let (err, seam_u, seam_t) = tiled_vs_untiled_by(&dir, Method::Tv, 256, "first-Born 16x768x768");
+    assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
+    assert!(seam_t <= 1.05 * seam_u, "{seam_t} vs {seam_u}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn a_request_that_needs_no_tiling_leaves_the_untiled_output_bitwise_the_same() {
     let grid = Grid::new([8, 256, 256], VOXEL).unwrap();
@@ -404,4 +418,25 @@ fn issue_size_tiled_tikhonov_matches_untiled() {
         );
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The issue's example size for TV: first-Born data of the bead field above and
+/// multi-slice data (qobm-sim) of another, tiled with 512² cores against the default untiled
+/// TV solve. Heavy for the suite, so run on demand; BENCHMARKS records its figures.
+#[test]
+#[ignore = "the issue's own example size for TV takes tens of minutes, past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled issue_size_tv -- --ignored --nocapture"]
+fn issue_size_tv_tiled_matches_untiled() {
+    let grid = Grid::new([64, 1024, 1024], VOXEL).unwrap();
+    let truth = bead_field(&grid, 1500, 31337);
+    let fb = write_acquisition(&tmp("issue-size-tv"), &truth);
+    let ms = multislice_acquisition("issue-size-tv-ms", grid, 1500, 2718);
+    for (dir, what) in [
+        (&fb, "first-Born 64x1024x1024"),
+        (&ms, "multi-slice 64x1024x1024"),
+    ] {
+        let (err, seam_u, seam_t) = tiled_vs_untiled_by(dir, Method::Tv, 512, what);
+        assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{what}: {err}");
+        assert!(seam_t <= 1.05 * seam_u, "{what}: {seam_t} vs {seam_u}");
+        let _ = std::fs::remove_dir_all(dir);
+    }
 }

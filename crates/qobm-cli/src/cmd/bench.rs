@@ -134,11 +134,16 @@ pub(super) fn tv_label(o: &TvOptions, default: bool) -> String {
         _ => "planes: zero mean".to_string(),
     };
     format!(
-        "tv {} it (λ {:.0e}, ridge {:.0e}, mean ridge {:.0e}, relax {}, warm GCV, {pm}{}){}",
+        "tv {} it (λ {:.0e}, ridge {:.0e}, mean ridge {:.0e} {}, relax {}, warm GCV, {pm}{}){}",
         o.max_iter,
         o.lambda,
         o.ridge,
         o.mean_ridge,
+        if o.mean_ridge_um.is_finite() {
+            format!("over σ {} µm", o.mean_ridge_um)
+        } else {
+            "over planes".to_string()
+        },
         o.relax,
         if o.z_weight == d.z_weight {
             String::new()
@@ -424,17 +429,20 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
             dn: 0.0,
         };
         let variants = [(PlaneMeans::Ridge, 1e-3), (bg, 1e-3), (bg, 0.0)];
+        let w = d.mean_ridge_um;
         let tv_runs = [10, d.max_iter, 30, 60, 150]
-            .map(|it| (it, d.z_weight, d.plane_means, d.mean_ridge))
+            .map(|it| (it, d.z_weight, d.plane_means, d.mean_ridge, w))
             .into_iter()
-            .chain([0.5, 0.25].map(|w| (d.max_iter, w, d.plane_means, d.mean_ridge)))
+            .chain([0.5, 0.25].map(|z| (d.max_iter, z, d.plane_means, d.mean_ridge, w)))
             .chain(
                 variants
                     .into_iter()
                     .filter(|&(p, m)| (p, m) != (d.plane_means, d.mean_ridge))
-                    .map(|(p, m)| (d.max_iter, d.z_weight, p, m)),
-            );
-        for (it, z_weight, plane_means, mean_ridge) in tv_runs {
+                    .map(|(p, m)| (d.max_iter, d.z_weight, p, m, w)),
+            )
+            // the mean ridge on whole planes instead of local means
+            .chain([(d.max_iter, d.z_weight, d.plane_means, d.mean_ridge, f64::INFINITY)]);
+        for (it, z_weight, plane_means, mean_ridge, mean_ridge_um) in tv_runs {
             let o = TvOptions {
                 voxel_um: v,
                 max_iter: it,
@@ -442,12 +450,14 @@ fn bench_recon(out_dir: &std::path::Path, planes: usize, job: &Job) -> anyhow::R
                 z_weight,
                 plane_means,
                 mean_ridge,
+                mean_ridge_um,
                 ..Default::default()
             };
             let default = it == d.max_iter
                 && z_weight == d.z_weight
                 && plane_means == d.plane_means
-                && mean_ridge == d.mean_ridge;
+                && mean_ridge == d.mean_ridge
+                && mean_ridge_um == d.mean_ridge_um;
             let t = Instant::now();
             let r = tv(plan, &views, &o, &job)?;
             let mut s = t.elapsed().as_secs_f64();

@@ -31,8 +31,9 @@ struct Rec {
 }
 
 /// The reconstructions compared on every held-out scene: stack2d (GCV and the seed's α),
-/// Tikhonov (GCV), TV with its defaults, with the previous plane-mean rule (ridge) and with
-/// no plane-mean rule at all (positivity alone).
+/// Tikhonov (GCV), TV with its defaults, with its mean ridge on whole planes instead of
+/// local means, with the previous plane-mean rule (ridge) and with no plane-mean rule at
+/// all (positivity alone).
 fn reconstruct(rig: &Rig, d: &[Array3<f32>; 2], all: bool, job: &Job) -> anyhow::Result<Vec<Rec>> {
     let views: [ArrayView3<f32>; 2] = [d[0].view(), d[1].view()];
     let mut out = Vec::new();
@@ -65,23 +66,33 @@ fn reconstruct(rig: &Rig, d: &[Array3<f32>; 2], all: bool, job: &Job) -> anyhow:
         rim_um: 0.0,
         dn: 0.0,
     };
-    let variants: &[(PlaneMeans, f64)] = if all {
-        &[(bg, 1e-3), (PlaneMeans::Ridge, 1e-3), (PlaneMeans::Ridge, 0.0)]
+    // and the default's mean ridge on whole planes instead of local means
+    let (w, planes) = (d0.mean_ridge_um, f64::INFINITY);
+    let variants: &[(PlaneMeans, f64, f64)] = if all {
+        &[
+            (bg, 1e-3, w),
+            (PlaneMeans::Ridge, 1e-3, w),
+            (PlaneMeans::Ridge, 0.0, w),
+            (bg, 1e-3, planes),
+        ]
     } else {
-        &[(bg, 1e-3)]
+        &[(bg, 1e-3, w), (bg, 1e-3, planes)]
     };
-    for &(plane_means, mean_ridge) in variants {
+    for &(plane_means, mean_ridge, mean_ridge_um) in variants {
         tvs.push((
             TvOptions {
                 plane_means,
                 mean_ridge,
+                mean_ridge_um,
                 ..d0.clone()
             },
             false,
         ));
     }
     for (o, default) in tvs {
-        if (o.plane_means, o.mean_ridge) == (d0.plane_means, d0.mean_ridge) && !default {
+        let same = (o.plane_means, o.mean_ridge, o.mean_ridge_um)
+            == (d0.plane_means, d0.mean_ridge, d0.mean_ridge_um);
+        if same && !default {
             continue;
         }
         let t = Instant::now();

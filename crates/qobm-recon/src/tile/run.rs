@@ -91,6 +91,8 @@ pub struct Tiled<'a> {
     alpha: (f64, f64),
     otf_seconds: f64,
     radii: (f64, f64),
+    /// TV's own truncation radius and its error estimate, measured on the probe.
+    tv_tail: Option<(f64, f64)>,
     /// Each pair's manifest, estimated (on the probe region) and used azimuth.
     azimuths: Vec<PairAzimuth>,
     /// Warnings of the azimuth estimates.
@@ -326,6 +328,7 @@ impl<'a> Tiled<'a> {
             alpha: (0.0, 0.0),
             otf_seconds: 0.0,
             radii: (0.0, 0.0),
+            tv_tail: None,
             azimuths: manifest_azimuths(acq)?,
             az_warnings: Vec::new(),
             folded: false,
@@ -477,7 +480,11 @@ impl<'a> Tiled<'a> {
     fn probe_shape(&self, req: &TileRequest) -> Result<[usize; 3]> {
         let [nz, ny, nx] = self.field.shape();
         let v = self.field.voxel_um();
-        let m = super::MemoryModel::of(Method::Tikhonov);
+        // TV's probe solves TV itself to measure its truncation
+        let m = super::MemoryModel::of(match self.opts.method {
+            Method::Tv => Method::Tv,
+            _ => Method::Tikhonov,
+        });
         let mut side = req.probe_max.max(super::CORE_ALIGN);
         let fits = |side: usize| -> Result<bool> {
             let p = [nz, ny.min(side), nx.min(side)];
@@ -645,6 +652,13 @@ impl<'a> Tiled<'a> {
     /// ([`super::kernel_radius_px`], for comparison); zeros when the overlap was forced.
     pub fn overlap_radii(&self) -> (f64, f64) {
         self.radii
+    }
+
+    /// For TV with an overlap not forced: the radius (voxels) from which TV's own truncation
+    /// measured on the probe stays within the tolerance ([`super::tv_tail_radius_px`]), and
+    /// its estimate there. The overlap is the larger of this and the warm start's tail radius.
+    pub fn tv_tail_radius(&self) -> Option<(f64, f64)> {
+        self.tv_tail
     }
 
     /// The field's grid.
@@ -922,6 +936,25 @@ impl<'a> Tiled<'a> {
     }
 
     /// The largest overlap the budget allows this field's tiling ([`super::max_overlap`]).
+    /// The TV options of a solve whose data voxel `[0, 0]` is field voxel `origin` (the
+    /// background rule pins only voxels outside the field), warm-started at `alpha`, with
+    /// the data scale S (the probe's max Σ|T|², the untiled solve's when the probe covers
+    /// the field): every tile solves the field's objective.
+    fn tv_options(&self, origin: [i64; 2], alpha: Alpha, data_scale: Option<f64>) -> TvOptions {
+        let [_, ny, nx] = self.field.shape();
+        TvOptions {
+            voxel_um: self.field.voxel_um(),
+            warm_alpha: alpha,
+            constraint: Constraint::NonNegative,
+            window: Some(super::FieldWindow {
+                origin,
+                field: [ny, nx],
+            }),
+            data_scale,
+            ..self.opts.tv.clone()
+        }
+    }
+
     fn overlap_cap(&self, req: &TileRequest) -> usize {
         let shape = self.field.shape();
         super::max_overlap([shape[1], shape[2]], req.core.is_some(), |o| {
@@ -981,6 +1014,36 @@ impl<'a> Tiled<'a> {
                     )?),
                 };
                 stage_done("probe tail radius", t);
+                let tail = match tail {
+                    Some((r, bound)) if self.opts.method == Method::Tv => {
+                        // TV is nonlinear: its own truncation, measured on the probe with
+                        // the tiles' options, where it reaches farther than the warm start's
+                        let t = Instant::now();
+                        let to = self.tv_options(
+                            [y0 as i64, x0 as i64],
+                            Alpha::Fixed(c.alpha),
+                            Some(plan.s_max()),
+                        );
+                        let (rt, et) = super::tv_tail_radius_px(
+                            &plan,
+                            &views,
+                            &to,
+                            req.tolerance,
+                            self.overlap_cap(req),
+                            job,
+                        )?;
+                        stage_done("probe tv tail radius", t);
+                        self.tv_tail = Some((rt, et));
+                        tracing::info!(
+                            tikhonov_tail_radius_px = r,
+                            tv_tail_radius_px = rt,
+                            tv_tail_error_estimate = et,
+                            "tiling: TV's truncation measured on the probe (two TV solves)"
+                        );
+                        Some(if rt > r { (rt, et) } else { (r, bound) })
+                    }
+                    t => t,
+                };
                 (plan, (c.alpha, c.alpha_rel), tail)
             }
             Solver::Banded(_) => return Err(not_tiled()),
@@ -1080,24 +1143,9 @@ impl<'a> Tiled<'a> {
                 Ok((x, (c.alpha, c.alpha_rel), 0))
             }
             Solver::Plan(plan) => {
-                // The tile's place in the field (the background rule pins only voxels
-                // outside it) and the probe's data scale S = α / α_rel (its max Σ|T|², the
-                // untiled solve's when the probe covers the field): every tile solves the
-                // field's objective.
-                let [_, ny, nx] = self.field.shape();
-                let window = Some(super::FieldWindow {
-                    origin: self.plan.layout.tile(index).tile_origin,
-                    field: [ny, nx],
-                });
+                let window = self.plan.layout.tile(index).tile_origin;
                 let data_scale = (self.alpha.1 > 0.0).then(|| self.alpha.0 / self.alpha.1);
-                let to = TvOptions {
-                    voxel_um: self.field.voxel_um(),
-                    warm_alpha: alpha,
-                    constraint: Constraint::NonNegative,
-                    window,
-                    data_scale,
-                    ..self.opts.tv.clone()
-                };
+                let to = self.tv_options(window, alpha, data_scale);
                 let r = tv(plan, &views, &to, &quiet)?;
                 Ok((
                     r.x,
@@ -1768,7 +1816,10 @@ pub fn reconstruct_to_dir(
             "tile_shape_zyx": l.tile_shape(), "core_yx": l.core(), "overlap_yx": l.overlap(),
             "tiles": l.count(), "tiles_written": r.tiles_written, "tiles_resumed": r.tiles_skipped,
             "whole_field_band_limited": t.is_banded(), "tile_otfs_folded": t.tile_otfs_folded(),
-            "kernel_radius_px": t.plan().kernel_radius_px, "expected_peak_bytes": t.plan().tile_bytes,
+            "kernel_radius_px": t.plan().kernel_radius_px,
+            "tv_tail_radius_px": t.tv_tail_radius().map(|r| r.0),
+            "tv_tail_error_estimate": t.tv_tail_radius().map(|r| r.1),
+            "expected_peak_bytes": t.plan().tile_bytes,
             "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.plan().budget,
             "preview_downsampling": stats.factor(),
         }),

@@ -297,9 +297,14 @@ fn solver_option_specs(spec: PrimitiveSpec, method_doc: &'static str) -> Primiti
                 .min(0.0),
         )
         .option(
-            OptionSpec::new("tv_mean_ridge", OptType::Float, "TV ridge weight on the plane means (which difference data cannot see)")
+            OptionSpec::new("tv_mean_ridge", OptType::Float, "TV ridge weight on the local lateral means (which difference data barely see)")
                 .default(d.mean_ridge)
                 .min(0.0),
+        )
+        .option(
+            OptionSpec::new("tv_mean_ridge_um", OptType::Float, "σ (µm) of the Gaussian window of tv_mean_ridge's local means (far wider than the field: whole planes)")
+                .default(d.mean_ridge_um)
+                .gt(0.0),
         )
         .option(
             OptionSpec::new("tv_relax", OptType::Float, "TV ADMM over-relaxation (1 = plain ADMM)")
@@ -432,6 +437,7 @@ fn tv_options(o: &Opts) -> Result<TvOptions, OptionError> {
         ridge: o.f64("tv_ridge")?,
         z_weight: o.f64("tv_z_weight")?,
         mean_ridge: o.f64("tv_mean_ridge")?,
+        mean_ridge_um: o.f64("tv_mean_ridge_um")?,
         relax: o.f64("tv_relax")?,
         ..Default::default()
     })
