@@ -574,87 +574,6 @@ pub fn kernel_tail_radius_px(
     Ok((hi as f64, at_hi))
 }
 
-/// The overlap (voxels) after which a TV tile's core is within `tol` (relative) of the
-/// untiled TV solve, measured on `data` (a region of the field `plan` solves, with `opts`
-/// as the tiles use them); and the estimate there.
-///
-/// TV-ADMM is nonlinear, so no kernel bounds its reach: this solves TV twice on `data`'s
-/// grid — once on all of it, once with the data zeroed outside a central window W (half
-/// the region's side), which is what a tile sees at its edges — and takes the error
-/// profile by distance from W's edge inside W. ε(R) is the RMS difference of the voxels at
-/// distances R … R + 8 against the RMS of the full solve over W: the relative error of a
-/// core all of whose voxels were that close to its edge. The radius returned is the
-/// smallest R from which ε stays ≤ `tol`, searched up to a quarter of the region's smaller
-/// side and `max_px`; when ε is above `tol` there, that radius and its ε are returned (the
-/// caller warns). The data the window leaves out reach at most a quarter side past its edge,
-/// so the estimate counts no data farther than that.
-///
-/// Costs two TV solves of `data`.
-pub fn tv_tail_radius_px(
-    plan: &TikhonovPlan,
-    data: &[ndarray::ArrayView3<f32>],
-    opts: &crate::tv::TvOptions,
-    tol: f64,
-    max_px: usize,
-    job: &qobm_core::progress::Job,
-) -> Result<(f64, f64)> {
-    let [_, ny, nx] = plan.data_shape();
-    let (my, mx) = (ny / 4, nx / 4);
-    let full = crate::tv::tv(plan, data, opts, job)?.x;
-    let masked: Vec<Array3<f32>> = data
-        .iter()
-        .map(|d| {
-            let mut m = Array3::<f32>::zeros(d.raw_dim());
-            let r = ndarray::s![.., my..ny - my, mx..nx - mx];
-            m.slice_mut(r).assign(&d.slice(r));
-            m
-        })
-        .collect();
-    let views: Vec<_> = masked.iter().map(|a| a.view()).collect();
-    let win = crate::tv::tv(plan, &views, opts, job)?.x;
-    drop(masked);
-    // squared difference and voxel count by distance from W's edge; the full solve's
-    // energy over W
-    let depth = (ny - 2 * my).min(nx - 2 * mx).div_ceil(2);
-    let (mut e2, mut cnt) = (vec![0f64; depth], vec![0u64; depth]);
-    let (mut x2, mut nw) = (0f64, 0u64);
-    for ((z, y, x), &f) in full.indexed_iter() {
-        if !(my..ny - my).contains(&y) || !(mx..nx - mx).contains(&x) {
-            continue;
-        }
-        let d = (y - my)
-            .min(ny - my - 1 - y)
-            .min(x - mx)
-            .min(nx - mx - 1 - x);
-        let diff = (win[[z, y, x]] - f) as f64;
-        e2[d] += diff * diff;
-        cnt[d] += 1;
-        x2 += (f as f64).powi(2);
-        nw += 1;
-    }
-    if x2 == 0.0 {
-        return Ok((0.0, 0.0));
-    }
-    let rms_x = (x2 / nw as f64).sqrt();
-    const BAND: usize = 8;
-    let eps = |r: usize| -> f64 {
-        let hi = (r + BAND).min(depth);
-        let (s, c) = (r..hi).fold((0f64, 0u64), |a, d| (a.0 + e2[d], a.1 + cnt[d]));
-        if c == 0 {
-            0.0
-        } else {
-            (s / c as f64).sqrt() / rms_x
-        }
-    };
-    let top = (ny.min(nx) / 4).min(max_px).min(depth.saturating_sub(BAND));
-    // smallest R from which every band up to the top stays within tol
-    let mut r = top;
-    while r > 0 && eps(r - 1) <= tol {
-        r -= 1;
-    }
-    Ok((r as f64, eps(r)))
-}
-
 /// What [`plan_tiling`] decided.
 #[derive(Debug, Clone)]
 pub struct TilingPlan {
@@ -673,7 +592,7 @@ pub struct TilingPlan {
 /// Chooses the tiling of a `field` solve: untiled when its predicted peak fits `budget`
 /// and no `force_core` is given; otherwise the largest square core (a multiple of
 /// [`CORE_ALIGN`]) whose tile fits, or `force_core`, with `overlap` voxels on each side
-/// (from [`kernel_tail_radius_px`]; each Tikhonov tile padded by [`tile_pad_xy`]). Errors when even
+/// (from [`kernel_tail_radius_px`]; each Tikhonov or TV tile padded by [`tile_pad_xy`]). Errors when even
 /// a [`CORE_ALIGN`] core does not fit the budget, when a forced core is not a multiple of
 /// it, or when a forced core's tile does not fit the budget.
 #[allow(clippy::too_many_arguments)]
@@ -694,7 +613,7 @@ pub fn plan_tiling(
     let tile_bytes = |l: &TileLayout| -> Result<u64> {
         let t = l.tile_shape();
         let auto = solve_shape(t, voxel_um, optics, pad_z)?;
-        if method != Method::Tikhonov {
+        if method == Method::Stack2d {
             return Ok(model.bytes(t, auto));
         }
         let p = tile_pad_xy(

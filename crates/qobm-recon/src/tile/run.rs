@@ -91,8 +91,6 @@ pub struct Tiled<'a> {
     alpha: (f64, f64),
     otf_seconds: f64,
     radii: (f64, f64),
-    /// TV's own truncation radius and its error estimate, measured on the probe.
-    tv_tail: Option<(f64, f64)>,
     /// Each pair's manifest, estimated (on the probe region) and used azimuth.
     azimuths: Vec<PairAzimuth>,
     /// Warnings of the azimuth estimates.
@@ -328,7 +326,6 @@ impl<'a> Tiled<'a> {
             alpha: (0.0, 0.0),
             otf_seconds: 0.0,
             radii: (0.0, 0.0),
-            tv_tail: None,
             azimuths: manifest_azimuths(acq)?,
             az_warnings: Vec::new(),
             folded: false,
@@ -371,21 +368,20 @@ impl<'a> Tiled<'a> {
         );
         let tg = Grid::new(l.tile_shape(), acq.voxel_um)?;
         let t = Instant::now();
-        // Tikhonov is linear: padding by the overlap removes the tile's own wrap-around.
-        // TV solves on the padded grid too (the zeros join its gradient penalty), so it keeps
-        // the untiled solve's PSF padding, as tiles matched it better so (also against an
-        // untiled solve on the padded-by-overlap tiles' lattice).
-        let pad = (opts.method == Method::Tikhonov).then_some(pad_xy);
+        // Padding by the overlap keeps a tile's own wrap-around (its far edge's data, through
+        // the periodic grid) at least two overlaps from its core; stack2d keeps its 2D plan's.
+        let solve3d = matches!(opts.method, Method::Tikhonov | Method::Tv);
+        let pad = solve3d.then_some(pad_xy);
         let fold_bytes = fold_transient_bytes(&me.field, &acq.optics, opts);
-        let fold = opts.method == Method::Tikhonov
+        let fold = solve3d
             && fold_bytes as f64 <= FOLD_SHARE * plan.tile_bytes as f64
             && plan.tile_bytes + fold_bytes <= req.budget;
-        if opts.method == Method::Tikhonov {
+        if solve3d {
             tracing::info!(
                 fold,
                 fold_transient_bytes = fold_bytes,
                 tile_bytes = plan.tile_bytes,
-                "tiled Tikhonov: tile OTFs folded from the field's (one PSF with the untiled solve) when that transient is within {:.0} % of a tile's peak and the budget, else on the tile's own lattice",
+                "tiled solve: tile OTFs folded from the field's (one PSF with the untiled solve) when that transient is within {:.0} % of a tile's peak and the budget, else on the tile's own lattice",
                 100.0 * FOLD_SHARE
             );
         }
@@ -480,11 +476,7 @@ impl<'a> Tiled<'a> {
     fn probe_shape(&self, req: &TileRequest) -> Result<[usize; 3]> {
         let [nz, ny, nx] = self.field.shape();
         let v = self.field.voxel_um();
-        // TV's probe solves TV itself to measure its truncation
-        let m = super::MemoryModel::of(match self.opts.method {
-            Method::Tv => Method::Tv,
-            _ => Method::Tikhonov,
-        });
+        let m = super::MemoryModel::of(Method::Tikhonov);
         let mut side = req.probe_max.max(super::CORE_ALIGN);
         let fits = |side: usize| -> Result<bool> {
             let p = [nz, ny.min(side), nx.min(side)];
@@ -652,13 +644,6 @@ impl<'a> Tiled<'a> {
     /// ([`super::kernel_radius_px`], for comparison); zeros when the overlap was forced.
     pub fn overlap_radii(&self) -> (f64, f64) {
         self.radii
-    }
-
-    /// For TV with an overlap not forced: the radius (voxels) from which TV's own truncation
-    /// measured on the probe stays within the tolerance ([`super::tv_tail_radius_px`]), and
-    /// its estimate there. The overlap is the larger of this and the warm start's tail radius.
-    pub fn tv_tail_radius(&self) -> Option<(f64, f64)> {
-        self.tv_tail
     }
 
     /// The field's grid.
@@ -1014,36 +999,6 @@ impl<'a> Tiled<'a> {
                     )?),
                 };
                 stage_done("probe tail radius", t);
-                let tail = match tail {
-                    Some((r, bound)) if self.opts.method == Method::Tv => {
-                        // TV is nonlinear: its own truncation, measured on the probe with
-                        // the tiles' options, where it reaches farther than the warm start's
-                        let t = Instant::now();
-                        let to = self.tv_options(
-                            [y0 as i64, x0 as i64],
-                            Alpha::Fixed(c.alpha),
-                            Some(plan.s_max()),
-                        );
-                        let (rt, et) = super::tv_tail_radius_px(
-                            &plan,
-                            &views,
-                            &to,
-                            req.tolerance,
-                            self.overlap_cap(req),
-                            job,
-                        )?;
-                        stage_done("probe tv tail radius", t);
-                        self.tv_tail = Some((rt, et));
-                        tracing::info!(
-                            tikhonov_tail_radius_px = r,
-                            tv_tail_radius_px = rt,
-                            tv_tail_error_estimate = et,
-                            "tiling: TV's truncation measured on the probe (two TV solves)"
-                        );
-                        Some(if rt > r { (rt, et) } else { (r, bound) })
-                    }
-                    t => t,
-                };
                 (plan, (c.alpha, c.alpha_rel), tail)
             }
             Solver::Banded(_) => return Err(not_tiled()),
@@ -1817,8 +1772,6 @@ pub fn reconstruct_to_dir(
             "tiles": l.count(), "tiles_written": r.tiles_written, "tiles_resumed": r.tiles_skipped,
             "whole_field_band_limited": t.is_banded(), "tile_otfs_folded": t.tile_otfs_folded(),
             "kernel_radius_px": t.plan().kernel_radius_px,
-            "tv_tail_radius_px": t.tv_tail_radius().map(|r| r.0),
-            "tv_tail_error_estimate": t.tv_tail_radius().map(|r| r.1),
             "expected_peak_bytes": t.plan().tile_bytes,
             "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.plan().budget,
             "preview_downsampling": stats.factor(),
