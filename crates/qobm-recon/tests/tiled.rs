@@ -290,15 +290,23 @@ fn tiled_vs_untiled_at(
         seam_ratio(tiled.dn.view(), &borders, ov),
     );
     eprintln!(
-        "{what} ({method:?}), cores {core}, tiles {}, tile {:?}, overlap {} (radii: tail, energy {:?}), border {ov}: rel L2 tiled vs untiled {err:.2e}; seam ratio untiled {:.4}, tiled {:.4}",
+        "{what} ({method:?}), cores {core}, tiles {}, tile {:?}, overlap {} (radii: tail, energy {:?}; TV check {:?}), border {ov}: rel L2 tiled vs untiled {err:.2e}; seam ratio untiled {:.4}, tiled {:.4}",
         t.plan().layout.count(),
         t.plan().layout.tile_shape(),
         t.plan().layout.overlap()[0],
         t.overlap_radii(),
+        t.tv_overlap_check(),
         seams.0,
         seams.1
     );
     assert!(t.plan().layout.count() >= 4);
+    // TV's check of one tile against an untiled solve of the region around it (overlap from
+    // the rule) says whether the tolerance holds, as the whole-volume comparison does
+    if method == Method::Tv && req.overlap.is_none() {
+        let c = t.tv_overlap_check().expect("TV overlap check");
+        let tol = qobm_recon::tile::DEFAULT_TOLERANCE;
+        assert_eq!(c > tol, err > tol, "{what}: check {c:.2e}, tiled vs untiled {err:.2e}");
+    }
     (err, seams.0, seams.1, t.plan().layout.overlap()[0])
 }
 

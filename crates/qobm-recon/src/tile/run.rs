@@ -97,6 +97,19 @@ pub struct Tiled<'a> {
     az_warnings: Vec<String>,
     /// Whether the tiles' OTFs are the field's folded onto the tile grid.
     folded: bool,
+    /// TV's overlap check: a tile's relative L2 difference from an untiled solve over its core.
+    tv_check: Option<f64>,
+}
+
+/// An untiled TV solve of the region around one tile's core, the reference that tile is
+/// checked against ([`Tiled::prepare`]).
+struct TvReference {
+    /// Field voxel `[y, x]` of the region's voxel `[0, 0]`.
+    origin: [usize; 2],
+    /// The core (origin, shape; field voxels) of the tile checked.
+    core: ([usize; 2], [usize; 2]),
+    /// The region's TV solution (`[nz, ry, rx]`).
+    x: Array3<f32>,
 }
 
 impl std::fmt::Debug for Tiled<'_> {
@@ -329,6 +342,7 @@ impl<'a> Tiled<'a> {
             azimuths: manifest_azimuths(acq)?,
             az_warnings: Vec::new(),
             folded: false,
+            tv_check: None,
         };
         let mut sources = SourceMemo::new();
         if let Some(plan) = banded {
@@ -342,6 +356,14 @@ impl<'a> Tiled<'a> {
         if !plan.layout.is_tiled() {
             return Ok(None);
         }
+        // TV with the overlap from the rule: one tile is checked against an untiled TV solve
+        // of the region around it (before the tile solver exists, so the two solves' peaks
+        // do not add)
+        let reference = if opts.method == Method::Tv && req.overlap.is_none() {
+            me.tv_reference(&plan, req, alpha, &mut sources, model, job)?
+        } else {
+            None
+        };
         let l = &plan.layout;
         let ov = l.overlap()[0].max(l.overlap()[1]);
         let pad_xy = super::tile_pad_xy(
@@ -402,6 +424,27 @@ impl<'a> Tiled<'a> {
         me.source = source;
         me.alpha = alpha;
         me.folded = fold;
+        if let Some(r) = &reference {
+            let t = Instant::now();
+            if let Some(err) = me.tv_tile_error(r, job)? {
+                stage_done("tv overlap check", t);
+                me.tv_check = Some(err);
+                if err > req.tolerance {
+                    tracing::warn!(
+                        overlap,
+                        tile_vs_untiled = err,
+                        tolerance = req.tolerance,
+                        "tiling: a TV tile differs from the untiled TV solve of the region around it by more than the tolerance; a larger --overlap brings it closer"
+                    );
+                } else {
+                    tracing::info!(
+                        overlap,
+                        tile_vs_untiled = err,
+                        "tiling: a TV tile against the untiled TV solve of the region around it"
+                    );
+                }
+            }
+        }
         me.otf_seconds = stage_done("otf (total)", t0);
         Ok(Some(me))
     }
@@ -938,6 +981,114 @@ impl<'a> Tiled<'a> {
             data_scale,
             ..self.opts.tv.clone()
         }
+    }
+
+    /// The untiled TV solve of the region of the field around the core of `plan`'s tile
+    /// nearest the field's centre, two overlaps wide on every side (clipped to the field),
+    /// solved as the untiled pipeline would solve a field of that size at the probe's
+    /// `alpha`; `None` (logged) when that solve does not fit the budget.
+    fn tv_reference(
+        &mut self,
+        plan: &TilingPlan,
+        req: &TileRequest,
+        alpha: (f64, f64),
+        sources: &mut SourceMemo,
+        model: Option<ModelSource<'_>>,
+        job: &Job,
+    ) -> Result<Option<TvReference>> {
+        let t = Instant::now();
+        let [nz, ny, nx] = self.field.shape();
+        let l = &plan.layout;
+        let o = l.overlap();
+        let centre = |t: &super::Tile| {
+            let d = |a: usize, n: usize| {
+                (2 * t.core_origin[a] + t.core_shape[a]) as f64 / 2.0 - n as f64 / 2.0
+            };
+            d(0, ny).hypot(d(1, nx))
+        };
+        let tile = (0..l.count())
+            .map(|i| l.tile(i))
+            .min_by(|a, b| centre(a).total_cmp(&centre(b)))
+            .ok_or_else(|| ReconError::invalid("tile", 0, "no tiles"))?;
+        let span = |a: usize, n: usize| {
+            let lo = tile.core_origin[a].saturating_sub(2 * o[a]);
+            lo..(tile.core_origin[a] + tile.core_shape[a] + 2 * o[a]).min(n)
+        };
+        let (rows, cols) = (span(0, ny), span(1, nx));
+        let shape = [nz, rows.len(), cols.len()];
+        let v = self.field.voxel_um();
+        let bytes = super::MemoryModel::of(Method::Tv).bytes(
+            shape,
+            super::solve_shape(shape, v, &self.acq.optics, self.opts.otf_pad_z)?,
+        );
+        if bytes > req.budget {
+            tracing::info!(
+                region = ?shape,
+                bytes,
+                budget_bytes = req.budget,
+                "tiling: no TV overlap check (the untiled TV solve of the region does not fit the budget)"
+            );
+            return Ok(None);
+        }
+        let origin = [rows.start, cols.start];
+        let mut d = Vec::new();
+        self.region_differences(rows, cols, shape, [0, 0], &mut d)?;
+        let g = Grid::new(shape, v)?;
+        let (src, _) = tile_source(self.acq, self.opts, &g, None, sources, model, job)?;
+        let Solver::Plan(rplan) = self.build_solver(&g, &src, None, "tv check region", job)? else {
+            return Ok(None);
+        };
+        let views: Vec<_> = d.iter().map(|a| a.view()).collect();
+        let data_scale = (alpha.1 > 0.0).then(|| alpha.0 / alpha.1);
+        let to = self.tv_options(
+            [origin[0] as i64, origin[1] as i64],
+            Alpha::Fixed(alpha.0),
+            data_scale,
+        );
+        let x = tv(&rplan, &views, &to, job)?.x;
+        stage_done("tv check region solve", t);
+        Ok(Some(TvReference {
+            origin,
+            core: (tile.core_origin, tile.core_shape),
+            x,
+        }))
+    }
+
+    /// The tile of the current layout whose core is the reference's, solved as the run
+    /// solves it: its relative L2 difference from the reference over the core; `None` when
+    /// the layout has no tile with that core.
+    fn tv_tile_error(&mut self, r: &TvReference, job: &Job) -> Result<Option<f64>> {
+        let l = &self.plan.layout;
+        let Some(index) = (0..l.count()).find(|&i| {
+            let t = l.tile(i);
+            (t.core_origin, t.core_shape) == r.core
+        }) else {
+            return Ok(None);
+        };
+        let (d, _) = self.differences(index)?;
+        let (x, _, _) = self.solve(index, &d, Alpha::Fixed(self.alpha.0))?;
+        job.check()?;
+        let o = self.plan.layout.overlap();
+        let cs = r.core.1;
+        let q = [r.core.0[0] - r.origin[0], r.core.0[1] - r.origin[1]];
+        let tile_core = x.slice(s![.., o[0]..o[0] + cs[0], o[1]..o[1] + cs[1]]);
+        let ref_core = r.x.slice(s![.., q[0]..q[0] + cs[0], q[1]..q[1] + cs[1]]);
+        let (mut num, mut den) = (0f64, 0f64);
+        ndarray::Zip::from(&tile_core)
+            .and(&ref_core)
+            .for_each(|&a, &b| {
+                num += ((a - b) as f64).powi(2);
+                den += (b as f64).powi(2);
+            });
+        Ok(Some(if den > 0.0 { (num / den).sqrt() } else { 0.0 }))
+    }
+
+    /// TV's overlap check of [`Tiled::prepare`] (overlap from the rule): the relative L2
+    /// difference over its core of the tile nearest the field's centre from an untiled TV
+    /// solve of the region two overlaps around that core; `None` for other methods, a forced
+    /// overlap, or when the region's solve does not fit the budget.
+    pub fn tv_overlap_check(&self) -> Option<f64> {
+        self.tv_check
     }
 
     fn overlap_cap(&self, req: &TileRequest) -> usize {
@@ -1772,6 +1923,7 @@ pub fn reconstruct_to_dir(
             "tiles": l.count(), "tiles_written": r.tiles_written, "tiles_resumed": r.tiles_skipped,
             "whole_field_band_limited": t.is_banded(), "tile_otfs_folded": t.tile_otfs_folded(),
             "kernel_radius_px": t.plan().kernel_radius_px,
+            "tv_tile_vs_untiled_check": t.tv_overlap_check(),
             "expected_peak_bytes": t.plan().tile_bytes,
             "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.plan().budget,
             "preview_downsampling": stats.factor(),
