@@ -97,11 +97,12 @@ pub struct Tiled<'a> {
     az_warnings: Vec<String>,
     /// Whether the tiles' OTFs are the field's folded onto the tile grid.
     folded: bool,
-    /// TV's overlap check: a tile's relative L2 difference from an untiled solve over its core.
+    /// TV's overlap check: a tile's relative L2 difference over its core from a solve with
+    /// twice its overlap.
     tv_check: Option<f64>,
 }
 
-/// An untiled TV solve of the region around one tile's core, the reference that tile is
+/// A TV solve of the region two overlaps around one tile's core, the reference that tile is
 /// checked against ([`Tiled::prepare`]).
 struct TvReference {
     /// Field voxel `[y, x]` of the region's voxel `[0, 0]`.
@@ -356,14 +357,6 @@ impl<'a> Tiled<'a> {
         if !plan.layout.is_tiled() {
             return Ok(None);
         }
-        // TV with the overlap from the rule: one tile is checked against an untiled TV solve
-        // of the region around it (before the tile solver exists, so the two solves' peaks
-        // do not add)
-        let reference = if opts.method == Method::Tv && req.overlap.is_none() {
-            me.tv_reference(&plan, req, alpha, &mut sources, model, job)?
-        } else {
-            None
-        };
         let l = &plan.layout;
         let ov = l.overlap()[0].max(l.overlap()[1]);
         let pad_xy = super::tile_pad_xy(
@@ -407,6 +400,14 @@ impl<'a> Tiled<'a> {
                 100.0 * FOLD_SHARE
             );
         }
+        // TV with the overlap from the rule and folded OTFs: one tile is checked against a TV
+        // solve of the region two overlaps around its core with the same forward model
+        // (before the tile solver exists, so the two solves' peaks do not add)
+        let reference = if fold && opts.method == Method::Tv && req.overlap.is_none() {
+            me.tv_reference(&plan, req, alpha, &mut sources, model, job)?
+        } else {
+            None
+        };
         let (solver, source) = if fold {
             // The field's OTFs (source on the untiled solve's padded grid) folded onto the
             // tile's padded grid: tiles and the untiled solve share one PSF.
@@ -434,13 +435,13 @@ impl<'a> Tiled<'a> {
                         overlap,
                         tile_vs_untiled = err,
                         tolerance = req.tolerance,
-                        "tiling: a TV tile differs from the untiled TV solve of the region around it by more than the tolerance; a larger --overlap brings it closer"
+                        "tiling: a TV tile differs from the solve of the region around it with twice its overlap by more than the tolerance; a larger --overlap brings it closer"
                     );
                 } else {
                     tracing::info!(
                         overlap,
                         tile_vs_untiled = err,
-                        "tiling: a TV tile against the untiled TV solve of the region around it"
+                        "tiling: a TV tile against the solve of the region around it with twice its overlap"
                     );
                 }
             }
@@ -983,10 +984,11 @@ impl<'a> Tiled<'a> {
         }
     }
 
-    /// The untiled TV solve of the region of the field around the core of `plan`'s tile
-    /// nearest the field's centre, two overlaps wide on every side (clipped to the field),
-    /// solved as the untiled pipeline would solve a field of that size at the probe's
-    /// `alpha`; `None` (logged) when that solve does not fit the budget.
+    /// The TV solve of the region of the field around the core of `plan`'s tile nearest the
+    /// field's centre, two overlaps wide on every side (clipped to the field): the tiles'
+    /// solve with twice their overlap — the field's OTFs folded onto the region's grid,
+    /// padded by at least twice the overlap — at the probe's `alpha`. `None` (logged) when
+    /// that solve does not fit the budget.
     fn tv_reference(
         &mut self,
         plan: &TilingPlan,
@@ -1017,16 +1019,23 @@ impl<'a> Tiled<'a> {
         let (rows, cols) = (span(0, ny), span(1, nx));
         let shape = [nz, rows.len(), cols.len()];
         let v = self.field.voxel_um();
-        let bytes = super::MemoryModel::of(Method::Tv).bytes(
+        let pad = super::tile_pad_xy(
             shape,
-            super::solve_shape(shape, v, &self.acq.optics, self.opts.otf_pad_z)?,
-        );
+            v,
+            &self.acq.optics,
+            self.opts.otf_pad_z,
+            2 * o[0].max(o[1]),
+        )?;
+        let auto = super::solve_shape(shape, v, &self.acq.optics, self.opts.otf_pad_z)?;
+        let bytes = super::MemoryModel::of(Method::Tv)
+            .bytes(shape, [auto[0], shape[1] + pad, shape[2] + pad])
+            + fold_transient_bytes(&self.field, &self.acq.optics, self.opts);
         if bytes > req.budget {
             tracing::info!(
                 region = ?shape,
                 bytes,
                 budget_bytes = req.budget,
-                "tiling: no TV overlap check (the untiled TV solve of the region does not fit the budget)"
+                "tiling: no TV overlap check (the TV solve of the region does not fit the budget)"
             );
             return Ok(None);
         }
@@ -1034,8 +1043,9 @@ impl<'a> Tiled<'a> {
         let mut d = Vec::new();
         self.region_differences(rows, cols, shape, [0, 0], &mut d)?;
         let g = Grid::new(shape, v)?;
-        let (src, _) = tile_source(self.acq, self.opts, &g, None, sources, model, job)?;
-        let Solver::Plan(rplan) = self.build_solver(&g, &src, None, "tv check region", job)? else {
+        let fp = self.opts.lateral_pad.pad_xy();
+        let (src, _) = tile_source(self.acq, self.opts, &self.field, fp, sources, model, job)?;
+        let Solver::Plan(rplan) = self.folded_solver(&g, pad, &src, job)? else {
             return Ok(None);
         };
         let views: Vec<_> = d.iter().map(|a| a.view()).collect();
@@ -1083,10 +1093,11 @@ impl<'a> Tiled<'a> {
         Ok(Some(if den > 0.0 { (num / den).sqrt() } else { 0.0 }))
     }
 
-    /// TV's overlap check of [`Tiled::prepare`] (overlap from the rule): the relative L2
-    /// difference over its core of the tile nearest the field's centre from an untiled TV
-    /// solve of the region two overlaps around that core; `None` for other methods, a forced
-    /// overlap, or when the region's solve does not fit the budget.
+    /// TV's overlap check of [`Tiled::prepare`] (overlap from the rule, tile OTFs folded):
+    /// the relative L2 difference over its core of the tile nearest the field's centre from
+    /// the TV solve of the region two overlaps around that core (the same forward model, twice
+    /// the overlap); `None` for other methods, a forced overlap, OTFs on the tile's own
+    /// lattice, or when the region's solve does not fit the budget.
     pub fn tv_overlap_check(&self) -> Option<f64> {
         self.tv_check
     }
