@@ -433,14 +433,14 @@ impl<'a> Tiled<'a> {
                 if err > req.tolerance {
                     tracing::warn!(
                         overlap,
-                        tile_vs_untiled = err,
+                        tile_vs_twice_overlap = err,
                         tolerance = req.tolerance,
                         "tiling: a TV tile differs from the solve of the region around it with twice its overlap by more than the tolerance; a larger --overlap brings it closer"
                     );
                 } else {
                     tracing::info!(
                         overlap,
-                        tile_vs_untiled = err,
+                        tile_vs_twice_overlap = err,
                         "tiling: a TV tile against the solve of the region around it with twice its overlap"
                     );
                 }
@@ -964,7 +964,6 @@ impl<'a> Tiled<'a> {
         Ok(diffs)
     }
 
-    /// The largest overlap the budget allows this field's tiling ([`super::max_overlap`]).
     /// The TV options of a solve whose data voxel `[0, 0]` is field voxel `origin` (the
     /// background rule pins only voxels outside the field), warm-started at `alpha`, with
     /// the data scale S (the probe's max Σ|T|², the untiled solve's when the probe covers
@@ -1102,6 +1101,7 @@ impl<'a> Tiled<'a> {
         self.tv_check
     }
 
+    /// The largest overlap the budget allows this field's tiling ([`super::max_overlap`]).
     fn overlap_cap(&self, req: &TileRequest) -> usize {
         let shape = self.field.shape();
         super::max_overlap([shape[1], shape[2]], req.core.is_some(), |o| {
@@ -1934,7 +1934,7 @@ pub fn reconstruct_to_dir(
             "tiles": l.count(), "tiles_written": r.tiles_written, "tiles_resumed": r.tiles_skipped,
             "whole_field_band_limited": t.is_banded(), "tile_otfs_folded": t.tile_otfs_folded(),
             "kernel_radius_px": t.plan().kernel_radius_px,
-            "tv_tile_vs_untiled_check": t.tv_overlap_check(),
+            "tv_tile_vs_twice_overlap": t.tv_overlap_check(),
             "expected_peak_bytes": t.plan().tile_bytes,
             "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.plan().budget,
             "preview_downsampling": stats.factor(),
