@@ -252,27 +252,17 @@ fn tiled_vs_untiled(dir: &Path, core: usize, what: &str) -> f64 {
 }
 
 /// [`tiled_vs_untiled`] for `method`; also returns the seam ratios (untiled, tiled) across
-/// the core borders, over the volume less one overlap, and the overlap.
+/// the core borders, the overlap used and TV's overlap checks (overlap, difference). The
+/// volumes are compared less a border of one overlap of the rule (TV's first overlap
+/// checked; else the overlap used).
 fn tiled_vs_untiled_by(
     dir: &Path,
     method: Method,
     core: usize,
     what: &str,
-) -> (f64, f64, f64, usize) {
-    tiled_vs_untiled_at(dir, method, forced(core), None, what)
-}
-
-/// [`tiled_vs_untiled_by`] with the request `req` (its core forced), over the volume less
-/// `border` (default: one overlap).
-fn tiled_vs_untiled_at(
-    dir: &Path,
-    method: Method,
-    req: TileRequest,
-    border: Option<usize>,
-    what: &str,
-) -> (f64, f64, f64, usize) {
+) -> (f64, f64, f64, usize, Vec<(usize, f64)>) {
+    let req = forced(core);
     let job = Job::silent();
-    let core = req.core.unwrap()[0];
     let untiled = reconstruct(dir, &base_opts(method, Alpha::Gcv), &job).unwrap();
     let o = ReconOptions {
         tiling: Some(req.clone()),
@@ -281,7 +271,11 @@ fn tiled_vs_untiled_at(
     let acq = Acquisition::read(dir).unwrap();
     let t = Tiled::prepare(&acq, &o, &req, None, &job).unwrap().unwrap();
     let tiled = reconstruct(dir, &o, &job).unwrap();
-    let ov = border.unwrap_or(t.plan().layout.overlap()[0]);
+    // an overlap grown by TV's check is compared over the rule's border: more volume
+    let ov = t
+        .tv_overlap_checks()
+        .first()
+        .map_or(t.plan().layout.overlap()[0], |c| c.0);
     let err = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
     let ny = tiled.dn.view().dim().1;
     let borders: Vec<usize> = (1..ny.div_ceil(core)).map(|i| i * core).collect();
@@ -290,21 +284,20 @@ fn tiled_vs_untiled_at(
         seam_ratio(tiled.dn.view(), &borders, ov),
     );
     eprintln!(
-        "{what} ({method:?}), cores {core}, tiles {}, tile {:?}, overlap {} (radii: tail, energy {:?}; TV check {:?}), border {ov}: rel L2 tiled vs untiled {err:.2e}; seam ratio untiled {:.4}, tiled {:.4}",
+        "{what} ({method:?}), cores {core}, tiles {}, tile {:?}, overlap {} (radii: tail, energy {:?}; TV checks (overlap, difference) {:?}), border {ov}: rel L2 tiled vs untiled {err:.2e}; seam ratio untiled {:.4}, tiled {:.4}",
         t.plan().layout.count(),
         t.plan().layout.tile_shape(),
         t.plan().layout.overlap()[0],
         t.overlap_radii(),
-        t.tv_overlap_check(),
+        t.tv_overlap_checks(),
         seams.0,
         seams.1
     );
     assert!(t.plan().layout.count() >= 4);
-    // TV's check of one tile against a solve with twice its overlap (overlap from the rule):
-    // reported, and within the tolerance where the whole-volume comparison is (it measures
-    // the tile's convergence with the overlap, which on multi-slice data reads about a third
-    // of the tiled-vs-untiled difference: BENCHMARKS session 10)
-    if method == Method::Tv && req.overlap.is_none() {
+    // TV's check at the overlap used (one tile against the solve with twice its overlap,
+    // over its core less the field's border): reported, and within the tolerance where the
+    // whole-volume comparison is
+    if method == Method::Tv {
         let c = t.tv_overlap_check().expect("TV overlap check");
         let tol = qobm_recon::tile::DEFAULT_TOLERANCE;
         assert!(
@@ -312,7 +305,13 @@ fn tiled_vs_untiled_at(
             "{what}: check {c:.2e}, tiled vs untiled {err:.2e}"
         );
     }
-    (err, seams.0, seams.1, t.plan().layout.overlap()[0])
+    (
+        err,
+        seams.0,
+        seams.1,
+        t.plan().layout.overlap()[0],
+        t.tv_overlap_checks().to_vec(),
+    )
 }
 
 /// Multi-slice data (qobm-sim, an independent forward model): the source comes from
@@ -324,32 +323,13 @@ fn multislice_scene_tiled_tikhonov_matches_untiled() {
     let dir = multislice_acquisition("ms", grid, 200, 77);
     let err = tiled_vs_untiled(&dir, 192, "multi-slice 8x384x384");
     assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
-    // TV on these data reaches farther than its warm start: at the warm start's overlap it
-    // is held to twice the tolerance (an open gap, BENCHMARKS session 10), and at twice that
-    // overlap, over the same border, to the tolerance: what is left is truncation
-    let (err, seam_u, seam_t, rule) =
+    // TV on these data reaches farther than its warm start: the check of one tile against
+    // the solve with twice its overlap sees it at the rule's overlap and grows the overlap
+    let (err, seam_u, seam_t, used, checks) =
         tiled_vs_untiled_by(&dir, Method::Tv, 192, "multi-slice 8x384x384");
-    assert!(
-        err <= 2.0 * qobm_recon::tile::DEFAULT_TOLERANCE,
-        "TV: {err}"
-    );
+    assert!(checks.len() >= 2 && used > checks[0].0, "{checks:?}");
+    assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "TV: {err}");
     assert!(seam_t <= 1.05 * seam_u, "TV: {seam_t} vs {seam_u}");
-    let wider = TileRequest {
-        overlap: Some(2 * rule),
-        ..forced(192)
-    };
-    let (err2, ..) = tiled_vs_untiled_at(
-        &dir,
-        Method::Tv,
-        wider,
-        Some(rule),
-        "multi-slice 8x384x384, twice the overlap",
-    );
-    assert!(
-        err2 <= qobm_recon::tile::DEFAULT_TOLERANCE,
-        "TV, overlap {}: {err2}",
-        2 * rule
-    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -362,7 +342,7 @@ fn held_out_scene_tiled_tikhonov_matches_untiled() {
     let dir = write_acquisition(&tmp("heldout"), &truth);
     let err = tiled_vs_untiled(&dir, 192, "held-out first-Born 12x384x384");
     assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
-    let (err, seam_u, seam_t, _) =
+    let (err, seam_u, seam_t, ..) =
         tiled_vs_untiled_by(&dir, Method::Tv, 192, "held-out first-Born 12x384x384");
     assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "TV: {err}");
     assert!(seam_t <= 1.05 * seam_u, "TV: {seam_t} vs {seam_u}");
@@ -405,7 +385,7 @@ fn tiled_stack2d_matches_untiled() {
     let grid = Grid::new([16, 384, 384], VOXEL).unwrap();
     let truth = bead_field(&grid, 90, 11);
     let dir = write_acquisition(&tmp("s2d"), &truth);
-    let (err, seam_u, seam_t, _) = tiled_vs_untiled_by(&dir, Method::Stack2d, 128, "16x384x384");
+    let (err, seam_u, seam_t, ..) = tiled_vs_untiled_by(&dir, Method::Stack2d, 128, "16x384x384");
     assert!(err <= 1e-2, "{err}");
     assert!(seam_t <= 1.1 * seam_u, "{seam_t} vs {seam_u}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -423,7 +403,7 @@ fn tiled_tv_matches_untiled() {
     let grid = Grid::new([16, 768, 768], VOXEL).unwrap();
     let truth = bead_field(&grid, 360, 11);
     let dir = write_acquisition(&tmp("tv"), &truth);
-    let (err, seam_u, seam_t, _) =
+    let (err, seam_u, seam_t, ..) =
         tiled_vs_untiled_by(&dir, Method::Tv, 256, "first-Born 16x768x768");
     assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
     assert!(seam_t <= 1.05 * seam_u, "{seam_t} vs {seam_u}");
@@ -492,7 +472,7 @@ fn issue_size_tv_tiled_matches_untiled() {
     let grid = Grid::new([64, 1024, 1024], VOXEL).unwrap();
     let truth = bead_field(&grid, 1500, 31337);
     let dir = write_acquisition(&tmp("issue-size-tv"), &truth);
-    let (err, seam_u, seam_t, _) =
+    let (err, seam_u, seam_t, ..) =
         tiled_vs_untiled_by(&dir, Method::Tv, 512, "first-Born 64x1024x1024");
     assert!(err <= 2.0 * qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
     assert!(seam_t <= 1.05 * seam_u, "{seam_t} vs {seam_u}");
@@ -507,7 +487,7 @@ fn issue_size_tv_tiled_matches_untiled() {
 fn multislice_wide_scene_tiled_tv_matches_untiled() {
     let grid = Grid::new([8, 768, 768], VOXEL).unwrap();
     let dir = multislice_acquisition("ms-wide", grid, 800, 5150);
-    let (err, seam_u, seam_t, _) =
+    let (err, seam_u, seam_t, ..) =
         tiled_vs_untiled_by(&dir, Method::Tv, 256, "multi-slice 8x768x768");
     assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
     assert!(seam_t <= 1.05 * seam_u, "{seam_t} vs {seam_u}");

@@ -97,9 +97,9 @@ pub struct Tiled<'a> {
     az_warnings: Vec<String>,
     /// Whether the tiles' OTFs are the field's folded onto the tile grid.
     folded: bool,
-    /// TV's overlap check: a tile's relative L2 difference over its core from a solve with
-    /// twice its overlap.
-    tv_check: Option<f64>,
+    /// TV's overlap checks, one per overlap tried: (overlap, the checked tile's RMS
+    /// difference from the solve with twice that overlap, relative; [`Tiled::tv_overlap_check`]).
+    tv_checks: Vec<(usize, f64)>,
 }
 
 /// A TV solve of the region two overlaps around one tile's core, the reference that tile is
@@ -231,6 +231,27 @@ fn pair_otf(
     })
 }
 
+/// The factor by which TV's overlap check ([`Tiled::prepare`]) must be below the
+/// tolerance: it measures one tile, and the tiles of one field differ from their
+/// twice-overlap solve by different amounts (on the multi-slice 8 × 384² scene the four
+/// tiles' cores by 4.4e-4 to 7.6e-4, a factor 1.7: BENCHMARKS session 11).
+const TV_CHECK_MARGIN: f64 = 2.0;
+
+/// The most overlaps TV's overlap check tries ([`Tiled::prepare`]): the rule's, then each
+/// half as large again.
+const TV_OVERLAP_STEPS: usize = 4;
+
+/// Whether every tile of `layout` reads the whole field laterally (a larger overlap then
+/// only adds voxels outside the field).
+fn holds_field(layout: &TileLayout) -> bool {
+    let [_, ny, nx] = layout.field();
+    let [_, ty, tx] = layout.tile_shape();
+    (0..layout.count()).all(|i| {
+        let o = layout.tile(i).tile_origin;
+        o[0] <= 0 && o[1] <= 0 && o[0] + ty as i64 >= ny as i64 && o[1] + tx as i64 >= nx as i64
+    })
+}
+
 /// Largest share of a tile's predicted peak the folded tile OTFs' transient may take
 /// ([`fold_transient_bytes`]); past it, tiles build their OTFs on their own lattice.
 pub const FOLD_SHARE: f64 = 0.5;
@@ -343,7 +364,7 @@ impl<'a> Tiled<'a> {
             azimuths: manifest_azimuths(acq)?,
             az_warnings: Vec::new(),
             folded: false,
-            tv_check: None,
+            tv_checks: Vec::new(),
         };
         let mut sources = SourceMemo::new();
         if let Some(plan) = banded {
@@ -352,11 +373,79 @@ impl<'a> Tiled<'a> {
             return Ok(Some(me));
         }
         let (alpha, radius, probe) = me.probe(req, &mut sources, model, job)?;
-        let overlap = req.overlap.unwrap_or(radius.ceil() as usize);
-        let plan = plan_for(req.core, overlap, radius)?;
-        if !plan.layout.is_tiled() {
-            return Ok(None);
+        let mut overlap = req.overlap.unwrap_or(radius.ceil() as usize);
+        // TV with the overlap from the rule: grown while the tile checked differs from the
+        // solve with twice its overlap by more than the tolerance over TV_CHECK_MARGIN (TV
+        // reaches farther than its warm start on some data), within the budget and until a
+        // tile holds the field
+        let grow = opts.method == Method::Tv && req.overlap.is_none();
+        let cap = if grow { me.overlap_cap(req) } else { 0 };
+        loop {
+            let plan = plan_for(req.core, overlap, radius)?;
+            if !plan.layout.is_tiled() {
+                return Ok(None);
+            }
+            let Some(err) =
+                me.prepare_layout(plan, req, alpha, radius, probe, &mut sources, model, job)?
+            else {
+                break;
+            };
+            me.tv_checks.push((overlap, err));
+            if err <= req.tolerance / TV_CHECK_MARGIN {
+                tracing::info!(
+                    overlap,
+                    tile_vs_twice_overlap = err,
+                    "tiling: a TV tile against the solve of the region around it with twice its overlap"
+                );
+                break;
+            }
+            let next = (3 * overlap).div_ceil(2);
+            let whole = holds_field(&me.plan.layout);
+            let folds = next <= cap && me.fold_reaches(&plan_for(req.core, next, radius)?)?;
+            if !folds || whole || me.tv_checks.len() >= TV_OVERLAP_STEPS {
+                tracing::warn!(
+                    overlap,
+                    tile_vs_twice_overlap = err,
+                    tolerance = req.tolerance,
+                    margin = TV_CHECK_MARGIN,
+                    budget_cap = cap,
+                    next_overlap_folds = folds,
+                    tiles_hold_the_field = whole,
+                    "tiling: a TV tile differs from the solve of the region around it with twice its overlap by more than the tolerance, and the overlap cannot grow further here (the budget, the fold of the field's OTFs, the field or the number of steps); tiles may differ from an untiled solve by about this much, some tiles by up to the margin more"
+                );
+                break;
+            }
+            tracing::info!(
+                overlap,
+                tile_vs_twice_overlap = err,
+                next_overlap = next,
+                "tiling: a TV tile differs from the solve with twice its overlap by more than the tolerance over the margin; the overlap grows by half"
+            );
+            overlap = next;
         }
+        me.otf_seconds = stage_done("otf (total)", t0);
+        Ok(Some(me))
+    }
+
+    /// Builds the solver of `plan`'s tiles (the field's OTFs folded onto the tile grid when
+    /// that fits, else the tile's own) and makes `plan` the run's. For TV with the overlap
+    /// from the rule and folded OTFs, also returns the overlap check: the tile nearest the
+    /// field's centre against a TV solve of the region two overlaps around its core with the
+    /// same forward model (solved before the tile solver exists, so the two peaks do not
+    /// add); `None` otherwise or when that solve does not fit the budget.
+    #[allow(clippy::too_many_arguments)]
+    fn prepare_layout(
+        &mut self,
+        plan: TilingPlan,
+        req: &TileRequest,
+        alpha: (f64, f64),
+        radius: f64,
+        probe: [usize; 3],
+        sources: &mut SourceMemo,
+        model: Option<ModelSource<'_>>,
+        job: &Job,
+    ) -> Result<Option<f64>> {
+        let (acq, opts) = (self.acq, self.opts);
         let l = &plan.layout;
         let ov = l.overlap()[0].max(l.overlap()[1]);
         let pad_xy = super::tile_pad_xy(
@@ -382,13 +471,19 @@ impl<'a> Tiled<'a> {
             "tiled reconstruction"
         );
         let tg = Grid::new(l.tile_shape(), acq.voxel_um)?;
+        // the previous layout's solver, if any, goes before this one's is built
+        self.solver = Solver::Stack2d {
+            otf: Vec::new(),
+            slice_um: 1.0,
+        };
         let t = Instant::now();
         // Padding by the overlap keeps a tile's own wrap-around (its far edge's data, through
         // the periodic grid) at least two overlaps from its core; stack2d keeps its 2D plan's.
         let solve3d = matches!(opts.method, Method::Tikhonov | Method::Tv);
         let pad = solve3d.then_some(pad_xy);
-        let fold_bytes = fold_transient_bytes(&me.field, &acq.optics, opts);
+        let fold_bytes = fold_transient_bytes(&self.field, &acq.optics, opts);
         let fold = solve3d
+            && self.fold_reaches(&plan)?
             && fold_bytes as f64 <= FOLD_SHARE * plan.tile_bytes as f64
             && plan.tile_bytes + fold_bytes <= req.budget;
         if solve3d {
@@ -400,11 +495,8 @@ impl<'a> Tiled<'a> {
                 100.0 * FOLD_SHARE
             );
         }
-        // TV with the overlap from the rule and folded OTFs: one tile is checked against a TV
-        // solve of the region two overlaps around its core with the same forward model
-        // (before the tile solver exists, so the two solves' peaks do not add)
         let reference = if fold && opts.method == Method::Tv && req.overlap.is_none() {
-            me.tv_reference(&plan, req, alpha, &mut sources, model, job)?
+            self.tv_reference(&plan, req, alpha, sources, model, job)?
         } else {
             None
         };
@@ -412,42 +504,48 @@ impl<'a> Tiled<'a> {
             // The field's OTFs (source on the untiled solve's padded grid) folded onto the
             // tile's padded grid: tiles and the untiled solve share one PSF.
             let fp = opts.lateral_pad.pad_xy();
-            let (src, source) = tile_source(acq, opts, &me.field, fp, &mut sources, model, job)?;
+            let (src, source) = tile_source(acq, opts, &self.field, fp, sources, model, job)?;
             stage_done("field source", t);
-            (me.folded_solver(&tg, pad_xy, &src, job)?, source)
+            (self.folded_solver(&tg, pad_xy, &src, job)?, source)
         } else {
-            let (src, source) = tile_source(acq, opts, &tg, pad, &mut sources, model, job)?;
+            let (src, source) = tile_source(acq, opts, &tg, pad, sources, model, job)?;
             stage_done("tile source", t);
-            (me.build_solver(&tg, &src, pad, "tile", job)?, source)
+            (self.build_solver(&tg, &src, pad, "tile", job)?, source)
         };
-        me.plan = plan;
-        me.solver = solver;
-        me.source = source;
-        me.alpha = alpha;
-        me.folded = fold;
-        if let Some(r) = &reference {
-            let t = Instant::now();
-            if let Some(err) = me.tv_tile_error(r, job)? {
-                stage_done("tv overlap check", t);
-                me.tv_check = Some(err);
-                if err > req.tolerance {
-                    tracing::warn!(
-                        overlap,
-                        tile_vs_twice_overlap = err,
-                        tolerance = req.tolerance,
-                        "tiling: a TV tile differs from the solve of the region around it with twice its overlap by more than the tolerance; a larger --overlap brings it closer"
-                    );
-                } else {
-                    tracing::info!(
-                        overlap,
-                        tile_vs_twice_overlap = err,
-                        "tiling: a TV tile against the solve of the region around it with twice its overlap"
-                    );
-                }
-            }
-        }
-        me.otf_seconds = stage_done("otf (total)", t0);
-        Ok(Some(me))
+        self.plan = plan;
+        self.solver = solver;
+        self.source = source;
+        self.alpha = alpha;
+        self.folded = fold;
+        let Some(r) = &reference else {
+            return Ok(None);
+        };
+        let t = Instant::now();
+        let err = self.tv_tile_error(r, job)?;
+        stage_done("tv overlap check", t);
+        Ok(err)
+    }
+
+    /// Whether the field's OTFs fold onto the padded grid of `plan`'s tiles:
+    /// [`otf3d_folded`] carries them to at most twice the field's padded lateral grid.
+    fn fold_reaches(&self, plan: &TilingPlan) -> Result<bool> {
+        let (acq, opts) = (self.acq, self.opts);
+        let l = &plan.layout;
+        let ov = l.overlap()[0].max(l.overlap()[1]);
+        let shape = l.tile_shape();
+        let pad_xy = super::tile_pad_xy(shape, acq.voxel_um, &acq.optics, opts.otf_pad_z, ov)?;
+        let tile = Grid::new(shape, acq.voxel_um)?;
+        let t = qobm_optics::padded_shape(
+            &tile,
+            &acq.optics,
+            &OtfOptions {
+                pad_z: opts.otf_pad_z,
+                pad_xy: Some(pad_xy),
+                ..Default::default()
+            },
+        );
+        let f = qobm_optics::padded_shape(&self.field, &acq.optics, &field_otf_options(opts));
+        Ok(t[1] <= 2 * f[1] && t[2] <= 2 * f[2])
     }
 
     /// The whole-field band-limited Tikhonov set-up: each pair's azimuth estimated on the
@@ -1064,8 +1162,10 @@ impl<'a> Tiled<'a> {
     }
 
     /// The tile of the current layout whose core is the reference's, solved as the run
-    /// solves it: its relative L2 difference from the reference over the core; `None` when
-    /// the layout has no tile with that core.
+    /// solves it: the RMS of its difference from the reference over the core less the
+    /// field's border of one overlap (the whole core when that leaves nothing), relative to
+    /// the reference's RMS over the whole core (a larger sample of the signal than that part,
+    /// which shrinks as the overlap grows); `None` when the layout has no tile with that core.
     fn tv_tile_error(&mut self, r: &TvReference, job: &Job) -> Result<Option<f64>> {
         let l = &self.plan.layout;
         let Some(index) = (0..l.count()).find(|&i| {
@@ -1074,31 +1174,72 @@ impl<'a> Tiled<'a> {
         }) else {
             return Ok(None);
         };
+        let tile_origin = l.tile(index).tile_origin;
         let (d, _) = self.differences(index)?;
         let (x, _, _) = self.solve(index, &d, Alpha::Fixed(self.alpha.0))?;
         job.check()?;
         let o = self.plan.layout.overlap();
-        let cs = r.core.1;
-        let q = [r.core.0[0] - r.origin[0], r.core.0[1] - r.origin[1]];
-        let tile_core = x.slice(s![.., o[0]..o[0] + cs[0], o[1]..o[1] + cs[1]]);
-        let ref_core = r.x.slice(s![.., q[0]..q[0] + cs[0], q[1]..q[1] + cs[1]]);
-        let (mut num, mut den) = (0f64, 0f64);
-        ndarray::Zip::from(&tile_core)
-            .and(&ref_core)
-            .for_each(|&a, &b| {
-                num += ((a - b) as f64).powi(2);
-                den += (b as f64).powi(2);
-            });
-        Ok(Some(if den > 0.0 { (num / den).sqrt() } else { 0.0 }))
+        let [_, ny, nx] = self.field.shape();
+        // the core less the field's border of one overlap (where tiles are compared with an
+        // untiled solve); the whole core when that is empty
+        let inner = |a: usize, n: usize| {
+            let (c0, c1) = (r.core.0[a], r.core.0[a] + r.core.1[a]);
+            let (lo, hi) = (c0.max(o[a]), c1.min(n.saturating_sub(o[a])));
+            if lo < hi {
+                lo..hi
+            } else {
+                c0..c1
+            }
+        };
+        let (ry, rx) = (inner(0, ny), inner(1, nx));
+        // tile voxel of field voxel f: f − tile origin; region voxel: f − region origin
+        let at = |f: usize, a: usize| (f as i64 - tile_origin[a]) as usize;
+        let tile_part = x.slice(s![
+            ..,
+            at(ry.start, 0)..at(ry.end, 0),
+            at(rx.start, 1)..at(rx.end, 1)
+        ]);
+        let region = |y: std::ops::Range<usize>, x: std::ops::Range<usize>| {
+            r.x.view().slice_move(s![
+                ..,
+                y.start - r.origin[0]..y.end - r.origin[0],
+                x.start - r.origin[1]..x.end - r.origin[1]
+            ])
+        };
+        let (c0, cs) = r.core;
+        let ref_core = region(c0[0]..c0[0] + cs[0], c0[1]..c0[1] + cs[1]);
+        let ref_part = region(ry, rx);
+        let mut num = 0f64;
+        ndarray::Zip::from(&tile_part)
+            .and(&ref_part)
+            .for_each(|&a, &b| num += ((a - b) as f64).powi(2));
+        let den: f64 = ref_core.iter().map(|&b| (b as f64).powi(2)).sum();
+        let (n_part, n_core) = (ref_part.len() as f64, ref_core.len() as f64);
+        Ok(Some(if den > 0.0 {
+            ((num / n_part) / (den / n_core)).sqrt()
+        } else {
+            0.0
+        }))
     }
 
-    /// TV's overlap check of [`Tiled::prepare`] (overlap from the rule, tile OTFs folded):
-    /// the relative L2 difference over its core of the tile nearest the field's centre from
-    /// the TV solve of the region two overlaps around that core (the same forward model, twice
-    /// the overlap); `None` for other methods, a forced overlap, OTFs on the tile's own
-    /// lattice, or when the region's solve does not fit the budget.
+    /// TV's overlap check of [`Tiled::prepare`] for the overlap used (from the rule, tile
+    /// OTFs folded): the RMS difference of the tile nearest the field's centre from the TV
+    /// solve of the region two overlaps around its core (the same forward model, twice the
+    /// overlap), over the part of its core at least one overlap from the field's edges,
+    /// relative to that solve's RMS over the core;
+    /// `None` for other methods, a forced overlap, OTFs on the tile's own lattice, or when
+    /// the region's solve does not fit the budget.
     pub fn tv_overlap_check(&self) -> Option<f64> {
-        self.tv_check
+        self.tv_checks
+            .last()
+            .filter(|c| c.0 == self.plan.layout.overlap()[0])
+            .map(|c| c.1)
+    }
+
+    /// Every TV overlap check of [`Tiled::prepare`], in the order tried: (overlap, the
+    /// check's difference). The overlap grows by half while the check exceeds the tolerance.
+    pub fn tv_overlap_checks(&self) -> &[(usize, f64)] {
+        &self.tv_checks
     }
 
     /// The largest overlap the budget allows this field's tiling ([`super::max_overlap`]).
@@ -1935,6 +2076,7 @@ pub fn reconstruct_to_dir(
             "whole_field_band_limited": t.is_banded(), "tile_otfs_folded": t.tile_otfs_folded(),
             "kernel_radius_px": t.plan().kernel_radius_px,
             "tv_tile_vs_twice_overlap": t.tv_overlap_check(),
+            "tv_overlap_checks": t.tv_overlap_checks(),
             "expected_peak_bytes": t.plan().tile_bytes,
             "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.plan().budget,
             "preview_downsampling": stats.factor(),
