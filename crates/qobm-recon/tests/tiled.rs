@@ -461,20 +461,19 @@ fn issue_size_tiled_tikhonov_matches_untiled() {
 }
 
 /// The issue's example size for TV: first-Born data of the bead field above, tiled with
-/// 512² cores against the default untiled TV solve. The tolerance is not met here yet
-/// (1.12e-3 measured, BENCHMARKS session 10: the tiles, 1080² with the rule's overlap of
-/// 284, cover the field and differ from it by their padding, not truncation), so it is held
-/// to twice the tolerance. (Multi-slice data of this size take qobm-sim over 40 minutes;
-/// multi-slice TV is checked at 8 × 384² above.) Heavy for the suite, so run on demand.
+/// 512² cores against the default untiled TV solve, within the tolerance. The rule's overlap
+/// (284) is grown by TV's check (BENCHMARKS session 11), so the tiles are 1364² and the run
+/// peaks near 15 GB. (Multi-slice data of this size take qobm-sim over 40 minutes;
+/// multi-slice TV is checked at 8 × 384² above and 8 × 768² below.) Heavy, so run on demand.
 #[test]
-#[ignore = "the issue's own example size for TV takes about 15 minutes, past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled issue_size_tv -- --ignored --nocapture"]
+#[ignore = "the issue's own example size for TV takes about 40 minutes and 15 GB, past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled issue_size_tv -- --ignored --nocapture"]
 fn issue_size_tv_tiled_matches_untiled() {
     let grid = Grid::new([64, 1024, 1024], VOXEL).unwrap();
     let truth = bead_field(&grid, 1500, 31337);
     let dir = write_acquisition(&tmp("issue-size-tv"), &truth);
     let (err, seam_u, seam_t, ..) =
         tiled_vs_untiled_by(&dir, Method::Tv, 512, "first-Born 64x1024x1024");
-    assert!(err <= 2.0 * qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
+    assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
     assert!(seam_t <= 1.05 * seam_u, "{seam_t} vs {seam_u}");
     let _ = std::fs::remove_dir_all(&dir);
 }
