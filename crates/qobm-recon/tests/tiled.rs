@@ -397,7 +397,8 @@ fn tiled_stack2d_matches_untiled() {
 /// ([`qobm_recon::tile::FieldWindow`]), and the mean ridge acts on local means
 /// ([`TvOptions::mean_ridge_um`]), so every tile solves the field's objective; tiles are
 /// padded by the overlap and their OTFs are the field's folded onto the tile grid, as for
-/// Tikhonov. The overlap is the warm start's tail radius.
+/// Tikhonov. The overlap is the warm start's tail radius, grown while TV's check of one tile
+/// against the solve with twice its overlap exceeds half the tolerance.
 #[test]
 fn tiled_tv_matches_untiled() {
     let grid = Grid::new([16, 768, 768], VOXEL).unwrap();
