@@ -483,7 +483,7 @@ fn issue_size_tv_tiled_matches_untiled() {
 /// 5150, not used for any rule): TV tiled with 256² cores within the tolerance of the
 /// untiled TV solve. The simulation alone takes about 2 minutes, so run on demand.
 #[test]
-#[ignore = "qobm-sim's multi-slice data of this size take about 2 minutes, past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled multislice_wide -- --ignored --nocapture"]
+#[ignore = "qobm-sim's multi-slice data of this size and the three TV solves take about 6 minutes (350 s measured in release), past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled multislice_wide -- --ignored --nocapture"]
 fn multislice_wide_scene_tiled_tv_matches_untiled() {
     let grid = Grid::new([8, 768, 768], VOXEL).unwrap();
     let dir = multislice_acquisition("ms-wide", grid, 800, 5150);

@@ -535,17 +535,23 @@ impl<'a> Tiled<'a> {
         let shape = l.tile_shape();
         let pad_xy = super::tile_pad_xy(shape, acq.voxel_um, &acq.optics, opts.otf_pad_z, ov)?;
         let tile = Grid::new(shape, acq.voxel_um)?;
-        let t = qobm_optics::padded_shape(
-            &tile,
-            &acq.optics,
+        let t = self.tile_padded(&tile, pad_xy);
+        let f = qobm_optics::padded_shape(&self.field, &acq.optics, &field_otf_options(opts));
+        Ok(t[1] <= 2 * f[1] && t[2] <= 2 * f[2])
+    }
+
+    /// The padded shape of a solve of `tile` padded laterally by `pad_xy` (the z padding of
+    /// the run's options): the grid the tiles' folded OTFs are carried to.
+    fn tile_padded(&self, tile: &Grid, pad_xy: usize) -> [usize; 3] {
+        qobm_optics::padded_shape(
+            tile,
+            &self.acq.optics,
             &OtfOptions {
-                pad_z: opts.otf_pad_z,
+                pad_z: self.opts.otf_pad_z,
                 pad_xy: Some(pad_xy),
                 ..Default::default()
             },
-        );
-        let f = qobm_optics::padded_shape(&self.field, &acq.optics, &field_otf_options(opts));
-        Ok(t[1] <= 2 * f[1] && t[2] <= 2 * f[2])
+        )
     }
 
     /// The whole-field band-limited Tikhonov set-up: each pair's azimuth estimated on the
@@ -644,15 +650,7 @@ impl<'a> Tiled<'a> {
     fn folded_solver(&self, tile: &Grid, pad_xy: usize, src: &Source, job: &Job) -> Result<Solver> {
         let t0 = Instant::now();
         let (acq, opts) = (self.acq, self.opts);
-        let tpad = qobm_optics::padded_shape(
-            tile,
-            &acq.optics,
-            &OtfOptions {
-                pad_z: opts.otf_pad_z,
-                pad_xy: Some(pad_xy),
-                ..Default::default()
-            },
-        );
+        let tpad = self.tile_padded(tile, pad_xy);
         let o = field_otf_options(opts);
         let az: Vec<f64> = self.azimuths.iter().map(|p| p.used_deg).collect();
         let mut leak: f64 = 0.0;
