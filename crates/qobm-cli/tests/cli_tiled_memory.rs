@@ -112,3 +112,48 @@ fn peak_memory_follows_the_tile_not_the_field() {
     // the untiled solve holds the field: four times the voxels, far more memory
     assert!(ru > 2.0, "untiled peaks {untiled:?}: ratio {ru}");
 }
+
+/// A run planned within `--max-memory` stays within it, measured: Tikhonov on the field's
+/// band (the default for an over-budget field) and in forced tiles, and TV in tiles, on a
+/// 1024² field whose untiled solves exceed the budget. The plan counts what is held beside
+/// every solve (the streamed previews' accumulator) as well as the solve.
+#[test]
+#[ignore = "fails today, kept to fix: the band-limited Tikhonov run of this field peaks at 249 MiB against its plan's 148 MiB and the 160 MiB budget (fixed costs the plan leaves out); run with --ignored"]
+fn a_tiled_run_stays_within_its_memory_budget() {
+    let tmp = tempfile::tempdir().unwrap();
+    let acq = tmp.path().join("acq");
+    write_acquisition(&acq, 1024);
+    let a = acq.display().to_string();
+    let budget: u64 = 160 << 20;
+    for (name, extra) in [
+        ("band", &[][..]),
+        ("tiles", &["--tile", "256,256"][..]),
+        ("tv", &["--method", "tv"][..]),
+    ] {
+        let o = tmp.path().join(name).display().to_string();
+        let mut args = vec!["-q", "reconstruct", &a, "--out", &o, "--max-memory", "160M"];
+        args.extend_from_slice(extra);
+        let peak = peak_kb(&args) * 1024;
+        let prov: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(Path::new(&o).join("provenance.json")).unwrap(),
+        )
+        .unwrap();
+        let t = &prov["tiling"];
+        eprintln!(
+            "{name}: peak RSS {} MiB, expected {} MiB (held beside the solve {} MiB), untiled {} MiB, budget {} MiB",
+            peak >> 20,
+            t["expected_peak_bytes"].as_u64().unwrap() >> 20,
+            t["held_bytes"].as_u64().unwrap() >> 20,
+            t["untiled_peak_bytes"].as_u64().unwrap() >> 20,
+            budget >> 20
+        );
+        assert!(
+            t["untiled_peak_bytes"].as_u64().unwrap() > budget,
+            "{name}: {t}"
+        );
+        assert!(
+            peak <= budget,
+            "{name}: peak {peak} B over the budget {budget} B"
+        );
+    }
+}

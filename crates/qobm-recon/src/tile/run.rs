@@ -33,11 +33,19 @@ use qobm_optics::{
     Target,
 };
 
+/// Largest side (voxels) of the previews [`reconstruct_to_dir`] streams.
+const PREVIEW_SIDE: usize = 1024;
+
 /// What the caller asks of the tiling.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TileRequest {
     /// Memory budget (bytes) the predicted peak must fit.
     pub budget: u64,
+    /// Bytes the caller holds beside every tile's solve for the whole run (the streamed
+    /// previews' accumulator, [`super::stats::StreamStats::held_bytes`]): a tiled or
+    /// band-limited solve is planned in `budget − held_bytes` ([`TileRequest::solve_budget`]).
+    /// The untiled decision uses `budget`: the untiled pipeline does not hold them.
+    pub held_bytes: u64,
     /// Force this core size `[y, x]` (voxels, multiples of [`super::CORE_ALIGN`]).
     pub core: Option<[usize; 2]>,
     /// Force this overlap (voxels per side) instead of the PSF's.
@@ -56,12 +64,18 @@ impl TileRequest {
     pub fn with_budget(budget: u64) -> TileRequest {
         TileRequest {
             budget,
+            held_bytes: 0,
             core: None,
             overlap: None,
             resume: false,
             tolerance: super::DEFAULT_TOLERANCE,
             probe_max: PROBE_MAX,
         }
+    }
+
+    /// The budget a tiled or band-limited solve is planned in: `budget` less `held_bytes`.
+    pub fn solve_budget(&self) -> u64 {
+        self.budget.saturating_sub(self.held_bytes)
     }
 }
 
@@ -100,6 +114,9 @@ pub struct Tiled<'a> {
     /// TV's overlap checks, one per overlap tried: (overlap, the checked tile's RMS
     /// difference from the solve with twice that overlap, relative; [`Tiled::tv_overlap_check`]).
     tv_checks: Vec<(usize, f64)>,
+    /// [`TileRequest::held_bytes`] and [`TileRequest::budget`] of the request planned for.
+    held_bytes: u64,
+    budget: u64,
 }
 
 /// A TV solve of the region two overlaps around one tile's core, the reference that tile is
@@ -160,7 +177,7 @@ fn plan_of(
         &acq.optics,
         opts.method,
         opts.otf_pad_z,
-        req.budget,
+        req.solve_budget(),
         core,
         overlap,
         radius,
@@ -335,7 +352,12 @@ impl<'a> Tiled<'a> {
         let field = Grid::new(shape, acq.voxel_um)?;
         let plan_for =
             |core, overlap, radius| plan_of(acq, opts, req, shape, core, overlap, radius);
-        let untiled = plan_for(None, 0, 0.0)?;
+        // the untiled pipeline holds no streamed previews: its decision takes the whole budget
+        let whole = TileRequest {
+            held_bytes: 0,
+            ..req.clone()
+        };
+        let untiled = plan_of(acq, opts, &whole, shape, None, 0, 0.0)?;
         if req.core.is_none() && !untiled.layout.is_tiled() {
             return Ok(None);
         }
@@ -365,6 +387,8 @@ impl<'a> Tiled<'a> {
             az_warnings: Vec::new(),
             folded: false,
             tv_checks: Vec::new(),
+            held_bytes: req.held_bytes,
+            budget: req.budget,
         };
         let mut sources = SourceMemo::new();
         if let Some(plan) = banded {
@@ -465,10 +489,11 @@ impl<'a> Tiled<'a> {
             alpha = alpha.0,
             alpha_rel = alpha.1,
             pad_xy,
-            expected_peak_bytes = plan.tile_bytes,
+            expected_peak_bytes = plan.tile_bytes + req.held_bytes,
+            held_bytes = req.held_bytes,
             untiled_peak_bytes = plan.untiled_bytes,
-            budget_bytes = plan.budget,
-            "tiled reconstruction"
+            budget_bytes = req.budget,
+            "tiled reconstruction (expected peak: a tile's solve and the bytes held beside it)"
         );
         let tg = Grid::new(l.tile_shape(), acq.voxel_um)?;
         // the previous layout's solver, if any, goes before this one's is built
@@ -485,7 +510,7 @@ impl<'a> Tiled<'a> {
         let fold = solve3d
             && self.fold_reaches(&plan)?
             && fold_bytes as f64 <= FOLD_SHARE * plan.tile_bytes as f64
-            && plan.tile_bytes + fold_bytes <= req.budget;
+            && plan.tile_bytes + fold_bytes <= req.solve_budget();
         if solve3d {
             tracing::info!(
                 fold,
@@ -595,9 +620,10 @@ impl<'a> Tiled<'a> {
             padded = ?bp.pad_shape(),
             band_columns = bp.columns(),
             band_fraction = bp.columns() as f64 / (bp.pad_shape()[1] * (bp.pad_shape()[2] / 2 + 1)) as f64,
-            expected_peak_bytes = plan.tile_bytes,
+            expected_peak_bytes = plan.tile_bytes + req.held_bytes,
+            held_bytes = req.held_bytes,
             untiled_peak_bytes = plan.untiled_bytes,
-            budget_bytes = plan.budget,
+            budget_bytes = req.budget,
             "whole-field Tikhonov on the OTF's lateral band (no tiles: the exact untiled solve)"
         );
         self.plan = plan;
@@ -631,7 +657,7 @@ impl<'a> Tiled<'a> {
             Ok(m.bytes(
                 p,
                 super::solve_shape(p, v, &self.acq.optics, self.opts.otf_pad_z)?,
-            ) <= req.budget)
+            ) <= req.solve_budget())
         };
         while side > super::CORE_ALIGN && !fits(side)? {
             side -= super::CORE_ALIGN;
@@ -1125,11 +1151,11 @@ impl<'a> Tiled<'a> {
         let bytes = super::MemoryModel::of(Method::Tv)
             .bytes(shape, [auto[0], shape[1] + pad, shape[2] + pad])
             + fold_transient_bytes(&self.field, &self.acq.optics, self.opts);
-        if bytes > req.budget {
+        if bytes > req.solve_budget() {
             tracing::info!(
                 region = ?shape,
                 bytes,
-                budget_bytes = req.budget,
+                budget_bytes = req.solve_budget(),
                 "tiling: no TV overlap check (the TV solve of the region does not fit the budget)"
             );
             return Ok(None);
@@ -1360,7 +1386,7 @@ impl<'a> Tiled<'a> {
                         overlap_px = r,
                         tail_error_estimate = bound,
                         tolerance = req.tolerance,
-                        budget_bytes = req.budget,
+                        budget_bytes = req.solve_budget(),
                         "tiling: the overlap that keeps the tiles within the tolerance of an untiled solve does not fit the probe or the memory budget; the overlap is capped here, and tiles may differ from an untiled solve by about the estimate (smooth, low-frequency differences; scenes that fill the field reach farthest)"
                     );
                 } else if r > reach {
@@ -1730,10 +1756,10 @@ fn banded_plan_of(
         + 4 * (shape[0] * shape[1] * shape[2]) as u64
         + 4 * (shape[0] * by * bx) as u64;
     let untiled = super::MemoryModel::of(Method::Tikhonov).bytes(shape, pad);
-    if bytes > req.budget {
+    if bytes > req.solve_budget() {
         tracing::info!(
             banded_bytes = bytes,
-            budget_bytes = req.budget,
+            budget_bytes = req.solve_budget(),
             "whole-field band-limited Tikhonov does not fit the budget: tiling"
         );
         return Ok(None);
@@ -1742,7 +1768,7 @@ fn banded_plan_of(
         layout,
         untiled_bytes: untiled,
         tile_bytes: bytes,
-        budget: req.budget,
+        budget: req.solve_budget(),
         kernel_radius_px: 0.0,
     }))
 }
@@ -1984,6 +2010,15 @@ pub fn reconstruct_to_dir(
             acq_dir.display()
         );
     }
+    // the previews' accumulator is held beside every tile's solve
+    // (with no stack, prepare says what is wrong with the acquisition)
+    let shape = acq.led_path(0).map(|p| StackReader::open(&p)).transpose()?;
+    let req = &TileRequest {
+        held_bytes: shape.map_or(0, |r| {
+            StreamStats::held_bytes(r.header().shape, PREVIEW_SIDE)
+        }),
+        ..req.clone()
+    };
     let Some(mut t) = Tiled::prepare(&acq, opts, req, model, job)? else {
         return Ok(None);
     };
@@ -2017,7 +2052,7 @@ pub fn reconstruct_to_dir(
     };
     let mut dn = create_sink(&spec("dn"))?;
     let mut ri = create_sink(&spec("ri"))?;
-    let mut stats = StreamStats::new(grid, 1024);
+    let mut stats = StreamStats::new(grid, PREVIEW_SIDE);
     let mut r = t.run(&mut *dn, &mut *ri, Some(&mut stats), job)?;
     job.check()?;
     let t0 = Instant::now();
@@ -2075,8 +2110,9 @@ pub fn reconstruct_to_dir(
             "kernel_radius_px": t.plan().kernel_radius_px,
             "tv_tile_vs_twice_overlap": t.tv_overlap_check(),
             "tv_overlap_checks": t.tv_overlap_checks(),
-            "expected_peak_bytes": t.plan().tile_bytes,
-            "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.plan().budget,
+            "expected_peak_bytes": t.plan().tile_bytes + t.held_bytes,
+            "held_bytes": t.held_bytes,
+            "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.budget,
             "preview_downsampling": stats.factor(),
         }),
     );

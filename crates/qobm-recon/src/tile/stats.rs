@@ -64,8 +64,9 @@ impl Fine {
 pub struct StreamStats {
     grid: Grid,
     factor: usize,
-    sum: Array3<f64>,
-    count: Array3<u32>,
+    /// Sum of each f × f cell's voxels; the mean divides by the cell's voxel count in the
+    /// field (cells at the far edges hold fewer), so every voxel must be added once.
+    sum: Array3<f32>,
     fine: Fine,
     min: f32,
     max: f32,
@@ -74,19 +75,16 @@ pub struct StreamStats {
 impl StreamStats {
     /// For a volume on `grid`, downsampled laterally so the preview is at most `max_side`
     /// voxels on a side (factor a power of two, so it divides the 64-voxel block pitch).
-    /// Allocates `nz × (ny/f) × (nx/f) × 12` bytes and `nz × 64` KiB of histograms.
+    /// Allocates [`StreamStats::held_bytes`]: `nz × (ny/f) × (nx/f) × 4` bytes and
+    /// `nz × 64` KiB of histograms.
     pub fn new(grid: Grid, max_side: usize) -> StreamStats {
         let [nz, ny, nx] = grid.shape();
-        let mut f = 1;
-        while ny.max(nx).div_ceil(f) > max_side.max(1) {
-            f *= 2;
-        }
+        let f = Self::factor_for([ny, nx], max_side);
         let (py, px) = (ny.div_ceil(f), nx.div_ceil(f));
         StreamStats {
             grid,
             factor: f,
             sum: Array3::zeros((nz, py, px)),
-            count: Array3::zeros((nz, py, px)),
             fine: Fine {
                 lo: 0.0,
                 width: 0.0,
@@ -95,6 +93,23 @@ impl StreamStats {
             min: f32::INFINITY,
             max: f32::NEG_INFINITY,
         }
+    }
+
+    fn factor_for([ny, nx]: [usize; 2], max_side: usize) -> usize {
+        let mut f = 1;
+        while ny.max(nx).div_ceil(f) > max_side.max(1) {
+            f *= 2;
+        }
+        f
+    }
+
+    /// Bytes [`StreamStats::new`] allocates for a `[nz, ny, nx]` volume and `max_side`
+    /// (held for the whole stream, beside every block's solve).
+    pub fn held_bytes(shape: [usize; 3], max_side: usize) -> u64 {
+        let [nz, ny, nx] = shape;
+        let f = Self::factor_for([ny, nx], max_side);
+        let cells = (nz * ny.div_ceil(f) * nx.div_ceil(f)) as u64;
+        4 * cells + (nz * FINE * std::mem::size_of::<u32>()) as u64
     }
 
     /// The lateral downsampling factor.
@@ -116,7 +131,7 @@ impl StreamStats {
         }
         // Voxels in raster order (z, y, x), as the histogram's range grows in that order;
         // one pass per row: the finite check, min/max, the pooled sums (f columns per
-        // output cell, counted rather than divided) and the histogram.
+        // output cell) and the histogram.
         let mut row = vec![0f32; bx];
         for (z, plane) in data.outer_iter().enumerate() {
             let gz = origin[0] + z;
@@ -130,9 +145,8 @@ impl StreamStats {
                     }
                 };
                 let mut sum = self.sum.slice_mut(ndarray::s![gz, gy / f, ..]);
-                let mut count = self.count.slice_mut(ndarray::s![gz, gy / f, ..]);
-                // rows of the owned (standard-layout) accumulators are contiguous
-                let (Some(sum), Some(count)) = (sum.as_slice_mut(), count.as_slice_mut()) else {
+                // rows of the owned (standard-layout) accumulator are contiguous
+                let Some(sum) = sum.as_slice_mut() else {
                     return Err(ReconError::invalid(
                         "streamed statistics",
                         "layout",
@@ -151,8 +165,7 @@ impl StreamStats {
                             value: v,
                         });
                     }
-                    sum[gx] += v as f64;
-                    count[gx] += 1;
+                    sum[gx] += v;
                     left -= 1;
                     if left == 0 {
                         (gx, left) = (gx + 1, f);
@@ -181,7 +194,9 @@ impl StreamStats {
         self.add(origin, block.view())
     }
 
-    /// The downsampled volume (mean of each f × f cell), its voxel size scaled by f.
+    /// The downsampled volume (mean of each f × f cell of the field), its voxel size scaled
+    /// by f. Meant for a volume whose every voxel was added once: a cell not yet (wholly)
+    /// added reads low.
     pub fn preview(&self) -> Result<Volume<f32>> {
         let v = self.grid.voxel_um();
         let f = self.factor as f64;
@@ -189,9 +204,13 @@ impl StreamStats {
             [self.sum.dim().0, self.sum.dim().1, self.sum.dim().2],
             [v[0], v[1] * f, v[2] * f],
         )?;
-        let a = ndarray::Zip::from(&self.sum)
-            .and(&self.count)
-            .map_collect(|&s, &c| if c > 0 { (s / c as f64) as f32 } else { 0.0 });
+        let [_, ny, nx] = self.grid.shape();
+        let f = self.factor;
+        // voxels of the field in the cells of row / column i of the preview
+        let span = |i: usize, n: usize| (n - i * f).min(f) as f32;
+        let a = ndarray::Array3::from_shape_fn(self.sum.dim(), |(z, y, x)| {
+            self.sum[[z, y, x]] / (span(y, ny) * span(x, nx))
+        });
         Ok(Volume::new(g, a)?)
     }
 
@@ -375,13 +394,15 @@ mod tests {
                 .map(|&v| v as f64)
                 .sum::<f64>()
                 / 16.0;
+            // f32 sums of 16 voxels of |v| ≤ 1.2e-2: rounding ≤ 1e-8 on the mean; a voxel
+            // pooled into the wrong cell moves it by ≥ 6e-5
             assert!(
-                (v as f64 - cell).abs() < 1e-9,
+                (v as f64 - cell).abs() < 1e-8,
                 "whole ({z}, {y}, {x}): {v} vs {cell}"
             );
             let s = ps.view()[[z, y, x]];
             assert!(
-                (s as f64 - cell).abs() < 1e-9,
+                (s as f64 - cell).abs() < 1e-8,
                 "strips ({z}, {y}, {x}): {s} vs {cell}"
             );
         }
