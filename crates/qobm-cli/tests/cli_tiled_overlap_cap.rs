@@ -3,7 +3,7 @@
 //! overlap at the largest the budget allows, warns with the tail's error estimate, and the
 //! tile it plans fits the budget; a larger budget allows a larger overlap. The estimate the
 //! warning gives is checked against the tiled result's measured difference from the untiled
-//! solve.
+//! solve: within a factor of ten below it and five above.
 
 mod common;
 use common::{code, qobm, rel_l2, script, stderr};
@@ -91,8 +91,12 @@ fn an_estimator_reaching_past_the_budget_gets_the_largest_overlap_that_fits_and_
     let (u, t) = (read("u"), read("small"));
     let measured = rel_l2(t.view(), u.view(), ov as usize);
     eprintln!("capped overlap {ov}: estimate {estimate:.2e}, tiled vs untiled {measured:.2e}");
+    // The estimate counts every datum beyond the overlap in every direction; a core voxel
+    // misses only the data outside its tile, and is that close to them only at the core's
+    // edge: the estimate runs high (measured/estimate 0.19 at overlap 48, 1.1-1.6 at 64-80
+    // where the tiles' own OTF lattice adds its share, BENCHMARKS "Session 13").
     assert!(
-        measured > 1e-3 && (0.2..5.0).contains(&(measured / estimate)),
+        measured > 1e-3 && (0.1..5.0).contains(&(measured / estimate)),
         "estimate {estimate:.2e} vs measured {measured:.2e}"
     );
     // four times the budget: a larger overlap, still within it

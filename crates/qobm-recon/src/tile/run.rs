@@ -1387,7 +1387,7 @@ impl<'a> Tiled<'a> {
                         tail_error_estimate = bound,
                         tolerance = req.tolerance,
                         budget_bytes = req.solve_budget(),
-                        "tiling: the overlap that keeps the tiles within the tolerance of an untiled solve does not fit the probe or the memory budget; the overlap is capped here, and tiles may differ from an untiled solve by about the estimate (smooth, low-frequency differences; scenes that fill the field reach farthest)"
+                        "tiling: the overlap that keeps the tiles within the tolerance of an untiled solve does not fit the probe or the memory budget; the overlap is capped here, and tiles may differ from an untiled solve by up to about the estimate (smooth, low-frequency differences; scenes that fill the field reach farthest)"
                     );
                 } else if r > reach {
                     tracing::warn!(
