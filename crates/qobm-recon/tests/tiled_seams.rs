@@ -125,3 +125,61 @@ fn no_borders_give_none_and_a_wrong_core_is_refused() {
     assert!(m.add(0, v.slice(s![.., ..100, ..128])).is_err());
     assert!(m.add(0, v.slice(s![..1, ..128, ..128])).is_err());
 }
+
+#[test]
+fn the_per_plane_report_finds_the_one_plane_with_steps() {
+    let l = TileLayout::new([5, 300, 300], [128, 128], [16, 16]).unwrap();
+    let mut v = smooth([5, 300, 300], 11);
+    // plane 3 nearly flat (an object-free plane of a deep stack), its tiles offset by
+    // steps far below the volume's contrast but far above its own inside jumps
+    v.slice_mut(s![3, .., ..]).mapv_inplace(|a| 1e-3 * a);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+    for i in 0..l.count() {
+        let t = l.tile(i);
+        let c = rng.gen_range(-0.05..0.05) as f32;
+        let (y, x) = (t.core_origin[0], t.core_origin[1]);
+        v.slice_mut(s![3, y..y + t.core_shape[0], x..x + t.core_shape[1]])
+            .mapv_inplace(|a| a + c);
+    }
+    let r = meter(&l, &v, &[]).report().unwrap();
+    let cuts = [128, 256];
+    for z in 0..5 {
+        let want = direct(v.slice(s![z..z + 1, .., ..]), &cuts);
+        let got = r.plane_ratios[z].unwrap();
+        eprintln!("plane {z}: meter {got:.4}, direct {want:.4}");
+        assert!(
+            (got - want).abs() < 1e-9 * want,
+            "plane {z}: {got} vs {want}"
+        );
+        if z == 3 {
+            assert!(got > 10.0, "plane 3: {got}");
+        } else {
+            // one plane's borders: 1200 pairs of a field with periods up to 40 voxels
+            assert!((0.8..1.25).contains(&got), "plane {z}: {got}");
+        }
+    }
+    assert_eq!(r.plane_ratio_max().unwrap().0, 3);
+    let med = r.plane_ratio_median().unwrap();
+    assert!((0.8..1.25).contains(&med), "median {med}");
+    // the pooled ratio is what the meter has always reported, and close to the direct one
+    let pooled = direct(v.view(), &cuts);
+    assert!(
+        (r.ratio - pooled).abs() < 1e-9 * pooled,
+        "{} vs {pooled}",
+        r.ratio
+    );
+    // plane 3's step against max |x|, by hand: every border pair of plane 3
+    let max_abs = v.iter().fold(0f32, |m, &a| m.max(a.abs())) as f64;
+    let (mut s3, mut n3) = (0f64, 0u64);
+    for &c in &cuts {
+        for k in 0..300 {
+            s3 += (v[[3, c, k]] - v[[3, c - 1, k]]).abs() as f64
+                + (v[[3, k, c]] - v[[3, k, c - 1]]).abs() as f64;
+            n3 += 2;
+        }
+    }
+    let want = s3 / n3 as f64 / max_abs;
+    let got = r.worst_plane_jump_over_max();
+    assert!((got - want).abs() < 1e-6 * want, "{got} vs {want}");
+    assert!(got < 0.1, "steps are small against the contrast: {got}");
+}

@@ -243,7 +243,12 @@ fn bench(a: &Args, dir: &Path, g: &crate::Global) -> anyhow::Result<()> {
                 v.iter().filter_map(|x| x.as_u64()).map(|x| x as usize).collect::<Vec<_>>()
             });
         }
-        rows.push((m, wall, peak, r.timings.clone(), prov["tiling"].clone(), r.seam_ratio));
+        // the per-plane seam lists stay in the provenance; the line gives their summary
+        let mut tiling = prov["tiling"].clone();
+        if let Some(t) = tiling.as_object_mut() {
+            t.remove("seams");
+        }
+        rows.push((m, wall, peak, r.timings.clone(), tiling, r.seams.clone()));
     }
     // one complex 3D FFT of a padded tile
     let ts = tile_shape.context("no tile shape in the provenance")?;
@@ -268,7 +273,16 @@ fn bench(a: &Args, dir: &Path, g: &crate::Global) -> anyhow::Result<()> {
             voxels / wall / 1e6,
             wall / t_fft,
             wall / t_read,
-            seam.map_or("-".to_string(), |v| format!("{v:.4}")),
+            seam.as_ref().map_or("-".to_string(), |r| {
+                let max = r.plane_ratio_max();
+                format!(
+                    "{:.4} (per plane: median {}, max {}; its border jump / max |dn| {:.2e})",
+                    r.ratio,
+                    r.plane_ratio_median().map_or("-".into(), |v| format!("{v:.3}")),
+                    max.map_or("-".into(), |(z, v)| format!("{v:.3} at plane {z}")),
+                    r.worst_plane_jump_over_max()
+                )
+            }),
         );
     }
     Ok(())

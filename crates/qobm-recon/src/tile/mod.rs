@@ -192,13 +192,81 @@ impl TileLayout {
 /// the two voxels on either side of a core boundary (last voxel of one core, first of its
 /// neighbour, along y or x, every plane) divided by the mean |jump| between lateral
 /// neighbours inside the cores. A volume without seams gives ≈ 1; a step at the borders
-/// raises it. Keeps each core's four edge lines (4 · nz · core voxels per tile).
+/// raises it. Also per plane ([`SeamReport`]): a deep stack's object-free planes have small
+/// inside jumps, so the pooled ratio alone does not say where its steps are or how large
+/// they are against the volume's contrast. Keeps each core's four edge lines
+/// (4 · nz · core voxels per tile).
 #[derive(Debug, Clone)]
 pub struct SeamMeter {
     layout: TileLayout,
     /// Per tile: first row, last row (`[nz, cx]`), first column, last column (`[nz, cy]`).
     edges: Vec<Option<[Array2<f32>; 4]>>,
-    inside: (f64, u64),
+    /// Per plane: sum of |jump| inside the cores and the pairs counted.
+    inside: Vec<(f64, u64)>,
+    /// max |x| over the cores added.
+    max_abs: f32,
+}
+
+/// What [`SeamMeter::report`] measured over the borders between tiles both added.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeamReport {
+    /// The pooled ratio over every plane ([`SeamMeter::ratio`]).
+    pub ratio: f64,
+    /// Per plane: mean |jump| across the borders / mean |jump| inside the cores (`None`
+    /// where the plane is constant inside the cores).
+    pub plane_ratios: Vec<Option<f64>>,
+    /// Per plane: mean |jump| across the borders (units of x).
+    pub plane_border_jumps: Vec<f64>,
+    /// max |x| over the cores added (units of x): the scale a step is seen against.
+    pub max_abs: f64,
+}
+
+impl SeamReport {
+    /// Median of the defined per-plane ratios (`None`: none defined).
+    pub fn plane_ratio_median(&self) -> Option<f64> {
+        let mut v: Vec<f64> = self.plane_ratios.iter().flatten().copied().collect();
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        Some(if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            0.5 * (v[n / 2 - 1] + v[n / 2])
+        })
+    }
+    /// The largest per-plane ratio and its plane (`None`: none defined).
+    pub fn plane_ratio_max(&self) -> Option<(usize, f64)> {
+        self.plane_ratios
+            .iter()
+            .enumerate()
+            .filter_map(|(z, r)| r.map(|r| (z, r)))
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+    }
+    /// The mean border jump of the plane with the largest ratio ([`SeamReport::plane_ratio_max`])
+    /// over [`SeamReport::max_abs`]: how large the worst plane's step is against the volume's
+    /// contrast (0 when no ratio is defined or x is 0).
+    pub fn worst_plane_jump_over_max(&self) -> f64 {
+        match self.plane_ratio_max() {
+            Some((z, _)) if self.max_abs > 0.0 => self.plane_border_jumps[z] / self.max_abs,
+            _ => 0.0,
+        }
+    }
+    /// The report as JSON (provenance).
+    pub fn to_json(&self) -> serde_json::Value {
+        let max = self.plane_ratio_max();
+        serde_json::json!({
+            "ratio": self.ratio,
+            "plane_ratio_median": self.plane_ratio_median(),
+            "plane_ratio_max": max.map(|m| m.1),
+            "plane_of_max_ratio": max.map(|m| m.0),
+            "worst_plane_border_jump_over_max_abs": self.worst_plane_jump_over_max(),
+            "max_abs": self.max_abs,
+            "plane_ratios": self.plane_ratios,
+            "plane_border_jumps": self.plane_border_jumps,
+        })
+    }
 }
 
 impl SeamMeter {
@@ -207,7 +275,8 @@ impl SeamMeter {
         SeamMeter {
             layout: layout.clone(),
             edges: vec![None; layout.count()],
-            inside: (0.0, 0),
+            inside: vec![(0.0, 0); layout.field()[0]],
+            max_abs: 0.0,
         }
     }
 
@@ -222,34 +291,48 @@ impl SeamMeter {
                 got: vec![nz, cy, cx],
             });
         }
-        let (mut s, mut n) = (0f64, 0u64);
-        for (ax, len) in [(1, cy), (2, cx)] {
-            if len > 1 {
-                let a = core.slice_axis(ndarray::Axis(ax), (1..len).into());
-                let b = core.slice_axis(ndarray::Axis(ax), (0..len - 1).into());
-                ndarray::Zip::from(a)
-                    .and(b)
-                    .for_each(|&p, &q| s += (p - q).abs() as f64);
-                n += a.len() as u64;
+        for (z, plane) in core.outer_iter().enumerate() {
+            let (mut s, mut n) = (0f64, 0u64);
+            for (ax, len) in [(0, cy), (1, cx)] {
+                if len > 1 {
+                    let a = plane.slice_axis(ndarray::Axis(ax), (1..len).into());
+                    let b = plane.slice_axis(ndarray::Axis(ax), (0..len - 1).into());
+                    ndarray::Zip::from(a)
+                        .and(b)
+                        .for_each(|&p, &q| s += (p - q).abs() as f64);
+                    n += a.len() as u64;
+                }
             }
+            self.inside[z].0 += s;
+            self.inside[z].1 += n;
         }
-        self.inside.0 += s;
-        self.inside.1 += n;
+        self.max_abs = core.iter().fold(self.max_abs, |m, &v| m.max(v.abs()));
         let line = |ax: usize, i: usize| core.index_axis(ndarray::Axis(ax), i).to_owned();
         self.edges[index] = Some([line(1, 0), line(1, cy - 1), line(2, 0), line(2, cx - 1)]);
         Ok(())
     }
 
-    /// The ratio over the borders between tiles both added; `None` without such a border
-    /// (one tile, or no neighbours added) or when the inside is constant.
+    /// The ratio over the borders between tiles both added, all planes pooled; `None`
+    /// without such a border (one tile, or no neighbours added) or when the inside is
+    /// constant.
     pub fn ratio(&self) -> Option<f64> {
+        self.report().map(|r| r.ratio)
+    }
+
+    /// The pooled and per-plane figures over the borders between tiles both added; `None`
+    /// as for [`SeamMeter::ratio`].
+    pub fn report(&self) -> Option<SeamReport> {
         let [ny, nx] = self.layout.counts();
-        let (mut s, mut n) = (0f64, 0u64);
+        let nz = self.inside.len();
+        let mut on = vec![0f64; nz];
+        let mut n = 0u64;
         let mut jump = |a: &Array2<f32>, b: &Array2<f32>| {
-            ndarray::Zip::from(a)
-                .and(b)
-                .for_each(|&p, &q| s += (p - q).abs() as f64);
-            n += a.len() as u64;
+            for (z, (ra, rb)) in a.outer_iter().zip(b.outer_iter()).enumerate() {
+                ndarray::Zip::from(ra)
+                    .and(rb)
+                    .for_each(|&p, &q| on[z] += (p - q).abs() as f64);
+            }
+            n += a.ncols() as u64;
         };
         for iy in 0..ny {
             for ix in 0..nx {
@@ -264,8 +347,23 @@ impl SeamMeter {
                 }
             }
         }
-        let (si, ni) = self.inside;
-        (n > 0 && ni > 0 && si > 0.0).then(|| (s / n as f64) / (si / ni as f64))
+        let si: f64 = self.inside.iter().map(|p| p.0).sum();
+        let ni: u64 = self.inside.iter().map(|p| p.1).sum();
+        if n == 0 || ni == 0 || si <= 0.0 {
+            return None;
+        }
+        let border: Vec<f64> = on.iter().map(|&s| s / n as f64).collect();
+        let plane_ratios = border
+            .iter()
+            .zip(&self.inside)
+            .map(|(&b, &(s, c))| (c > 0 && s > 0.0).then(|| b / (s / c as f64)))
+            .collect();
+        Some(SeamReport {
+            ratio: (on.iter().sum::<f64>() / (n * nz as u64) as f64) / (si / ni as f64),
+            plane_ratios,
+            plane_border_jumps: border,
+            max_abs: self.max_abs as f64,
+        })
     }
 }
 

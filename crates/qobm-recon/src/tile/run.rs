@@ -156,6 +156,8 @@ pub struct TiledResult {
     /// The seam metric ([`super::SeamMeter`]) over the borders between tiles written in this
     /// run; `None` when there is no such border.
     pub seam_ratio: Option<f64>,
+    /// The seam metric's pooled and per-plane figures ([`super::SeamReport`]).
+    pub seams: Option<super::SeamReport>,
     /// Whether the field was solved whole on the OTF's lateral band ([`BandedPlan`]); its
     /// "tiles" are then only the blocks written.
     pub banded: bool,
@@ -1561,11 +1563,19 @@ impl<'a> Tiled<'a> {
         let w = written?;
         let s = solved?;
         job.finish();
-        let seam_ratio = w.seams.ratio();
-        tracing::info!(
-            seam_ratio,
-            "seam metric: mean |jump| across tile borders / mean |jump| inside the cores"
-        );
+        let seams = w.seams.report();
+        let seam_ratio = seams.as_ref().map(|r| r.ratio);
+        if let Some(r) = &seams {
+            let max = r.plane_ratio_max();
+            tracing::info!(
+                seam_ratio,
+                plane_ratio_median = r.plane_ratio_median(),
+                plane_ratio_max = max.map(|m| m.1),
+                plane_of_max = max.map(|m| m.0),
+                worst_plane_border_jump_over_max_abs = r.worst_plane_jump_over_max(),
+                "seam metric: mean |jump| across tile borders / mean |jump| inside the cores (all planes; per plane; the worst plane's mean border jump against max |x|)"
+            );
+        }
         let mut warnings = w.warnings;
         if s.masked > 0 {
             warnings.push(format!(
@@ -1590,6 +1600,7 @@ impl<'a> Tiled<'a> {
             tiles_written: count - skipped,
             tiles_skipped: skipped,
             seam_ratio,
+            seams,
             banded: self.is_banded(),
         })
     }
@@ -2114,6 +2125,7 @@ pub fn reconstruct_to_dir(
             "held_bytes": t.held_bytes,
             "untiled_peak_bytes": t.plan().untiled_bytes, "budget_bytes": t.budget,
             "preview_downsampling": stats.factor(),
+            "seams": r.seams.as_ref().map(|s| s.to_json()),
         }),
     );
     prov.extra(
