@@ -113,12 +113,13 @@ fn peak_memory_follows_the_tile_not_the_field() {
     assert!(ru > 2.0, "untiled peaks {untiled:?}: ratio {ru}");
 }
 
-/// A run planned within `--max-memory` stays within it, measured: Tikhonov on the field's
-/// band (the default for an over-budget field) and in forced tiles, and TV in tiles, on a
-/// 1024² field whose untiled solves exceed the budget. The plan counts what is held beside
-/// every solve (the streamed previews' accumulator) as well as the solve.
+/// A run planned within `--max-memory` stays within it, measured: Tikhonov as chosen for an
+/// over-budget field (on the field's band when that fits, else in tiles) and in forced
+/// tiles, and TV in tiles, on a 1024² field whose untiled solves exceed the budget. The
+/// plan counts what is held beside every solve (the streamed previews' accumulator) as well
+/// as the solve.
 #[test]
-#[ignore = "fails today, kept to fix: the band-limited Tikhonov run of this field peaks at 249 MiB against its plan's 148 MiB and the 160 MiB budget (fixed costs the plan leaves out); run with --ignored"]
+#[ignore = "fails today, kept to fix: all three runs peak at 206 MiB in the probe's overlap estimator (kernel_tail_radius_px), which the probe's size does not count, and their tiles run 28-51 MiB over their plans (fixed costs); run with --ignored"]
 fn a_tiled_run_stays_within_its_memory_budget() {
     let tmp = tempfile::tempdir().unwrap();
     let acq = tmp.path().join("acq");
@@ -126,7 +127,7 @@ fn a_tiled_run_stays_within_its_memory_budget() {
     let a = acq.display().to_string();
     let budget: u64 = 160 << 20;
     for (name, extra) in [
-        ("band", &[][..]),
+        ("auto", &[][..]),
         ("tiles", &["--tile", "256,256"][..]),
         ("tv", &["--method", "tv"][..]),
     ] {
@@ -140,7 +141,8 @@ fn a_tiled_run_stays_within_its_memory_budget() {
         .unwrap();
         let t = &prov["tiling"];
         eprintln!(
-            "{name}: peak RSS {} MiB, expected {} MiB (held beside the solve {} MiB), untiled {} MiB, budget {} MiB",
+            "{name} (band: {}): peak RSS {} MiB, expected {} MiB (held beside the solve {} MiB), untiled {} MiB, budget {} MiB",
+            t["whole_field_band_limited"],
             peak >> 20,
             t["expected_peak_bytes"].as_u64().unwrap() >> 20,
             t["held_bytes"].as_u64().unwrap() >> 20,
