@@ -192,7 +192,7 @@ fn tiled_tikhonov_matches_untiled_and_less_overlap_matches_worse() {
     // the run's seam metric against the same ratio of the untiled volume (whole field)
     let borders = [128, 256, 384];
     let seam_u = seam_ratio(untiled.dn.view(), &borders, 0);
-    let seam_t = res.seam_ratio.unwrap();
+    let seam_t = res.seam_ratio().unwrap();
     let seam_direct = seam_ratio(tiled_dn.view(), &borders, 0);
     eprintln!(
         "Tikhonov 32x512x512, cores 128, overlap {ov}: rel L2 tiled vs untiled {err:.2e}; \

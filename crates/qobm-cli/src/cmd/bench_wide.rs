@@ -273,16 +273,7 @@ fn bench(a: &Args, dir: &Path, g: &crate::Global) -> anyhow::Result<()> {
             voxels / wall / 1e6,
             wall / t_fft,
             wall / t_read,
-            seam.as_ref().map_or("-".to_string(), |r| {
-                let max = r.plane_ratio_max();
-                format!(
-                    "{:.4} (per plane: median {}, max {}; its border jump / max |dn| {:.2e})",
-                    r.ratio,
-                    r.plane_ratio_median().map_or("-".into(), |v| format!("{v:.3}")),
-                    max.map_or("-".into(), |(z, v)| format!("{v:.3} at plane {z}")),
-                    r.worst_plane_jump_over_max()
-                )
-            }),
+            seam.as_ref().map_or("-".to_string(), |r| r.summary()),
         );
     }
     Ok(())

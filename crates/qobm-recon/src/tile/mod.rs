@@ -253,6 +253,19 @@ impl SeamReport {
             _ => 0.0,
         }
     }
+    /// One line: the pooled ratio, the per-plane median and max, the worst plane's step.
+    pub fn summary(&self) -> String {
+        let na = || "-".to_string();
+        format!(
+            "{:.4} (per plane: median {}, max {}; its border jump / max |x| {:.2e})",
+            self.ratio,
+            self.plane_ratio_median()
+                .map_or_else(na, |v| format!("{v:.3}")),
+            self.plane_ratio_max()
+                .map_or_else(na, |(z, v)| format!("{v:.3} at plane {z}")),
+            self.worst_plane_jump_over_max()
+        )
+    }
     /// The report as JSON (provenance).
     pub fn to_json(&self) -> serde_json::Value {
         let max = self.plane_ratio_max();

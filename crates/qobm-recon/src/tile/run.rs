@@ -154,13 +154,18 @@ pub struct TiledResult {
     /// Tiles skipped because the sinks had them (`resume`).
     pub tiles_skipped: usize,
     /// The seam metric ([`super::SeamMeter`]) over the borders between tiles written in this
-    /// run; `None` when there is no such border.
-    pub seam_ratio: Option<f64>,
-    /// The seam metric's pooled and per-plane figures ([`super::SeamReport`]).
+    /// run, pooled and per plane ([`super::SeamReport`]); `None` when there is no such border.
     pub seams: Option<super::SeamReport>,
     /// Whether the field was solved whole on the OTF's lateral band ([`BandedPlan`]); its
     /// "tiles" are then only the blocks written.
     pub banded: bool,
+}
+
+impl TiledResult {
+    /// The pooled seam ratio ([`super::SeamMeter::ratio`]); `None` without borders.
+    pub fn seam_ratio(&self) -> Option<f64> {
+        self.seams.as_ref().map(|r| r.ratio)
+    }
 }
 
 /// [`plan_tiling`] of a `shape` field of `acq` solved by `opts` within `req`'s budget.
@@ -1564,11 +1569,10 @@ impl<'a> Tiled<'a> {
         let s = solved?;
         job.finish();
         let seams = w.seams.report();
-        let seam_ratio = seams.as_ref().map(|r| r.ratio);
         if let Some(r) = &seams {
             let max = r.plane_ratio_max();
             tracing::info!(
-                seam_ratio,
+                seam_ratio = r.ratio,
                 plane_ratio_median = r.plane_ratio_median(),
                 plane_ratio_max = max.map(|m| m.1),
                 plane_of_max = max.map(|m| m.0),
@@ -1599,7 +1603,6 @@ impl<'a> Tiled<'a> {
             source: self.source.clone(),
             tiles_written: count - skipped,
             tiles_skipped: skipped,
-            seam_ratio,
             seams,
             banded: self.is_banded(),
         })
