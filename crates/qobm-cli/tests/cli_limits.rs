@@ -14,9 +14,11 @@ use std::time::{Duration, Instant};
 /// An endless loop printing its counter every 1000 iterations.
 const SPIN: &str = "let i = 0;\nloop {\n  i += 1;\n  if i % 1000 == 0 { print(i); }\n}\n";
 
-/// The reference 3D OTF on a 8×384×384 grid (many seconds: far longer than the limits
-/// and signal delays below), then a save that must never happen.
-const LONG: &str = r#"let g = grid([8, 384, 384], [0.2, 0.1, 0.1]);
+/// The reference 3D OTF on a 16×768×768 grid, then a save that must never happen. It
+/// runs about 12 s in the test profile on a 2-core machine: ten times the limits and
+/// signal delays below, so a faster machine still cannot finish it inside them (the
+/// 8×384×384 grid this had took 1.4 s here and finished inside a 1 s limit on CI).
+const LONG: &str = r#"let g = grid([16, 768, 768], [0.2, 0.1, 0.1]);
 let o = optics(#{ wavelength_um: 0.72, n0: 1.40, na: 0.7 });
 let s = source_lobe(g, o, #{ centre_na: 0.4, width_na: 0.3 });
 print("started");
