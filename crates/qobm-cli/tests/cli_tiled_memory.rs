@@ -119,7 +119,7 @@ fn peak_memory_follows_the_tile_not_the_field() {
 /// plan counts what is held beside every solve (the streamed previews' accumulator) as well
 /// as the solve.
 #[test]
-#[ignore = "fails today, kept to fix: all three runs peak at 206 MiB in the probe's overlap estimator (kernel_tail_radius_px), which the probe's size does not count, and their tiles run 28-51 MiB over their plans (fixed costs); run with --ignored"]
+#[ignore = "fails today, kept to fix: at 160M the runs peak at 163-176 MiB; the probe's overlap estimator now holds 16 B per padded voxel beside the plan (164 MiB, was 206), within the probe's planned solve, but no plan counts the process's own ~22 MiB (binary, runtime, allocator) and tiles run about 5 % over their model; run with --ignored"]
 fn a_tiled_run_stays_within_its_memory_budget() {
     let tmp = tempfile::tempdir().unwrap();
     let acq = tmp.path().join("acq");

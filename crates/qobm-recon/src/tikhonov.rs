@@ -598,17 +598,97 @@ impl TikhonovPlan {
             });
     }
 
+    /// The estimator's impulse response to stack `k` (data → solution, seed Eq. 17),
+    /// g_k = F⁻¹{conj(T_k) / (Σ|T|² + α)}, on the padded grid (FFT order, centre at voxel 0),
+    /// into `out`; `scratch` is a half spectrum of the padded grid used as work space (its
+    /// contents are destroyed). Both are replaced when not of the padded grid's shapes.
+    pub(crate) fn kernel_into(
+        &self,
+        k: usize,
+        alpha: f64,
+        scratch: &mut Array3<C32>,
+        out: &mut Array3<f32>,
+    ) {
+        let [pz, py, px] = self.pad_shape;
+        if scratch.dim() != self.half[k].dim() || !scratch.is_standard_layout() {
+            *scratch = zeroed(self.half[k].dim());
+        }
+        if out.dim() != (pz, py, px) || !out.is_standard_layout() {
+            *out = zeroed((pz, py, px));
+        }
+        ndarray::Zip::from(&mut *scratch)
+            .and(&self.half[k])
+            .par_for_each(|g, t| *g = t.conj());
+        self.divide(scratch, alpha);
+        fft::irfft3_into(scratch, out);
+    }
+
+    /// Σ over the padded grid of |e|², e = Σ_k (g_k · m) ⊛ d_k: the part of the padded
+    /// solution of `data` (zero-padded, one stack per OTF) that the impulse responses
+    /// [`Self::kernel_into`] make where `m(y, x)` is true (lateral FFT-order offsets). With
+    /// `m` true everywhere it is ‖x‖² of the padded solution. Holds four padded volumes'
+    /// worth of buffers, the plan aside (16 bytes per padded voxel): the kernels and the data's
+    /// spectra are recomputed per call, 3 transforms per stack and one inverse.
+    pub(crate) fn masked_response_energy(
+        &self,
+        data: &[ArrayView3<f32>],
+        alpha: f64,
+        m: impl Fn(usize, usize) -> bool + Sync,
+    ) -> Result<f64> {
+        let [pz, py, px] = self.pad_shape;
+        let half = (pz, py, px / 2 + 1);
+        let mut acc = zeroed::<C32>(half);
+        let mut th = zeroed::<C32>(half);
+        let mut dh = zeroed::<C32>(half);
+        let mut g = zeroed::<f32>((pz, py, px));
+        for (k, d) in data.iter().enumerate() {
+            if shape3(d) != self.data_shape {
+                return Err(ReconError::ShapeMismatch {
+                    context: format!("Tikhonov response: stack {k}"),
+                    expected: self.data_shape.to_vec(),
+                    got: d.shape().to_vec(),
+                });
+            }
+            self.kernel_into(k, alpha, &mut th, &mut g);
+            g.outer_iter_mut().into_par_iter().for_each(|mut plane| {
+                plane.indexed_iter_mut().for_each(|((y, x), v)| {
+                    if !m(y, x) {
+                        *v = 0.0;
+                    }
+                })
+            });
+            fft::rfft3_into(g.view(), &mut th);
+            if let Some((plane, y, x, value)) =
+                rfft3_padded_into(d.view(), self.pad_shape, PadMode::Zero, &mut dh)
+            {
+                return Err(ReconError::NonFinite {
+                    source_name: format!("stack {k}"),
+                    plane,
+                    y,
+                    x,
+                    value,
+                });
+            }
+            ndarray::Zip::from(&mut acc)
+                .and(&th)
+                .and(&dh)
+                .par_for_each(|a, &t, &d| *a += t * d);
+        }
+        drop((th, dh));
+        fft::irfft3_into(&mut acc, &mut g);
+        Ok(g.iter().map(|&v| (v as f64).powi(2)).sum())
+    }
+
     /// Lateral energy map of the estimator's impulse responses (data → solution, seed
-    /// Eq. 17): e(y, x) = Σ_k Σ_z |g_k(z, y, x)|², g_k = F⁻¹{conj(T_k) / (Σ|T|² + α)}, on the
-    /// padded grid (FFT order, centre at voxel 0). How far it reaches is how much overlap a
-    /// tile needs. Allocates one half spectrum and one padded real volume at a time.
+    /// Eq. 17): e(y, x) = Σ_k Σ_z |g_k(z, y, x)|², g_k of [`Self::kernel_into`]. How far it
+    /// reaches is how much overlap a tile needs. Holds one half spectrum and one padded
+    /// real volume.
     pub fn kernel_energy(&self, alpha: f64) -> ndarray::Array2<f64> {
         let [_, py, px] = self.pad_shape;
         let mut e = ndarray::Array2::<f64>::zeros((py, px));
-        for t in &self.half {
-            let mut g = t.mapv(|v| v.conj());
-            self.divide(&mut g, alpha);
-            let r = fft::irfft3(g, px);
+        let (mut g, mut r) = (zeroed::<C32>((0, 0, 0)), zeroed::<f32>((0, 0, 0)));
+        for k in 0..self.half.len() {
+            self.kernel_into(k, alpha, &mut g, &mut r);
             for plane in r.outer_iter() {
                 ndarray::Zip::from(&mut e)
                     .and(&plane)
@@ -1156,6 +1236,73 @@ mod tests {
         ([2, 5, 6], [3, 5, 6], PadMode::Zero),     // nz < 4 planes (unfused core path)
         ([1, 16, 16], [1, 20, 24], PadMode::Reflect), // Nz = 1
     ];
+
+    /// The truncation estimator's energy against a direct evaluation: each kernel from the
+    /// full complex OTF (f64 denominator, complex inverse FFT), masked, and convolved with
+    /// the zero-padded data by the circular sum itself (no FFT), for a lateral disc mask,
+    /// its complement and the whole grid; the whole grid is also the padded solve's ‖x‖².
+    #[test]
+    fn masked_response_energy_is_the_direct_circular_sum() {
+        let (pad, ds, alpha) = ([3usize, 8, 6], [2usize, 6, 5], 0.3);
+        let p = plan(pad, ds, 2, PadMode::Zero);
+        let otfs: Vec<Array3<C32>> = (0..2)
+            .map(|i| fft::fft3_real(random(pad, 100 + i as u64).view()))
+            .collect();
+        let data: Vec<Array3<f32>> = (0..2).map(|i| random(ds, 7 + i)).collect();
+        let views: Vec<_> = data.iter().map(|d| d.view()).collect();
+        let kernels: Vec<Array3<f64>> = otfs
+            .iter()
+            .map(|t| {
+                let mut g = Array3::from_shape_fn(t.dim(), |i| {
+                    let s: f64 = otfs.iter().map(|o| o[i].norm_sqr() as f64).sum();
+                    t[i].conj() / (s + alpha) as f32
+                });
+                fft::fft3(&mut g, Direction::Inverse);
+                g.mapv(|c| c.re as f64)
+            })
+            .collect();
+        let [pz, py, px] = pad;
+        let direct = |m: &dyn Fn(usize, usize) -> bool| -> f64 {
+            let mut e = Array3::<f64>::zeros((pz, py, px));
+            for (g, d) in kernels.iter().zip(&data) {
+                for ((z, y, x), &dv) in d.indexed_iter() {
+                    for ((a, b, c), &gv) in g.indexed_iter() {
+                        if m(b, c) {
+                            e[[(z + a) % pz, (y + b) % py, (x + c) % px]] += gv * dv as f64;
+                        }
+                    }
+                }
+            }
+            e.iter().map(|v| v * v).sum()
+        };
+        let disc = |y: usize, x: usize| {
+            let (dy, dx) = (y.min(py - y), x.min(px - x));
+            dy * dy + dx * dx <= 4
+        };
+        let out = |y: usize, x: usize| !disc(y, x);
+        let all = |_: usize, _: usize| true;
+        for (name, m) in [
+            ("disc", &disc as &(dyn Fn(usize, usize) -> bool + Sync)),
+            ("outside", &out),
+            ("all", &all),
+        ] {
+            let got = p.masked_response_energy(&views, alpha, m).unwrap();
+            let want = direct(m);
+            assert!(
+                want > 0.0 && ((got - want) / want).abs() < 1e-4,
+                "{name}: {got} against the direct sum {want}"
+            );
+        }
+        let x = p.solve_padded(&p.spectra(&views, &Job::silent()).unwrap(), alpha);
+        let x2: f64 = x.iter().map(|&v| (v as f64).powi(2)).sum();
+        let got = p.masked_response_energy(&views, alpha, all).unwrap();
+        assert!(((got - x2) / x2).abs() < 1e-5, "{got} against ‖x‖² {x2}");
+        assert!(
+            p.masked_response_energy(&views, alpha, |_, _| false)
+                .unwrap()
+                == 0.0
+        );
+    }
 
     #[test]
     fn padded_forward_equals_rfft3_of_the_padded_copy() {

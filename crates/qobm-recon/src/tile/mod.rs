@@ -608,8 +608,10 @@ pub fn kernel_radius_px(plan: &TikhonovPlan, alpha: f64, voxel_yx_um: [f64; 2], 
 /// estimate is still above `tol` there, that radius and its estimate are returned (the
 /// caller warns; [`max_overlap`] gives the largest overlap a memory budget allows).
 ///
-/// Costs two 3D transforms per pair for the kernels, one per pair for the data, and per
-/// bisection step one per pair plus one inverse.
+/// Each estimate recomputes the kernels and the data's spectra rather than holding them
+/// ([`TikhonovPlan::masked_response_energy`]: 16 bytes per padded voxel beside the plan, within
+/// what the probe's solve is planned to hold): three 3D transforms per pair and one inverse,
+/// for ‖x‖ and per bisection step.
 pub fn kernel_tail_radius_px(
     plan: &TikhonovPlan,
     alpha: f64,
@@ -618,26 +620,10 @@ pub fn kernel_tail_radius_px(
     tol: f64,
     max_px: usize,
 ) -> Result<(f64, f64)> {
-    let quiet = qobm_core::progress::Job::silent();
     let pad = plan.pad_shape();
-    let sq = |a: &Array3<f32>| a.iter().map(|&v| (v as f64).powi(2)).sum::<f64>();
-    let x2 = sq(&plan.solve_padded(&plan.spectra(data, &quiet)?, alpha));
+    let x2 = plan.masked_response_energy(data, alpha, |_, _| true)?;
     if x2 == 0.0 {
         return Ok((0.0, 0.0));
-    }
-    let dhat: Vec<Array3<C32>> = data
-        .iter()
-        .map(|d| fft::rfft3(fft::pad(*d, pad, fft::PadMode::Zero).view()))
-        .collect();
-    let [nz, ny, nx] = plan.data_shape();
-    let mut kern = Vec::with_capacity(data.len());
-    for k in 0..data.len() {
-        let mut imp: Vec<Array3<f32>> = (0..data.len())
-            .map(|_| Array3::<f32>::zeros((nz, ny, nx)))
-            .collect();
-        imp[k][[0, 0, 0]] = 1.0;
-        let views: Vec<_> = imp.iter().map(|a| a.view()).collect();
-        kern.push(plan.solve_padded(&plan.spectra(&views, &quiet)?, alpha));
     }
     let (py, px) = (pad[1], pad[2]);
     let dist = |y: usize, x: usize| {
@@ -646,35 +632,19 @@ pub fn kernel_tail_radius_px(
         (sy * sy + sx * sx).sqrt() / voxel_yx_um[1]
     };
     // relative error estimate with every datum beyond r voxels
-    let rel = |r: f64| -> f64 {
-        let mut acc: Option<Array3<C32>> = None;
-        for (kk, dh) in kern.iter().zip(&dhat) {
-            let mut t = kk.clone();
-            t.indexed_iter_mut().for_each(|((_, y, x), v)| {
-                if dist(y, x) <= r {
-                    *v = 0.0;
-                }
-            });
-            let mut th = fft::rfft3(t.view());
-            ndarray::Zip::from(&mut th)
-                .and(dh)
-                .for_each(|a, &b| *a *= b);
-            match &mut acc {
-                None => acc = Some(th),
-                Some(s) => *s += &th,
-            }
-        }
-        acc.map_or(0.0, |s| (sq(&fft::irfft3(s, px)) / x2).sqrt())
+    let rel = |r: f64| -> Result<f64> {
+        Ok((plan.masked_response_energy(data, alpha, |y, x| dist(y, x) > r)? / x2).sqrt())
     };
     let (mut lo, mut hi) = (0usize, (py.min(px) / 2).min(max_px));
-    let mut at_hi = rel(hi as f64);
+    let mut at_hi = rel(hi as f64)?;
     if at_hi > tol {
         return Ok((hi as f64, at_hi));
     }
     // to 1/64 of the radius: the overlap needs no finer step, each step costs 3 transforms
+    // per pair and one inverse
     while hi - lo > (hi / 64).max(1) {
         let mid = (lo + hi) / 2;
-        let e = rel(mid as f64);
+        let e = rel(mid as f64)?;
         if e <= tol {
             hi = mid;
             at_hi = e;
