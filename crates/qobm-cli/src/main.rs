@@ -124,6 +124,21 @@ fn init_logging(verbose: u8, quiet: bool) {
         .try_init();
 }
 
+/// Fixes glibc malloc's mmap threshold at 1 MiB: blocks of that size or more get their own
+/// mapping, returned to the system when freed. By default glibc raises the
+/// threshold to the size of each mapped block freed (up to 32 MiB) and then serves blocks
+/// below it from its heaps, one per thread, which keep freed pages for later use by that
+/// thread only: with rayon's threads a run's resident memory grows past the peak the memory
+/// plans count (`--max-memory`). A fixed threshold also stops the raising. Does nothing on
+/// other C libraries.
+fn fixed_mmap_threshold() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: called before any thread is started; sets one allocator parameter.
+    if unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20) } == 0 {
+        tracing::warn!("could not fix malloc's mmap threshold: resident memory may exceed the --max-memory plans");
+    }
+}
+
 fn main() -> ExitCode {
     // Rust ignores SIGPIPE, so printing into a closed pipe (`qobm info f.tif | head`) makes
     // println! panic; the default action ends the process quietly, as for other Unix tools.
@@ -142,6 +157,7 @@ fn main() -> ExitCode {
         }
     };
     init_logging(cli.verbose, cli.quiet);
+    fixed_mmap_threshold();
 
     let cancel = Arc::new(AtomicBool::new(false));
     let job = Job::new(cancel, Arc::new(progress::BarProgress::new(cli.quiet)));

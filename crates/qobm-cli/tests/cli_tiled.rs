@@ -113,7 +113,7 @@ fn tiled_reconstruct_of_multislice_data_matches_untiled() {
         "--out",
         &p("m"),
         "--max-memory",
-        "30M",
+        "62M",
     ]);
     assert!(String::from_utf8_lossy(&o.stdout).contains("tiled:"));
     for (flag, val) in [

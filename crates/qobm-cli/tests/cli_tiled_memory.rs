@@ -117,9 +117,9 @@ fn peak_memory_follows_the_tile_not_the_field() {
 /// over-budget field (on the field's band when that fits, else in tiles) and in forced
 /// tiles, and TV in tiles, on a 1024² field whose untiled solves exceed the budget. The
 /// plan counts what is held beside every solve (the streamed previews' accumulator) as well
-/// as the solve.
+/// as the solve; the probe's overlap estimator holds no more than the probe's solve, and the
+/// binary fixes malloc's mmap threshold so that freed blocks leave the process.
 #[test]
-#[ignore = "fails today, kept to fix: at 160M the runs peak at 163-176 MiB; the probe's overlap estimator now holds 16 B per padded voxel beside the plan (164 MiB, was 206), within the probe's planned solve, but no plan counts the process's own ~22 MiB (binary, runtime, allocator) and tiles run about 5 % over their model; run with --ignored"]
 fn a_tiled_run_stays_within_its_memory_budget() {
     let tmp = tempfile::tempdir().unwrap();
     let acq = tmp.path().join("acq");

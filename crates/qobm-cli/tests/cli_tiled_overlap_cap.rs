@@ -62,8 +62,8 @@ fn an_estimator_reaching_past_the_budget_gets_the_largest_overlap_that_fits_and_
         "--n0",
         "1.4",
     ]);
-    let budget: u64 = 24 << 20;
-    let (err, small) = reconstruct(&p("acq"), &p("small"), "24M");
+    let budget: u64 = 56 << 20;
+    let (err, small) = reconstruct(&p("acq"), &p("small"), "56M");
     let ov = small["overlap_yx"][0]
         .as_u64()
         .expect("tiling overlap in the provenance");
@@ -99,9 +99,9 @@ fn an_estimator_reaching_past_the_budget_gets_the_largest_overlap_that_fits_and_
         measured > 1e-3 && (0.1..5.0).contains(&(measured / estimate)),
         "estimate {estimate:.2e} vs measured {measured:.2e}"
     );
-    // four times the budget: a larger overlap, still within it
-    let (_, big) = reconstruct(&p("acq"), &p("big"), "96M");
+    // 72 MiB more: a larger overlap, still within it
+    let (_, big) = reconstruct(&p("acq"), &p("big"), "128M");
     let ov_big = big["overlap_yx"][0].as_u64().unwrap();
-    assert!(ov_big > ov, "overlap {ov_big} at 96M vs {ov} at 24M");
-    assert!(big["expected_peak_bytes"].as_u64().unwrap() <= 96 << 20);
+    assert!(ov_big > ov, "overlap {ov_big} at 128M vs {ov} at 56M");
+    assert!(big["expected_peak_bytes"].as_u64().unwrap() <= 128 << 20);
 }

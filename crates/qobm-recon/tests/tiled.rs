@@ -128,6 +128,44 @@ fn rel_l2(a: ArrayView3<f32>, b: ArrayView3<f32>, border: usize) -> f64 {
     (num / den).sqrt()
 }
 
+/// [`rel_l2`] with each plane's mean difference over the region removed, and the plane
+/// whose share of ‖a − b‖² is largest with that share: how much of a difference is per-plane
+/// offsets (which the data do not see), and where it sits.
+fn rel_l2_less_plane_means(
+    a: ArrayView3<f32>,
+    b: ArrayView3<f32>,
+    border: usize,
+) -> (f64, usize, f64) {
+    let (_, ny, nx) = a.dim();
+    let r = s![.., border..ny - border, border..nx - border];
+    let (a, b) = (a.slice(r), b.slice(r));
+    let (mut num, mut den, mut tot) = (0f64, 0f64, 0f64);
+    let mut worst = (0, 0f64);
+    for (z, (pa, pb)) in a.outer_iter().zip(b.outer_iter()).enumerate() {
+        let n = pa.len() as f64;
+        let m = Zip::from(&pa)
+            .and(&pb)
+            .fold(0f64, |s, &x, &y| s + (x - y) as f64)
+            / n;
+        let mut plane = 0f64;
+        Zip::from(&pa).and(&pb).for_each(|&x, &y| {
+            let d = (x - y) as f64;
+            num += (d - m).powi(2);
+            plane += d * d;
+            den += (y as f64).powi(2);
+        });
+        tot += plane;
+        if plane > worst.1 {
+            worst = (z, plane);
+        }
+    }
+    (
+        (num / den).sqrt(),
+        worst.0,
+        worst.1 / tot.max(f64::MIN_POSITIVE),
+    )
+}
+
 /// Mean |x(i) − x(i−1)| across the lateral lines `borders` (both axes) against the mean
 /// over every other neighbour pair, in the volume less `border` voxels.
 fn seam_ratio(x: ArrayView3<f32>, borders: &[usize], border: usize) -> f64 {
@@ -277,6 +315,12 @@ fn tiled_vs_untiled_by(
         .first()
         .map_or(t.plan().layout.overlap()[0], |c| c.0);
     let err = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
+    let (less_means, worst_plane, worst_share) =
+        rel_l2_less_plane_means(tiled.dn.view(), untiled.dn.view(), ov);
+    eprintln!(
+        "{what} ({method:?}): less each plane's mean difference {less_means:.2e}; plane {worst_plane} holds {:.0} % of the squared difference",
+        100.0 * worst_share
+    );
     let ny = tiled.dn.view().dim().1;
     let borders: Vec<usize> = (1..ny.div_ceil(core)).map(|i| i * core).collect();
     let seams = (
@@ -491,5 +535,32 @@ fn multislice_wide_scene_tiled_tv_matches_untiled() {
         tiled_vs_untiled_by(&dir, Method::Tv, 256, "multi-slice 8x768x768");
     assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
     assert!(seam_t <= 1.05 * seam_u, "{seam_t} vs {seam_u}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A deep multi-slice scene (qobm-sim, 64 × 640², 600 beads, seed 2718, not used for any
+/// rule): Tikhonov and TV tiled with 256² cores (nine tiles, one of them interior) against
+/// the default untiled solves, within the tolerance. BENCHMARKS records its figures.
+#[test]
+#[ignore = "fails today for TV, kept to fix: Tikhonov 2.42e-4, TV 4.25e-3 against 1e-3 (2.19e-3 less each plane's mean difference) while TV's own overlap check read 6.7e-4, and the tiles at the rule's overlap of 245 already span the field, so the check cannot grow it; also about 13 minutes (simulation 4, TV 8), past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled multislice_deep -- --ignored --nocapture"]
+fn multislice_deep_scene_tiled_matches_untiled() {
+    let grid = Grid::new([64, 640, 640], VOXEL).unwrap();
+    let t0 = std::time::Instant::now();
+    let dir = multislice_acquisition("ms-deep", grid, 600, 2718);
+    eprintln!(
+        "multi-slice 64x640x640 simulated in {:.0} s",
+        t0.elapsed().as_secs_f64()
+    );
+    for method in [Method::Tikhonov, Method::Tv] {
+        let t0 = std::time::Instant::now();
+        let (err, seam_u, seam_t, ..) =
+            tiled_vs_untiled_by(&dir, method, 256, "multi-slice 64x640x640");
+        eprintln!("{method:?}: {:.0} s", t0.elapsed().as_secs_f64());
+        assert!(
+            err <= qobm_recon::tile::DEFAULT_TOLERANCE,
+            "{method:?}: {err}"
+        );
+        assert!(seam_t <= 1.05 * seam_u, "{method:?}: {seam_t} vs {seam_u}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

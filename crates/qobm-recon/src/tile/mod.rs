@@ -481,6 +481,41 @@ pub fn mem_total_bytes() -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// A memory field of this process's `/proc/self/status` (`VmRSS`, `VmHWM`, ...) in bytes, if
+/// readable.
+pub fn process_status_bytes(field: &str) -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let rest = s
+        .lines()
+        .find_map(|l| l.strip_prefix(field)?.strip_prefix(':'))?;
+    let kb: u64 = rest.split_whitespace().next()?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// What this process will hold of its own for the rest of a run, as far as /proc says now
+/// (bytes; `None` where it cannot be read): its anonymous and shared resident memory
+/// (`RssAnon`, `RssShmem`: heap, stacks, what the caller holds) and its file-backed pages
+/// counted as if the whole executable were paged in (`RssFile` grows while a run reaches
+/// code it has not run yet, up to the size of the executable's mappings).
+pub fn process_held_bytes() -> Option<u64> {
+    let anon = process_status_bytes("RssAnon")? + process_status_bytes("RssShmem").unwrap_or(0);
+    let file = process_status_bytes("RssFile").unwrap_or(0);
+    let exe = std::fs::read_link("/proc/self/exe").ok();
+    let maps = std::fs::read_to_string("/proc/self/maps").unwrap_or_default();
+    let mapped: u64 = maps
+        .lines()
+        .filter(|l| {
+            exe.as_ref()
+                .is_some_and(|e| l.split_whitespace().nth(5).map(std::path::Path::new) == Some(e))
+        })
+        .filter_map(|l| {
+            let (a, b) = l.split_whitespace().next()?.split_once('-')?;
+            Some(u64::from_str_radix(b, 16).ok()? - u64::from_str_radix(a, 16).ok()?)
+        })
+        .sum();
+    Some(anon + file.max(mapped))
+}
+
 /// The default memory budget: [`DEFAULT_BUDGET_FRACTION`] of `MemTotal` (8 GiB when
 /// /proc/meminfo cannot be read), logged.
 pub fn default_budget() -> u64 {

@@ -41,11 +41,15 @@ const PREVIEW_SIDE: usize = 1024;
 pub struct TileRequest {
     /// Memory budget (bytes) the predicted peak must fit.
     pub budget: u64,
-    /// Bytes the caller holds beside every tile's solve for the whole run (the streamed
-    /// previews' accumulator, [`super::stats::StreamStats::held_bytes`]): a tiled or
-    /// band-limited solve is planned in `budget − held_bytes` ([`TileRequest::solve_budget`]).
-    /// The untiled decision uses `budget`: the untiled pipeline does not hold them.
+    /// Bytes held beside every tile's solve for the whole run ([`reconstruct_to_dir`] adds
+    /// the streamed previews' accumulator, [`super::stats::StreamStats::held_bytes`]): a
+    /// tiled or band-limited solve is planned in `budget − held_bytes − process_bytes`
+    /// ([`TileRequest::solve_budget`]). The untiled pipeline does not hold them.
     pub held_bytes: u64,
+    /// What the process holds of its own beside any solve, tiled or not
+    /// ([`super::process_held_bytes`], measured by [`reconstruct_to_dir`]): every plan, the
+    /// untiled decision included, is made in the budget less these.
+    pub process_bytes: u64,
     /// Force this core size `[y, x]` (voxels, multiples of [`super::CORE_ALIGN`]).
     pub core: Option<[usize; 2]>,
     /// Force this overlap (voxels per side) instead of the PSF's.
@@ -65,6 +69,7 @@ impl TileRequest {
         TileRequest {
             budget,
             held_bytes: 0,
+            process_bytes: 0,
             core: None,
             overlap: None,
             resume: false,
@@ -73,9 +78,17 @@ impl TileRequest {
         }
     }
 
-    /// The budget a tiled or band-limited solve is planned in: `budget` less `held_bytes`.
+    /// The budget a tiled or band-limited solve is planned in: `budget` less `held_bytes`
+    /// and `process_bytes`.
     pub fn solve_budget(&self) -> u64 {
-        self.budget.saturating_sub(self.held_bytes)
+        self.budget
+            .saturating_sub(self.held_bytes)
+            .saturating_sub(self.process_bytes)
+    }
+
+    /// Everything held beside a tile's solve: `held_bytes` and `process_bytes`.
+    pub fn beside_bytes(&self) -> u64 {
+        self.held_bytes + self.process_bytes
     }
 }
 
@@ -114,7 +127,7 @@ pub struct Tiled<'a> {
     /// TV's overlap checks, one per overlap tried: (overlap, the checked tile's RMS
     /// difference from the solve with twice that overlap, relative; [`Tiled::tv_overlap_check`]).
     tv_checks: Vec<(usize, f64)>,
-    /// [`TileRequest::held_bytes`] and [`TileRequest::budget`] of the request planned for.
+    /// [`TileRequest::beside_bytes`] and [`TileRequest::budget`] of the request planned for.
     held_bytes: u64,
     budget: u64,
 }
@@ -189,6 +202,24 @@ fn plan_of(
         overlap,
         radius,
     )
+    .map_err(|e| match e {
+        // the budget the user gave, and what of it was left for the solve
+        ReconError::InvalidParameter {
+            field: "max_memory",
+            reason,
+            ..
+        } if req.beside_bytes() > 0 => ReconError::invalid(
+            "max_memory",
+            req.budget,
+            format!(
+                "{} bytes are held beside every solve ({} of them the process's own), leaving {} bytes for it: {reason}",
+                req.beside_bytes(),
+                req.process_bytes,
+                req.solve_budget()
+            ),
+        ),
+        e => e,
+    })
 }
 
 /// The sources built so far in one tiled run, by the grid they were built on: a Monte Carlo
@@ -359,7 +390,8 @@ impl<'a> Tiled<'a> {
         let field = Grid::new(shape, acq.voxel_um)?;
         let plan_for =
             |core, overlap, radius| plan_of(acq, opts, req, shape, core, overlap, radius);
-        // the untiled pipeline holds no streamed previews: its decision takes the whole budget
+        // the untiled pipeline holds no streamed previews: its decision takes the budget less
+        // the process's own bytes only
         let whole = TileRequest {
             held_bytes: 0,
             ..req.clone()
@@ -394,7 +426,7 @@ impl<'a> Tiled<'a> {
             az_warnings: Vec::new(),
             folded: false,
             tv_checks: Vec::new(),
-            held_bytes: req.held_bytes,
+            held_bytes: req.beside_bytes(),
             budget: req.budget,
         };
         let mut sources = SourceMemo::new();
@@ -496,8 +528,8 @@ impl<'a> Tiled<'a> {
             alpha = alpha.0,
             alpha_rel = alpha.1,
             pad_xy,
-            expected_peak_bytes = plan.tile_bytes + req.held_bytes,
-            held_bytes = req.held_bytes,
+            expected_peak_bytes = plan.tile_bytes + req.beside_bytes(),
+            held_bytes = req.beside_bytes(),
             untiled_peak_bytes = plan.untiled_bytes,
             budget_bytes = req.budget,
             "tiled reconstruction (expected peak: a tile's solve and the bytes held beside it)"
@@ -627,8 +659,8 @@ impl<'a> Tiled<'a> {
             padded = ?bp.pad_shape(),
             band_columns = bp.columns(),
             band_fraction = bp.columns() as f64 / (bp.pad_shape()[1] * (bp.pad_shape()[2] / 2 + 1)) as f64,
-            expected_peak_bytes = plan.tile_bytes + req.held_bytes,
-            held_bytes = req.held_bytes,
+            expected_peak_bytes = plan.tile_bytes + req.beside_bytes(),
+            held_bytes = req.beside_bytes(),
             untiled_peak_bytes = plan.untiled_bytes,
             budget_bytes = req.budget,
             "whole-field Tikhonov on the OTF's lateral band (no tiles: the exact untiled solve)"
@@ -2024,13 +2056,22 @@ pub fn reconstruct_to_dir(
             acq_dir.display()
         );
     }
-    // the previews' accumulator is held beside every tile's solve
-    // (with no stack, prepare says what is wrong with the acquisition)
+    // held beside every tile's solve: the previews' accumulator (with no stack, prepare
+    // says what is wrong with the acquisition) and what the process holds of its own
+    // (its code, the runtime, what the caller holds)
     let shape = acq.led_path(0).map(|p| StackReader::open(&p)).transpose()?;
+    let previews = shape.map_or(0, |r| {
+        StreamStats::held_bytes(r.header().shape, PREVIEW_SIDE)
+    });
+    let resident = super::process_held_bytes().unwrap_or(0);
+    tracing::info!(
+        previews_bytes = previews,
+        process_bytes = resident,
+        "tiled plan: bytes held beside every solve (the process's own: anonymous resident memory, and its executable as if paged in whole)"
+    );
     let req = &TileRequest {
-        held_bytes: shape.map_or(0, |r| {
-            StreamStats::held_bytes(r.header().shape, PREVIEW_SIDE)
-        }),
+        held_bytes: req.held_bytes + previews,
+        process_bytes: req.process_bytes.max(resident),
         ..req.clone()
     };
     let Some(mut t) = Tiled::prepare(&acq, opts, req, model, job)? else {
