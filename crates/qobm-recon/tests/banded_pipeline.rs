@@ -129,9 +129,16 @@ fn over_budget_tikhonov_runs_the_exact_untiled_solve_on_the_band() {
         format: OutputFormat::Tiff,
         params: serde_json::Value::Null,
     };
-    let (r, files) = reconstruct_to_dir(&dir, &opts, &req, &to, None, &job)
+    // reconstruct_to_dir also plans for what this process holds (the volumes above among
+    // them): the same solve budget on top of that
+    let held = qobm_recon::tile::process_held_bytes().expect("/proc/self/status");
+    let streamed = TileRequest {
+        budget: req.budget + held,
+        ..req.clone()
+    };
+    let (r, files) = reconstruct_to_dir(&dir, &opts, &streamed, &to, None, &job)
         .unwrap()
-        .unwrap();
+        .expect("over the budget: not the untiled pipeline");
     assert!(files.iter().any(|f| f.ends_with("dn_ortho.png")));
     let dn = qobm_core::tiff::read_volume(&out.join("dn.tif")).unwrap();
     assert!(rel_l2(dn.view(), untiled.dn.view()) < 1e-5);
