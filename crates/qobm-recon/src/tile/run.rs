@@ -2040,7 +2040,9 @@ pub struct TiledOutput {
 /// voxels a side), `entropy.csv/.png` accumulated per plane, and `provenance.json` last.
 /// `None` when `req` needs no tiling (the caller runs the untiled pipeline). An error or a
 /// cancellation leaves no `dn`/`ri` that looks complete (the sinks are finished only after
-/// every tile) and no provenance.
+/// every tile) and no provenance. The budget is the whole process's: what the process holds
+/// when this plans ([`super::process_held_bytes`], the caller's data included) is counted in
+/// [`TileRequest::process_bytes`].
 pub fn reconstruct_to_dir(
     acq_dir: &std::path::Path,
     opts: &ReconOptions,
