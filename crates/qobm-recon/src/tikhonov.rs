@@ -633,7 +633,7 @@ impl TikhonovPlan {
         &self,
         data: &[ArrayView3<f32>],
         alpha: f64,
-        m: impl Fn(usize, usize) -> bool + Sync,
+        m: impl Fn(usize, usize) -> bool,
     ) -> Result<f64> {
         let [pz, py, px] = self.pad_shape;
         let half = (pz, py, px / 2 + 1);
@@ -641,6 +641,8 @@ impl TikhonovPlan {
         let mut th = zeroed::<C32>(half);
         let mut dh = zeroed::<C32>(half);
         let mut g = zeroed::<f32>((pz, py, px));
+        // the lateral mask, evaluated once for every plane and stack
+        let keep: Vec<bool> = (0..py * px).map(|i| m(i / px, i % px)).collect();
         for (k, d) in data.iter().enumerate() {
             if shape3(d) != self.data_shape {
                 return Err(ReconError::ShapeMismatch {
@@ -651,8 +653,8 @@ impl TikhonovPlan {
             }
             self.kernel_into(k, alpha, &mut th, &mut g);
             g.outer_iter_mut().into_par_iter().for_each(|mut plane| {
-                plane.indexed_iter_mut().for_each(|((y, x), v)| {
-                    if !m(y, x) {
+                plane.iter_mut().zip(&keep).for_each(|(v, &k)| {
+                    if !k {
                         *v = 0.0;
                     }
                 })

@@ -30,10 +30,7 @@ pub struct Args {
 
 /// Peak resident memory of this process (VmHWM), MiB, where /proc says it.
 fn peak_rss_mib() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb / 1024.0)
+    qobm_recon::tile::process_status_bytes("VmHWM").map(|b| b as f64 / (1024.0 * 1024.0))
 }
 
 /// Runs (or dry-runs) the plan on the rig.

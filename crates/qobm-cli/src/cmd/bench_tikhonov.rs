@@ -71,14 +71,7 @@ pub struct Args {
 
 /// One `/proc/self/status` field in kB (`VmRSS`, `VmHWM`).
 fn status_kb(field: &str) -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let l = s.lines().find(|l| l.starts_with(field))?;
-    l[field.len()..]
-        .trim_start_matches(':')
-        .split_whitespace()
-        .next()?
-        .parse()
-        .ok()
+    qobm_recon::tile::process_status_bytes(field).map(|b| b / 1024)
 }
 
 /// (median, min, max) of a non-empty list.
