@@ -86,15 +86,31 @@ fn over_budget_tikhonov_runs_the_exact_untiled_solve_on_the_band() {
         t.plan()
     );
     drop(t);
+    // The pipeline's tiled branch plans for what this process holds (its band solve also
+    // for the dn and ri volumes it returns): the untiled peak still just over what is left
+    let held = qobm_recon::tile::process_held_bytes().expect("/proc/self/status");
+    let in_memory = TileRequest {
+        budget: req.budget + held,
+        ..req.clone()
+    };
     let banded = reconstruct(
         &dir,
         &ReconOptions {
-            tiling: Some(req.clone()),
+            tiling: Some(in_memory.clone()),
             ..opts.clone()
         },
         &job,
     )
     .unwrap();
+    assert!(
+        banded
+            .dn
+            .meta()
+            .get("tiles")
+            .is_some_and(|t| t.starts_with("none")),
+        "{:?}",
+        banded.dn.meta().get("tiles")
+    );
     let da = (banded.alpha.0 / untiled.alpha.0 - 1.0).abs();
     assert!(da < 1e-6, "GCV α {} vs {}", banded.alpha.0, untiled.alpha.0);
     let e = rel_l2(banded.dn.view(), untiled.dn.view());
@@ -111,7 +127,7 @@ fn over_budget_tikhonov_runs_the_exact_untiled_solve_on_the_band() {
         ..opts.clone()
     };
     let a = reconstruct(&dir, &fixed(None), &job).unwrap();
-    let b = reconstruct(&dir, &fixed(Some(req.clone())), &job).unwrap();
+    let b = reconstruct(&dir, &fixed(Some(in_memory)), &job).unwrap();
     assert!(
         a.dn.view()
             .iter()

@@ -1974,9 +1974,39 @@ fn check_plane(plane: &[f32], nc: usize, r: &StackReader, z: usize, at: [usize; 
     })
 }
 
+/// `req` with what a run holds beside every solve added: `held(shape)` of the acquisition's
+/// stack shape (`what`, logged; 0 without a stack, when [`Tiled::prepare`] says what is wrong
+/// with the acquisition) in [`TileRequest::held_bytes`], and what the process holds of its own
+/// (its code, the runtime, what the caller holds: [`super::process_held_bytes`]) in
+/// [`TileRequest::process_bytes`].
+fn with_held_bytes(
+    acq: &Acquisition,
+    req: &TileRequest,
+    what: &str,
+    held: impl Fn([usize; 3]) -> u64,
+) -> Result<TileRequest> {
+    let shape = acq.led_path(0).map(|p| StackReader::open(&p)).transpose()?;
+    let beside = shape.map_or(0, |r| held(r.header().shape));
+    let resident = super::process_held_bytes().unwrap_or(0);
+    tracing::info!(
+        held_bytes = beside,
+        held = what,
+        process_bytes = resident,
+        "tiled plan: bytes held beside every solve (the process's own: anonymous resident memory, and its executable as if paged in whole)"
+    );
+    Ok(TileRequest {
+        held_bytes: req.held_bytes + beside,
+        process_bytes: req.process_bytes.max(resident),
+        ..req.clone()
+    })
+}
+
 /// [`crate::pipeline::reconstruct_with`]'s tiled branch: the tiled solve into memory sinks,
 /// or `None` when `req` leads to no tiling. The result's `differences` are empty (they are
-/// never held whole).
+/// never held whole). As for [`reconstruct_to_dir`], the budget is the whole process's: what
+/// the process holds when this plans is counted in [`TileRequest::process_bytes`], and the
+/// two memory sinks (`dn` and `ri`, 4 B per field voxel each) in
+/// [`TileRequest::held_bytes`].
 pub fn reconstruct_in_memory(
     acq: &Acquisition,
     opts: &ReconOptions,
@@ -1984,6 +2014,10 @@ pub fn reconstruct_in_memory(
     model: Option<ModelSource<'_>>,
     job: &Job,
 ) -> Result<Option<crate::pipeline::Reconstruction>> {
+    // held beside every tile's solve: the dn and ri volumes (4 B per voxel each)
+    let req = &with_held_bytes(acq, req, "dn and ri volumes", |shape| {
+        8 * shape.iter().product::<usize>() as u64
+    })?;
     let Some(mut t) = Tiled::prepare(acq, opts, req, model, job)? else {
         return Ok(None);
     };
@@ -2058,24 +2092,10 @@ pub fn reconstruct_to_dir(
             acq_dir.display()
         );
     }
-    // held beside every tile's solve: the previews' accumulator (with no stack, prepare
-    // says what is wrong with the acquisition) and what the process holds of its own
-    // (its code, the runtime, what the caller holds)
-    let shape = acq.led_path(0).map(|p| StackReader::open(&p)).transpose()?;
-    let previews = shape.map_or(0, |r| {
-        StreamStats::held_bytes(r.header().shape, PREVIEW_SIDE)
-    });
-    let resident = super::process_held_bytes().unwrap_or(0);
-    tracing::info!(
-        previews_bytes = previews,
-        process_bytes = resident,
-        "tiled plan: bytes held beside every solve (the process's own: anonymous resident memory, and its executable as if paged in whole)"
-    );
-    let req = &TileRequest {
-        held_bytes: req.held_bytes + previews,
-        process_bytes: req.process_bytes.max(resident),
-        ..req.clone()
-    };
+    // held beside every tile's solve: the previews' accumulator
+    let req = &with_held_bytes(&acq, req, "previews' accumulator", |shape| {
+        StreamStats::held_bytes(shape, PREVIEW_SIDE)
+    })?;
     let Some(mut t) = Tiled::prepare(&acq, opts, req, model, job)? else {
         return Ok(None);
     };
