@@ -189,6 +189,10 @@ pub struct FieldWindow {
     pub origin: [i64; 2],
     /// The field's lateral size `[ny, nx]` (voxels).
     pub field: [usize; 2],
+    /// The period `[py, px]` (≥ the field) the plan's data were read with, when they were
+    /// (the field repeated with a gap of zeros after each copy, as on the untiled solve's
+    /// periodic padded grid: the gaps are outside the field); `None`: the field once.
+    pub period: Option<[usize; 2]>,
 }
 
 impl FieldWindow {
@@ -200,7 +204,11 @@ impl FieldWindow {
         } else {
             i as i64 - p as i64
         };
-        self.origin[axis] + off
+        let c = self.origin[axis] + off;
+        match self.period {
+            Some(p) if p[axis] > 0 => c.rem_euclid(p[axis] as i64),
+            _ => c,
+        }
     }
 }
 
@@ -647,6 +655,7 @@ fn lateral_background(data: [usize; 2], padded: [usize; 2], opts: &TvOptions) ->
     let win = opts.window.unwrap_or(FieldWindow {
         origin: [0, 0],
         field: [ny, nx],
+        period: None,
     });
     let ry = (rim_um / opts.voxel_um[1]).round() as i64;
     let rx = (rim_um / opts.voxel_um[2]).round() as i64;
@@ -820,6 +829,7 @@ mod tests {
             window: Some(FieldWindow {
                 origin: [40, 40],
                 field: [100, 100],
+                period: None,
             }),
             ..o.clone()
         };
@@ -833,13 +843,33 @@ mod tests {
             window: Some(FieldWindow {
                 origin: [-2, 96],
                 field: [100, 100],
+                period: None,
             }),
-            ..o
+            ..o.clone()
         };
         let (m, _) = lateral_background([6, 5], [8, 8], &edge);
         for y in 0..8 {
             for x in 0..8 {
                 let want = y < 2 || y == 7 || x == 4 || x == 5;
+                assert_eq!(m[y * 8 + x], want, "{y} {x}");
+            }
+        }
+        // the field read with period 104 (a gap of 4 after each copy): data rows 0..6 are
+        // field rows −6..0, i.e. 98, 99 (field), 100..103 (the gap); padding row 6 continues
+        // (0) and row 7 precedes (−7: 97); padding columns 6, 7 precede column 0 (−2, −1:
+        // 102, 103, the gap)
+        let periodic = TvOptions {
+            window: Some(FieldWindow {
+                origin: [-6, 0],
+                field: [100, 100],
+                period: Some([104, 104]),
+            }),
+            ..o
+        };
+        let (m, _) = lateral_background([6, 5], [8, 8], &periodic);
+        for y in 0..8 {
+            for x in 0..8 {
+                let want = (2..6).contains(&y) || x >= 6;
                 assert_eq!(m[y * 8 + x], want, "{y} {x}");
             }
         }

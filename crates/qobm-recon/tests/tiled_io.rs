@@ -153,12 +153,54 @@ fn tile_differences_equal_the_plain_region_read_bit_for_bit() {
     assert_eq!(l.counts(), [3, 3]);
     let pairs = opposed_pairs(&acq).unwrap();
     let ts = l.tile_shape();
+    // Tikhonov tiles read the field periodically on the untiled solve's padded grid
+    let padded = qobm_optics::padded_shape(
+        &Grid::new(SHAPE, VOXEL).unwrap(),
+        &optics(),
+        &qobm_optics::OtfOptions {
+            pad_z: o.otf_pad_z,
+            ..Default::default()
+        },
+    );
+    let period = [padded[1], padded[2]];
+    assert_eq!(t.read_period(), Some(period));
+    assert!(period[0] > SHAPE[1] && period[1] > SHAPE[2], "{period:?}");
     let mut total_masked = 0;
+    let mut wrapped = 0;
     for idx in 0..l.count() {
         let tile = l.tile(idx);
-        let (rows, oy) = tile.read_range(0, SHAPE[1], ts[1]);
-        let (cols, ox) = tile.read_range(1, SHAPE[2], ts[2]);
-        let (want, wm) = plain_differences(&acq, &pairs, rows, cols, ts, [oy, ox]);
+        // each run of field rows × columns the plain way, summed into zeros (the runs are
+        // disjoint): coordinate c of the tile reads field voxel c mod period, zero in the gap
+        let runs = |a: usize| {
+            let (n, p) = (SHAPE[a + 1], period[a]);
+            let c0 = tile.tile_origin[a];
+            let mut r: Vec<(std::ops::Range<usize>, usize)> = Vec::new();
+            for i in 0..ts[a + 1] {
+                let c = (c0 + i as i64).rem_euclid(p as i64) as usize;
+                if c >= n {
+                    continue;
+                }
+                match r.last_mut() {
+                    Some((f, at)) if *at + f.len() == i && f.end == c => f.end += 1,
+                    _ => r.push((c..c + 1, i)),
+                }
+            }
+            r
+        };
+        let (ry, rx) = (runs(0), runs(1));
+        wrapped += (ry.len() > 1 || rx.len() > 1) as usize;
+        let mut want = vec![Array3::<f32>::zeros(ts); pairs.len()];
+        let mut wm = 0;
+        for (rows, oy) in &ry {
+            for (cols, ox) in &rx {
+                let (w, m) =
+                    plain_differences(&acq, &pairs, rows.clone(), cols.clone(), ts, [*oy, *ox]);
+                for (a, b) in want.iter_mut().zip(&w) {
+                    *a += b;
+                }
+                wm += m;
+            }
+        }
         let (got, gm) = t.differences(idx).unwrap();
         assert_eq!(got.len(), want.len());
         for (g, w) in got.iter().zip(&want) {
@@ -171,8 +213,9 @@ fn tile_differences_equal_the_plain_region_read_bit_for_bit() {
         assert_eq!(gm, wm, "tile {idx}: masked pixels");
         total_masked += gm;
     }
-    // the scene does exercise the mask (dark pixels and flat ≤ 0), and the edge tiles' zeros
+    // the scene does exercise the mask (dark pixels and flat ≤ 0), and the edge tiles' wrap
     assert!(total_masked > 0);
+    assert!(wrapped > 0);
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

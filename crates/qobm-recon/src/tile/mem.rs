@@ -38,6 +38,8 @@ use qobm_core::{Grid, C32};
 use qobm_optics::Otf;
 
 /// The solver of [`mem_tiled`].
+// one value per call, passed by reference: the Tikhonov variant's unused bytes cost nothing
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone)]
 pub enum MemSolver {
     /// Tikhonov (seed Eq. 17).

@@ -3,9 +3,13 @@
 //! A field `[nz, ny, nx]` is cut into lateral tiles of one shape `[nz, ty, tx]`: a *core*
 //! of `core` voxels per axis on a grid of pitch `core` (a multiple of [`CORE_ALIGN`]), plus
 //! an *overlap* of `overlap` voxels on each side. Every tile is read, subtracted and solved
-//! on its whole extent (zeros outside the field, as the untiled solve's zero padding), and
-//! only its core is written: cores never overlap and cover the field once, so blocks handed
-//! to a [`qobm_core::blocks::BlockSink`] never overlap. One OTF per pair is built on the
+//! on its whole extent, and only its core is written. Tikhonov and TV tiles read the field as
+//! the untiled solve's FFTs see it: periodic on the untiled solve's padded lateral grid, the
+//! field and then its zero padding repeated ([`read_runs`]), so a tile at the field's edge
+//! solves the untiled problem there too (its far side's data come in through the wrap, and
+//! TV's background region is that padding); stack2d tiles read zeros outside the field. Cores
+//! never overlap and cover the field once, so blocks handed to a
+//! [`qobm_core::blocks::BlockSink`] never overlap. One OTF per pair is built on the
 //! tile grid once and reused for every tile.
 //!
 //! * [`TileLayout`] — the geometry (core, overlap, tile shape, tile list);
@@ -64,7 +68,7 @@ pub struct Tile {
     /// Core size `[y, x]` (the core pitch, less at the far edges).
     pub core_shape: [usize; 2],
     /// Field coordinate `[y, x]` of the tile's first voxel (may be negative at the edges:
-    /// voxels outside the field are zeros).
+    /// what voxels outside the field read is [`read_runs`]'s).
     pub tile_origin: [i64; 2],
 }
 
@@ -82,6 +86,42 @@ impl Tile {
         let hi = ((t0 + tile as i64).max(0) as usize).min(field);
         (lo..hi.max(lo), (lo as i64 - t0) as usize)
     }
+}
+
+/// The field rows (or columns) behind `len` tile voxels from field coordinate `t0` on an
+/// axis of `field` voxels, as runs `(field range, first tile voxel)`; tile voxels in no run
+/// are zeros. Without a `period` the field is alone (zeros outside it: one run, the part of
+/// the tile inside the field). With a period P ≥ `field` the field repeats with period P, a
+/// gap of zeros P − `field` wide after each copy: the untiled solve's padded grid, periodic,
+/// as its FFTs see it (coordinate c reads field voxel c mod P when that is < `field`).
+pub fn read_runs(
+    t0: i64,
+    len: usize,
+    field: usize,
+    period: Option<usize>,
+) -> Vec<(std::ops::Range<usize>, usize)> {
+    let Some(p) = period.filter(|&p| p >= field && p > 0) else {
+        let lo = t0.max(0);
+        let hi = (t0 + len as i64).clamp(0, field as i64);
+        return if lo < hi {
+            vec![(lo as usize..hi as usize, (lo - t0) as usize)]
+        } else {
+            Vec::new()
+        };
+    };
+    let mut runs = Vec::new();
+    let mut i = 0usize;
+    while i < len {
+        let c = (t0 + i as i64).rem_euclid(p as i64) as usize;
+        if c < field {
+            let n = (field - c).min(len - i);
+            runs.push((c..c + n, i));
+            i += n;
+        } else {
+            i += p - c;
+        }
+    }
+    runs
 }
 
 /// The lateral tiling of a field: core pitch, overlap and the list of tiles.
@@ -836,6 +876,25 @@ pub fn max_overlap(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn read_runs_clip_to_the_field_or_repeat_it_with_its_gap() {
+        // no period: the part inside the field
+        assert_eq!(read_runs(-3, 10, 5, None), vec![(0..5, 3)]);
+        assert_eq!(read_runs(2, 2, 5, None), vec![(2..4, 0)]);
+        assert!(read_runs(7, 3, 5, None).is_empty());
+        // period 7 (field 5, gap 2): coordinates −3..9 read 4 (field), 5, 6 (gap), 0..4,
+        // 5, 6 (gap), 0..2
+        assert_eq!(
+            read_runs(-3, 12, 5, Some(7)),
+            vec![(4..5, 0), (0..5, 3), (0..2, 10)]
+        );
+        // a period equal to the field: no gap, the runs tile the whole length
+        let r = read_runs(-2, 9, 4, Some(4));
+        assert_eq!(r, vec![(2..4, 0), (0..4, 2), (0..3, 6)]);
+        // a period shorter than the field is not one: the field alone
+        assert_eq!(read_runs(-1, 4, 5, Some(3)), vec![(0..3, 1)]);
+    }
 
     #[test]
     fn max_overlap_is_the_largest_that_fits_and_leaves_wide_enough_cores() {

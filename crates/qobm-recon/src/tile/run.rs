@@ -124,6 +124,11 @@ pub struct Tiled<'a> {
     az_warnings: Vec<String>,
     /// Whether the tiles' OTFs are the field's folded onto the tile grid.
     folded: bool,
+    /// The lateral period `[py, px]` tiles read the field with ([`super::read_runs`]): the
+    /// untiled solve's padded grid for Tikhonov and TV (whose FFTs make the field periodic
+    /// with it, so tiles solve the same problem up to the field's edges); `None` for stack2d
+    /// (zeros outside the field).
+    period: Option<[usize; 2]>,
     /// TV's overlap checks, one per overlap tried: (overlap, the checked tile's RMS
     /// difference from the solve with twice that overlap, relative; [`Tiled::tv_overlap_check`]).
     tv_checks: Vec<(usize, f64)>,
@@ -135,8 +140,8 @@ pub struct Tiled<'a> {
 /// A TV solve of the region two overlaps around one tile's core, the reference that tile is
 /// checked against ([`Tiled::prepare`]).
 struct TvReference {
-    /// Field voxel `[y, x]` of the region's voxel `[0, 0]`.
-    origin: [usize; 2],
+    /// Field voxel `[y, x]` of the region's voxel `[0, 0]` (negative past the field's start).
+    origin: [i64; 2],
     /// The core (origin, shape; field voxels) of the tile checked.
     core: ([usize; 2], [usize; 2]),
     /// The region's TV solution (`[nz, ry, rx]`).
@@ -425,6 +430,14 @@ impl<'a> Tiled<'a> {
             azimuths: manifest_azimuths(acq)?,
             az_warnings: Vec::new(),
             folded: false,
+            period: match opts.method {
+                Method::Tikhonov | Method::Tv => {
+                    let p =
+                        qobm_optics::padded_shape(&field, &acq.optics, &field_otf_options(opts));
+                    Some([p[1], p[2]])
+                }
+                Method::Stack2d => None,
+            },
             tv_checks: Vec::new(),
             held_bytes: req.beside_bytes(),
             budget: req.budget,
@@ -463,7 +476,8 @@ impl<'a> Tiled<'a> {
                 break;
             }
             let next = (3 * overlap).div_ceil(2);
-            let whole = holds_field(&me.plan.layout);
+            // (a tile reading the periodic field gains data with every overlap)
+            let whole = me.period.is_none() && holds_field(&me.plan.layout);
             let folds = next <= cap && me.fold_reaches(&plan_for(req.core, next, radius)?)?;
             if !folds || whole || me.tv_checks.len() >= TV_OVERLAP_STEPS {
                 tracing::warn!(
@@ -913,50 +927,49 @@ impl<'a> Tiled<'a> {
         Ok(Some(Volume::new(g, a)?))
     }
 
-    /// The normalised-difference stacks of tile `index` on the tile shape (zeros outside
-    /// the field) into `bufs` (one per pair; arrays of the tile shape are reused, others
+    /// The normalised-difference stacks of tile `index` on the tile shape (the field read
+    /// with the run's period, [`Tiled::region_differences`]) into `bufs` (one per pair; arrays of the tile shape are reused, others
     /// replaced), and the number of masked pixels of its read.
     fn tile_differences(&mut self, index: usize, bufs: &mut Vec<Array3<f32>>) -> Result<u64> {
         let l = &self.plan.layout;
         let t = l.tile(index);
         let ts = l.tile_shape();
-        let [_, ny, nx] = self.field.shape();
-        let (rows, oy) = t.read_range(0, ny, ts[1]);
-        let (cols, ox) = t.read_range(1, nx, ts[2]);
-        self.region_differences(rows, cols, ts, [oy, ox], bufs)
+        self.region_differences(t.tile_origin, ts, bufs)
     }
 
     /// The normalised-difference stacks of tile `index` as [`Tiled::run`] solves them: one
-    /// array of the tile shape per opposed pair (zeros outside the field), and the number
-    /// of masked pixels. Allocates the arrays.
+    /// array of the tile shape per opposed pair (the field read with the run's period, zeros
+    /// in its gaps), and the number of masked pixels. Allocates the arrays.
     pub fn differences(&mut self, index: usize) -> Result<(Vec<Array3<f32>>, u64)> {
         let mut d = Vec::new();
         let m = self.tile_differences(index, &mut d)?;
         Ok((d, m))
     }
 
-    /// The normalised differences of every pair over field rows × cols, placed at `at` in
-    /// `out`'s arrays of `shape` (zero elsewhere; arrays of another shape are replaced), and
-    /// the number of masked pixels. Each pair's planes are read and subtracted straight
-    /// into its array ([`Tiled::pair_into`]).
+    /// The normalised differences of every pair on a lateral region of `shape` whose voxel
+    /// `[0, 0]` is field voxel `origin`, the field read by [`super::read_runs`] with the run's
+    /// period (zero elsewhere), into `out`'s arrays (arrays of another shape are replaced),
+    /// and the number of masked pixels. Each pair's planes are read and subtracted straight
+    /// into its array ([`Tiled::pair_into`]), one block of field rows × columns at a time.
     fn region_differences(
         &mut self,
-        rows: Range<usize>,
-        cols: Range<usize>,
+        origin: [i64; 2],
         shape: [usize; 3],
-        at: [usize; 2],
         out: &mut Vec<Array3<f32>>,
     ) -> Result<u64> {
-        let flat = self.flat_region(&rows, &cols)?;
+        let [_, ny, nx] = self.field.shape();
+        let period = |a: usize| self.period.map(|p| p[a]);
+        let rows = super::read_runs(origin[0], shape[1], ny, period(0));
+        let cols = super::read_runs(origin[1], shape[2], nx, period(1));
         let np = self.pairs.len();
         let dim = (shape[0], shape[1], shape[2]);
         out.truncate(np);
-        let covers = at == [0, 0] && rows.len() == shape[1] && cols.len() == shape[2];
+        let covers = matches!((&rows[..], &cols[..]), ([(r, 0)], [(c, 0)]) if r.len() == shape[1] && c.len() == shape[2]);
         for a in out.iter_mut() {
             if a.dim() != dim {
                 *a = Array3::zeros(dim);
             } else if !covers {
-                // the part outside the field read must be zero; the rest is overwritten
+                // the part no field voxel is read into must be zero; the rest is overwritten
                 a.fill(0.0);
             }
         }
@@ -964,9 +977,14 @@ impl<'a> Tiled<'a> {
             out.push(Array3::zeros(dim));
         }
         let mut masked = 0;
-        for (k, full) in out.iter_mut().enumerate() {
-            let dst = full.slice_mut(s![.., at[0]..at[0] + rows.len(), at[1]..at[1] + cols.len()]);
-            masked += self.pair_into(k, 0, &rows, &cols, flat.as_ref(), dst)?;
+        for (r, ay) in &rows {
+            for (c, ax) in &cols {
+                let flat = self.flat_region(r, c)?;
+                for (k, full) in out.iter_mut().enumerate() {
+                    let dst = full.slice_mut(s![.., *ay..ay + r.len(), *ax..ax + c.len()]);
+                    masked += self.pair_into(k, 0, r, c, flat.as_ref(), dst)?;
+                }
+            }
         }
         Ok(masked)
     }
@@ -1138,6 +1156,7 @@ impl<'a> Tiled<'a> {
             window: Some(super::FieldWindow {
                 origin,
                 field: [ny, nx],
+                period: self.period,
             }),
             data_scale,
             ..self.opts.tv.clone()
@@ -1145,7 +1164,8 @@ impl<'a> Tiled<'a> {
     }
 
     /// The TV solve of the region of the field around the core of `plan`'s tile nearest the
-    /// field's centre, two overlaps wide on every side (clipped to the field): the tiles'
+    /// field's centre, two overlaps wide on every side (clipped to the field without a
+    /// period; with one, read periodically as the tiles are): the tiles'
     /// solve with twice their overlap — the field's OTFs folded onto the region's grid,
     /// padded by at least twice the overlap — at the probe's `alpha`. `None` (logged) when
     /// that solve does not fit the budget.
@@ -1172,20 +1192,64 @@ impl<'a> Tiled<'a> {
             .map(|i| l.tile(i))
             .min_by(|a, b| centre(a).total_cmp(&centre(b)))
             .ok_or_else(|| ReconError::invalid("tile", 0, "no tiles"))?;
-        let span = |a: usize, n: usize| {
-            let lo = tile.core_origin[a].saturating_sub(2 * o[a]);
-            lo..(tile.core_origin[a] + tile.core_shape[a] + 2 * o[a]).min(n)
+        // (origin, length) on one axis: clipped to the field without a period; with one, the
+        // whole span, read periodically like the tiles
+        let span = |a: usize, n: usize| -> (i64, usize) {
+            let (c0, cn) = (tile.core_origin[a] as i64, tile.core_shape[a]);
+            let lo = c0 - 2 * o[a] as i64;
+            let hi = c0 + (cn + 2 * o[a]) as i64;
+            match self.period {
+                None => (lo.max(0), (hi.min(n as i64) - lo.max(0)) as usize),
+                Some(_) => (lo, (hi - lo) as usize),
+            }
         };
-        let (rows, cols) = (span(0, ny), span(1, nx));
-        let shape = [nz, rows.len(), cols.len()];
+        let ((mut oy, mut ry), (mut ox, mut rx)) = (span(0, ny), span(1, nx));
         let v = self.field.voxel_um();
-        let pad = super::tile_pad_xy(
-            shape,
-            v,
-            &self.acq.optics,
-            self.opts.otf_pad_z,
-            2 * o[0].max(o[1]),
-        )?;
+        let pad_of = |shape: [usize; 3]| {
+            super::tile_pad_xy(
+                shape,
+                v,
+                &self.acq.optics,
+                self.opts.otf_pad_z,
+                2 * o[0].max(o[1]),
+            )
+        };
+        // read periodically, the span may pass what the field's OTFs fold onto (twice their
+        // padded grid): it then narrows, evenly on both sides, down to the tile's own span
+        if self.period.is_some() {
+            let f = qobm_optics::padded_shape(
+                &self.field,
+                &self.acq.optics,
+                &field_otf_options(self.opts),
+            );
+            let tile_len = |a: usize| tile.core_shape[a] + 2 * o[a];
+            loop {
+                let pad = pad_of([nz, ry, rx])?;
+                let over = [ry + pad > 2 * f[1], rx + pad > 2 * f[2]];
+                let (narrow_y, narrow_x) =
+                    (over[0] && ry > tile_len(0), over[1] && rx > tile_len(1));
+                if over == [false, false] {
+                    break;
+                }
+                if !narrow_y && !narrow_x {
+                    tracing::info!(
+                        region = ?[nz, ry, rx],
+                        "tiling: no TV overlap check (the region's grid passes what the field's OTFs fold onto)"
+                    );
+                    return Ok(None);
+                }
+                if narrow_y {
+                    let step = (ry - tile_len(0)).min(16) / 2;
+                    (oy, ry) = (oy + step as i64, ry - 2 * step.max(1));
+                }
+                if narrow_x {
+                    let step = (rx - tile_len(1)).min(16) / 2;
+                    (ox, rx) = (ox + step as i64, rx - 2 * step.max(1));
+                }
+            }
+        }
+        let shape = [nz, ry, rx];
+        let pad = pad_of(shape)?;
         let auto = super::solve_shape(shape, v, &self.acq.optics, self.opts.otf_pad_z)?;
         let bytes = super::MemoryModel::of(Method::Tv)
             .bytes(shape, [auto[0], shape[1] + pad, shape[2] + pad])
@@ -1199,9 +1263,9 @@ impl<'a> Tiled<'a> {
             );
             return Ok(None);
         }
-        let origin = [rows.start, cols.start];
+        let origin = [oy, ox];
         let mut d = Vec::new();
-        self.region_differences(rows, cols, shape, [0, 0], &mut d)?;
+        self.region_differences(origin, shape, &mut d)?;
         let g = Grid::new(shape, v)?;
         let fp = self.opts.lateral_pad.pad_xy();
         let (src, _) = tile_source(self.acq, self.opts, &self.field, fp, sources, model, job)?;
@@ -1210,11 +1274,7 @@ impl<'a> Tiled<'a> {
         };
         let views: Vec<_> = d.iter().map(|a| a.view()).collect();
         let data_scale = (alpha.1 > 0.0).then(|| alpha.0 / alpha.1);
-        let to = self.tv_options(
-            [origin[0] as i64, origin[1] as i64],
-            Alpha::Fixed(alpha.0),
-            data_scale,
-        );
+        let to = self.tv_options(origin, Alpha::Fixed(alpha.0), data_scale);
         let x = tv(&rplan, &views, &to, job)?.x;
         stage_done("tv check region solve", t);
         Ok(Some(TvReference {
@@ -1262,11 +1322,12 @@ impl<'a> Tiled<'a> {
             at(ry.start, 0)..at(ry.end, 0),
             at(rx.start, 1)..at(rx.end, 1)
         ]);
+        let rat = |f: usize, a: usize| (f as i64 - r.origin[a]) as usize;
         let region = |y: std::ops::Range<usize>, x: std::ops::Range<usize>| {
             r.x.view().slice_move(s![
                 ..,
-                y.start - r.origin[0]..y.end - r.origin[0],
-                x.start - r.origin[1]..x.end - r.origin[1]
+                rat(y.start, 0)..rat(y.end, 0),
+                rat(x.start, 1)..rat(x.end, 1)
             ])
         };
         let (c0, cs) = r.core;
@@ -1311,6 +1372,12 @@ impl<'a> Tiled<'a> {
         super::max_overlap([shape[1], shape[2]], req.core.is_some(), |o| {
             plan_of(self.acq, self.opts, req, shape, req.core, o, 0.0)
         })
+    }
+
+    /// The lateral period `[py, px]` the tiles read the field with ([`super::read_runs`]:
+    /// the untiled solve's padded grid for Tikhonov and TV), `None` for stack2d.
+    pub fn read_period(&self) -> Option<[usize; 2]> {
+        self.period
     }
 
     /// Each pair's manifest, estimated (on the probe region) and used azimuth.
@@ -1512,8 +1579,8 @@ impl<'a> Tiled<'a> {
         }
     }
 
-    /// Tile `index` solved with `alpha` on the whole tile shape (overlap included, zeros
-    /// outside the field read as data): what [`Tiled::run`] crops to the core, exposed for
+    /// Tile `index` solved with `alpha` on the whole tile shape (overlap included, the field
+    /// read with the run's period): what [`Tiled::run`] crops to the core, exposed for
     /// seam studies (blending the overlaps instead of cropping).
     pub fn solve_tile(&mut self, index: usize, alpha: Alpha) -> Result<(Array3<f32>, f64)> {
         let (d, _) = self.differences(index)?;
