@@ -244,6 +244,12 @@ fn tiled_tikhonov_matches_untiled_and_less_overlap_matches_worse() {
     let tol = qobm_recon::tile::DEFAULT_TOLERANCE;
     assert!(err <= tol, "{err}");
     assert!(seam_t <= 1.1 * seam_u, "{seam_t} vs {seam_u}");
+    // tiles read the field as the untiled solve's FFTs see it (periodic on its padded grid),
+    // so the edge tiles solve the untiled problem at the field's edges too: the whole field
+    // agrees, its border included
+    let whole = rel_l2(tiled_dn.view(), untiled.dn.view(), 0);
+    eprintln!("whole field, border included: rel L2 tiled vs untiled {whole:.2e}");
+    assert!(whole <= tol, "{whole}");
     // ri is n0 + dn, tile by tile
     let d = (tiled_ri.view()[[8, 200, 200]] - 1.4) - tiled_dn.view()[[8, 200, 200]];
     assert!(d.abs() < 1e-6);
@@ -527,7 +533,7 @@ fn issue_size_tv_tiled_matches_untiled() {
 /// 5150, not used for any rule): TV tiled with 256² cores within the tolerance of the
 /// untiled TV solve. The simulation alone takes about 2 minutes, so run on demand.
 #[test]
-#[ignore = "qobm-sim's multi-slice data of this size and the three TV solves take about 6 minutes (350 s measured in release), past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled multislice_wide -- --ignored --nocapture"]
+#[ignore = "qobm-sim's multi-slice data of this size and the three TV solves take 94 s in release, several times that in the suite's test profile, past its CI time budget; run: cargo test --release -p qobm-recon --test tiled multislice_wide -- --ignored --nocapture"]
 fn multislice_wide_scene_tiled_tv_matches_untiled() {
     let grid = Grid::new([8, 768, 768], VOXEL).unwrap();
     let dir = multislice_acquisition("ms-wide", grid, 800, 5150);
@@ -542,7 +548,7 @@ fn multislice_wide_scene_tiled_tv_matches_untiled() {
 /// rule): Tikhonov and TV tiled with 256² cores (nine tiles, one of them interior) against
 /// the default untiled solves, within the tolerance. BENCHMARKS records its figures.
 #[test]
-#[ignore = "fails today for TV, kept to fix: Tikhonov 2.42e-4, TV 4.25e-3 against 1e-3 (2.19e-3 less each plane's mean difference) while TV's own overlap check read 6.7e-4, and the tiles at the rule's overlap of 245 already span the field, so the check cannot grow it; also about 13 minutes (simulation 4, TV 8), past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled multislice_deep -- --ignored --nocapture"]
+#[ignore = "fails today for TV, kept to fix: Tikhonov 2.29e-4, TV 2.17e-3 against 1e-3 (1.31e-3 less each plane's mean difference; 4.25e-3 before tiles read the field periodically) while TV's own overlap check read 1.17e-3 and could not grow the overlap past 245 (the next, 368, passes twice the field's padded grid the field's OTFs fold onto); also about 8 minutes (simulation 2.5, TV 5.5), past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled multislice_deep -- --ignored --nocapture"]
 fn multislice_deep_scene_tiled_matches_untiled() {
     let grid = Grid::new([64, 640, 640], VOXEL).unwrap();
     let t0 = std::time::Instant::now();
