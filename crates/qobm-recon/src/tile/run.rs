@@ -928,8 +928,9 @@ impl<'a> Tiled<'a> {
     }
 
     /// The normalised-difference stacks of tile `index` on the tile shape (the field read
-    /// with the run's period, [`Tiled::region_differences`]) into `bufs` (one per pair; arrays of the tile shape are reused, others
-    /// replaced), and the number of masked pixels of its read.
+    /// with the run's period, [`Tiled::region_differences`]) into `bufs` (one per pair;
+    /// arrays of the tile shape are reused, others replaced), and the number of masked
+    /// pixels of its read.
     fn tile_differences(&mut self, index: usize, bufs: &mut Vec<Array3<f32>>) -> Result<u64> {
         let l = &self.plan.layout;
         let t = l.tile(index);
@@ -964,7 +965,10 @@ impl<'a> Tiled<'a> {
         let np = self.pairs.len();
         let dim = (shape[0], shape[1], shape[2]);
         out.truncate(np);
-        let covers = matches!((&rows[..], &cols[..]), ([(r, 0)], [(c, 0)]) if r.len() == shape[1] && c.len() == shape[2]);
+        // one run each way, from the region's first voxel to its last: nothing stays zero
+        let whole =
+            |runs: &[(Range<usize>, usize)], n: usize| matches!(runs, [(r, 0)] if r.len() == n);
+        let covers = whole(&rows, shape[1]) && whole(&cols, shape[2]);
         for a in out.iter_mut() {
             if a.dim() != dim {
                 *a = Array3::zeros(dim);
