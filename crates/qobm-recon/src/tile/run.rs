@@ -301,17 +301,6 @@ const TV_CHECK_MARGIN: f64 = 2.0;
 /// half as large again.
 const TV_OVERLAP_STEPS: usize = 4;
 
-/// Whether every tile of `layout` reads the whole field laterally (a larger overlap then
-/// only adds voxels outside the field).
-fn holds_field(layout: &TileLayout) -> bool {
-    let [_, ny, nx] = layout.field();
-    let [_, ty, tx] = layout.tile_shape();
-    (0..layout.count()).all(|i| {
-        let o = layout.tile(i).tile_origin;
-        o[0] <= 0 && o[1] <= 0 && o[0] + ty as i64 >= ny as i64 && o[1] + tx as i64 >= nx as i64
-    })
-}
-
 /// Largest share of a tile's predicted peak the folded tile OTFs' transient may take
 /// ([`fold_transient_bytes`]); past it, tiles build their OTFs on their own lattice.
 pub const FOLD_SHARE: f64 = 0.5;
@@ -452,8 +441,8 @@ impl<'a> Tiled<'a> {
         let mut overlap = req.overlap.unwrap_or(radius.ceil() as usize);
         // TV with the overlap from the rule: grown while the tile checked differs from the
         // solve with twice its overlap by more than the tolerance over TV_CHECK_MARGIN (TV
-        // reaches farther than its warm start on some data), within the budget and until a
-        // tile holds the field
+        // reaches farther than its warm start on some data), within the budget, the fold of
+        // the field's OTFs and TV_OVERLAP_STEPS
         let grow = opts.method == Method::Tv && req.overlap.is_none();
         let cap = if grow { me.overlap_cap(req) } else { 0 };
         loop {
@@ -475,11 +464,11 @@ impl<'a> Tiled<'a> {
                 );
                 break;
             }
+            // (TV tiles read the field periodically: a wider overlap always reads more of it,
+            // even past the field's size)
             let next = (3 * overlap).div_ceil(2);
-            // (a tile reading the periodic field gains data with every overlap)
-            let whole = me.period.is_none() && holds_field(&me.plan.layout);
             let folds = next <= cap && me.fold_reaches(&plan_for(req.core, next, radius)?)?;
-            if !folds || whole || me.tv_checks.len() >= TV_OVERLAP_STEPS {
+            if !folds || me.tv_checks.len() >= TV_OVERLAP_STEPS {
                 tracing::warn!(
                     overlap,
                     tile_vs_twice_overlap = err,
@@ -487,8 +476,7 @@ impl<'a> Tiled<'a> {
                     margin = TV_CHECK_MARGIN,
                     budget_cap = cap,
                     next_overlap_folds = folds,
-                    tiles_hold_the_field = whole,
-                    "tiling: a TV tile differs from the solve of the region around it with twice its overlap by more than the tolerance, and the overlap cannot grow further here (the budget, the fold of the field's OTFs, the field or the number of steps); tiles may differ from an untiled solve by about this much, some tiles by up to the margin more"
+                    "tiling: a TV tile differs from the solve of the region around it with twice its overlap by more than the tolerance, and the overlap cannot grow further here (the budget, the fold of the field's OTFs or the number of steps); tiles may differ from an untiled solve by about this much, some tiles by up to the margin more"
                 );
                 break;
             }
