@@ -533,7 +533,7 @@ fn issue_size_tv_tiled_matches_untiled() {
 /// 5150, not used for any rule): TV tiled with 256² cores within the tolerance of the
 /// untiled TV solve. The simulation alone takes about 2 minutes, so run on demand.
 #[test]
-#[ignore = "qobm-sim's multi-slice data of this size and the three TV solves take 94 s in release, several times that in the suite's test profile, past its CI time budget; run: cargo test --release -p qobm-recon --test tiled multislice_wide -- --ignored --nocapture"]
+#[ignore = "qobm-sim's multi-slice data of this size and the three TV solves take 94 s in release (measured), and the suite runs unoptimised with its CI run already near 20 minutes; run: cargo test --release -p qobm-recon --test tiled multislice_wide -- --ignored --nocapture"]
 fn multislice_wide_scene_tiled_tv_matches_untiled() {
     let grid = Grid::new([8, 768, 768], VOXEL).unwrap();
     let dir = multislice_acquisition("ms-wide", grid, 800, 5150);

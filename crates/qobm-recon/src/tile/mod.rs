@@ -81,11 +81,16 @@ impl Tile {
         field: usize,
         tile: usize,
     ) -> (std::ops::Range<usize>, usize) {
-        let t0 = self.tile_origin[axis];
-        let lo = t0.max(0) as usize;
-        let hi = ((t0 + tile as i64).max(0) as usize).min(field);
-        (lo..hi.max(lo), (lo as i64 - t0) as usize)
+        clipped(self.tile_origin[axis], tile, field)
     }
+}
+
+/// The field voxels `0..field` among the `len` from coordinate `t0`, and where the first of
+/// them is among those `len`.
+fn clipped(t0: i64, len: usize, field: usize) -> (std::ops::Range<usize>, usize) {
+    let lo = t0.max(0) as usize;
+    let hi = ((t0 + len as i64).max(0) as usize).min(field);
+    (lo..hi.max(lo), (lo as i64 - t0) as usize)
 }
 
 /// The field rows (or columns) behind `len` tile voxels from field coordinate `t0` on an
@@ -101,12 +106,11 @@ pub fn read_runs(
     period: Option<usize>,
 ) -> Vec<(std::ops::Range<usize>, usize)> {
     let Some(p) = period.filter(|&p| p >= field && p > 0) else {
-        let lo = t0.max(0);
-        let hi = (t0 + len as i64).clamp(0, field as i64);
-        return if lo < hi {
-            vec![(lo as usize..hi as usize, (lo - t0) as usize)]
-        } else {
+        let (r, at) = clipped(t0, len, field);
+        return if r.is_empty() {
             Vec::new()
+        } else {
+            vec![(r, at)]
         };
     };
     let mut runs = Vec::new();

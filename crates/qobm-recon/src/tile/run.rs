@@ -1208,16 +1208,12 @@ impl<'a> Tiled<'a> {
         };
         // read periodically, the span may pass what the field's OTFs fold onto (twice their
         // padded grid): it then narrows, evenly on both sides, down to the tile's own span
-        if self.period.is_some() {
-            let f = qobm_optics::padded_shape(
-                &self.field,
-                &self.acq.optics,
-                &field_otf_options(self.opts),
-            );
+        // (the period is the field's padded lateral grid)
+        if let Some(f) = self.period {
             let tile_len = |a: usize| tile.core_shape[a] + 2 * o[a];
             loop {
                 let pad = pad_of([nz, ry, rx])?;
-                let over = [ry + pad > 2 * f[1], rx + pad > 2 * f[2]];
+                let over = [ry + pad > 2 * f[0], rx + pad > 2 * f[1]];
                 let (narrow_y, narrow_x) =
                     (over[0] && ry > tile_len(0), over[1] && rx > tile_len(1));
                 if over == [false, false] {
