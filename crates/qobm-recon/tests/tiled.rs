@@ -551,16 +551,20 @@ fn multislice_wide_scene_tiled_tv_matches_untiled() {
 #[ignore = "fails today for TV, kept to fix: Tikhonov 2.29e-4, TV 2.17e-3 against 1e-3 (1.31e-3 less each plane's mean difference; 4.25e-3 before tiles read the field periodically) while TV's own overlap check read 1.17e-3 and could not grow the overlap past 245 (the next, 368, passes twice the field's padded grid the field's OTFs fold onto); also about 8 minutes (simulation 2.5, TV 5.5), past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled multislice_deep -- --ignored --nocapture"]
 fn multislice_deep_scene_tiled_matches_untiled() {
     let grid = Grid::new([64, 640, 640], VOXEL).unwrap();
+    multislice_tiled_matches_untiled("ms-deep", grid, 600, 2718);
+}
+
+/// Multi-slice data of `grid` (`n` beads, `seed`), Tikhonov and TV tiled with 256² cores
+/// against the default untiled solves: within the tolerance, seams within 5 % of the
+/// untiled volume's; the time of each step printed.
+fn multislice_tiled_matches_untiled(name: &str, grid: Grid, n: usize, seed: u64) {
+    let what = format!("multi-slice {:?}", grid.shape());
     let t0 = std::time::Instant::now();
-    let dir = multislice_acquisition("ms-deep", grid, 600, 2718);
-    eprintln!(
-        "multi-slice 64x640x640 simulated in {:.0} s",
-        t0.elapsed().as_secs_f64()
-    );
+    let dir = multislice_acquisition(name, grid, n, seed);
+    eprintln!("{what} simulated in {:.0} s", t0.elapsed().as_secs_f64());
     for method in [Method::Tikhonov, Method::Tv] {
         let t0 = std::time::Instant::now();
-        let (err, seam_u, seam_t, ..) =
-            tiled_vs_untiled_by(&dir, method, 256, "multi-slice 64x640x640");
+        let (err, seam_u, seam_t, ..) = tiled_vs_untiled_by(&dir, method, 256, &what);
         eprintln!("{method:?}: {:.0} s", t0.elapsed().as_secs_f64());
         assert!(
             err <= qobm_recon::tile::DEFAULT_TOLERANCE,
@@ -569,4 +573,15 @@ fn multislice_deep_scene_tiled_matches_untiled() {
         assert!(seam_t <= 1.05 * seam_u, "{method:?}: {seam_t} vs {seam_u}");
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The issue's example size with multi-slice data (qobm-sim, 64 × 1024², 1500 beads, seed
+/// 1618, not used for any rule): Tikhonov and TV tiled with 256² cores (sixteen tiles, four
+/// interior; the field is wider than its tiles, so TV's check can grow the overlap) against
+/// the default untiled solves, within the tolerance. BENCHMARKS records its figures.
+#[test]
+#[ignore = "the issue's own example size with multi-slice data: simulation and the tiled and untiled solves take longer than the suite's whole CI budget; run: cargo test --release -p qobm-recon --test tiled multislice_issue_size -- --ignored --nocapture"]
+fn multislice_issue_size_tiled_matches_untiled() {
+    let grid = Grid::new([64, 1024, 1024], VOXEL).unwrap();
+    multislice_tiled_matches_untiled("ms-issue", grid, 1500, 1618);
 }

@@ -1,5 +1,5 @@
 //! `deconvolve` with `tile: [y, x]` tiles and agrees with the untiled solve (Tikhonov and
-//! TV) away from the field's outer border, recording the tiling on the result (meta
+//! TV) over the whole field, recording the tiling on the result (meta
 //! `tiles`); a `max_memory` below the untiled need that no tiling can meet is an error
 //! naming the budget; bad `tile` / `max_memory` values are refused. (A budget that tiles by
 //! itself: tests/tiled_mem.rs in qobm-recon, on a field large enough for tiles to pay.)
@@ -55,9 +55,12 @@ fn rel_l2_inner(a: &Vol, b: &Vol, border: usize) -> f64 {
 #[test]
 fn forced_tiles_agree_with_the_untiled_solve_for_tikhonov_and_tv() {
     let rt = Runtime::new();
-    for (method, extra, bound) in [
-        ("tikhonov", ", alpha_rel: 0.05", 1e-3),
-        ("tv", ", alpha_rel: 0.05, tv_iter: 40", 2.5e-2),
+    // TV at tv_tol 0: every tile and the untiled solve run the same 40 iterations (at the
+    // default tolerance each stops where its own change is small, and those differ by more
+    // than the tiling does)
+    for (method, extra) in [
+        ("tikhonov", ", alpha_rel: 0.05"),
+        ("tv", ", alpha_rel: 0.05, tv_iter: 40, tv_tol: 0.0"),
     ] {
         let untiled = run(
             &rt,
@@ -80,18 +83,17 @@ fn forced_tiles_agree_with_the_untiled_solve_for_tikhonov_and_tv() {
             "one α, the untiled one"
         );
         // α = 0.05 max Σ|T|², as noisy data would get: GCV on this noise-free data picks
-        // an α so small that the estimator reaches across the whole field, where the
-        // untiled solve wraps around and a tile does not. The border left out is the
-        // OTFs' lateral padding (wrap-around of the untiled solve), not one overlap, which
-        // here exceeds the core.
+        // an α so small that the estimator reaches across the whole field. Tiles read the
+        // stacks as the untiled solve's FFTs see them (periodic on the OTFs' padded grid),
+        // so they agree over the whole field, its border included.
         let ov = overlap(&tiled);
         assert!(ov > 0, "overlap {ov}");
         for border in [0, 16, 32] {
             let d = rel_l2_inner(&tiled, &untiled, border);
             eprintln!("{method}: tiled vs untiled relative L2 {d:.3e} (border {border}, {t})");
         }
-        let d = rel_l2_inner(&tiled, &untiled, 32);
-        assert!(d <= bound, "{method}: {d}");
+        let d = rel_l2_inner(&tiled, &untiled, 0);
+        assert!(d <= qobm_recon::tile::DEFAULT_TOLERANCE, "{method}: {d}");
     }
 }
 
@@ -121,6 +123,7 @@ fn a_budget_no_tiling_can_meet_and_bad_options_are_refused() {
         ("tile: [100, 64]", "multiples of 64"),
         ("max_memory: \"lots\"", "max_memory"),
         ("max_memory: 1000", "max_memory"),
+        ("tv_tol: -0.1", "tv_tol"),
     ] {
         let err = run(
             &rt,

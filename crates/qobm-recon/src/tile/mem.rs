@@ -3,8 +3,10 @@
 //! The stacks (4 B per voxel each) are held by the caller; the solver's peak is what a
 //! tiling bounds ([`MemoryModel`]: the untiled solve of `[nz, ny, nx]` on the OTFs' padded
 //! grid against the budget). Tiles are cut from the stacks' views (one tile buffer per pair
-//! at a time, never a copy of the whole), solved with one plan on the tile grid and their
-//! cores written to a [`MemSink`].
+//! at a time, never a copy of the whole), which they read as the untiled solve's FFTs see
+//! them: periodic on the OTFs' padded lateral grid, the stacks and then their zero padding
+//! repeated ([`super::read_runs`]; TV's background is only that padding), solved with one
+//! plan on the tile grid and their cores written to a [`MemSink`].
 //!
 //! ## OTFs on the tile grid
 //!
@@ -407,27 +409,41 @@ pub fn mem_tiled(
     let mut iterations = 0;
     let quiet = Job::silent();
     let mut buf: Vec<Array3<f32>> = (0..data.len()).map(|_| Array3::zeros(ts)).collect();
+    // the untiled solve's periodic grid: the stacks, then the OTFs' zero padding, repeated
+    let period = [pad[1], pad[2]];
     job.start("tiles", l.count() as u64);
     for idx in 0..l.count() {
         job.check()?;
         let t = l.tile(idx);
-        let (rows, oy) = t.read_range(0, ny, ts[1]);
-        let (cols, ox) = t.read_range(1, nx, ts[2]);
+        let rows = super::read_runs(t.tile_origin[0], ts[1], ny, Some(period[0]));
+        let cols = super::read_runs(t.tile_origin[1], ts[2], nx, Some(period[1]));
         for (b, d) in buf.iter_mut().zip(data) {
             b.fill(0.0);
-            place(
-                b.view_mut(),
-                d.slice(s![.., rows.clone(), cols.clone()]),
-                [oy, ox],
-            );
+            for (r, oy) in &rows {
+                for (c, ox) in &cols {
+                    place(
+                        b.view_mut(),
+                        d.slice(s![.., r.clone(), c.clone()]),
+                        [*oy, *ox],
+                    );
+                }
+            }
         }
         let v: Vec<ArrayView3<f32>> = buf.iter().map(|a| a.view()).collect();
         let x = match solver {
             MemSolver::Tikhonov => tplan.solve(&v, Alpha::Fixed(c.alpha), &quiet)?.0,
             MemSolver::Tv(o) => {
+                // the field's objective in every tile: the background only outside the
+                // field (the period's gaps), the data scale the probe's
                 let o = TvOptions {
                     voxel_um,
                     warm_alpha: Alpha::Fixed(c.alpha),
+                    window: Some(super::FieldWindow {
+                        origin: t.tile_origin,
+                        field: [ny, nx],
+                        period: Some(period),
+                    }),
+                    data_scale: (c.alpha_rel > 0.0).then(|| c.alpha / c.alpha_rel),
                     ..o.clone()
                 };
                 let r = tv(&tplan, &v, &o, &quiet)?;

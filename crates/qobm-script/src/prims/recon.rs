@@ -282,6 +282,11 @@ fn solver_option_specs(spec: PrimitiveSpec, method_doc: &'static str) -> Primiti
         )
         .option(OptionSpec::new("tv_iter", OptType::Int, "TV iteration cap").default(d.max_iter as i64).min(1.0))
         .option(
+            OptionSpec::new("tv_tol", OptType::Float, "TV stops when an iteration changes x by less than this, relative to ‖x‖ (0: always tv_iter iterations)")
+                .default(d.tol)
+                .min(0.0),
+        )
+        .option(
             OptionSpec::new("tv_lambda", OptType::Float, "TV weight λ (data term normalised by max Σ|T|²)")
                 .default(d.lambda)
                 .min(0.0),
@@ -433,6 +438,7 @@ pub fn alpha_option(o: &Opts) -> Result<Alpha, OptionError> {
 fn tv_options(o: &Opts) -> Result<TvOptions, OptionError> {
     Ok(TvOptions {
         max_iter: o.usize("tv_iter")?,
+        tol: o.f64("tv_tol")?,
         lambda: o.f64("tv_lambda")?,
         ridge: o.f64("tv_ridge")?,
         z_weight: o.f64("tv_z_weight")?,
