@@ -55,12 +55,15 @@ fn rel_l2_inner(a: &Vol, b: &Vol, border: usize) -> f64 {
 #[test]
 fn forced_tiles_agree_with_the_untiled_solve_for_tikhonov_and_tv() {
     let rt = Runtime::new();
-    // TV at tv_tol 0: every tile and the untiled solve run the same 40 iterations (at the
-    // default tolerance each stops where its own change is small, and those differ by more
-    // than the tiling does)
-    for (method, extra) in [
-        ("tikhonov", ", alpha_rel: 0.05"),
-        ("tv", ", alpha_rel: 0.05, tv_iter: 40, tv_tol: 0.0"),
+    // TV at tv_tol 0: every tile and the untiled solve run the same 40 iterations, held to
+    // the tiling's tolerance. At the default tv_tol the tiles run the central tile's count,
+    // which may differ from the untiled solve's by an iteration: twice the tolerance (tiles
+    // that each stopped at their own count differed by 1.9e-2).
+    let tol = qobm_recon::tile::DEFAULT_TOLERANCE;
+    for (method, extra, bound) in [
+        ("tikhonov", ", alpha_rel: 0.05", tol),
+        ("tv", ", alpha_rel: 0.05, tv_iter: 40, tv_tol: 0.0", tol),
+        ("tv", ", alpha_rel: 0.05, tv_iter: 40", 2.0 * tol),
     ] {
         let untiled = run(
             &rt,
@@ -93,7 +96,7 @@ fn forced_tiles_agree_with_the_untiled_solve_for_tikhonov_and_tv() {
             eprintln!("{method}: tiled vs untiled relative L2 {d:.3e} (border {border}, {t})");
         }
         let d = rel_l2_inner(&tiled, &untiled, 0);
-        assert!(d <= qobm_recon::tile::DEFAULT_TOLERANCE, "{method}: {d}");
+        assert!(d <= bound, "{method}{extra}: {d}");
     }
 }
 

@@ -6,7 +6,9 @@
 //! at a time, never a copy of the whole), which they read as the untiled solve's FFTs see
 //! them: periodic on the OTFs' padded lateral grid, the stacks and then their zero padding
 //! repeated ([`super::read_runs`]; TV's background is only that padding), solved with one
-//! plan on the tile grid and their cores written to a [`MemSink`].
+//! plan on the tile grid and their cores written to a [`MemSink`]. TV solves the central
+//! tile first, at the options' tolerance, and every other tile for the same number of
+//! iterations, so tiles stop together.
 //!
 //! ## OTFs on the tile grid
 //!
@@ -93,7 +95,8 @@ pub struct MemTiled {
     pub plan: TilingPlan,
     /// α of every tile (|T|² units) and α / max Σ|T|² of the probe's plan.
     pub alpha: (f64, f64),
-    /// Most TV iterations of any tile (0 for Tikhonov).
+    /// The TV iterations every tile ran: the central tile's count at the options' tolerance
+    /// (0 for Tikhonov).
     pub iterations: usize,
     /// The folded OTFs' largest PSF leak (relative amplitude, [`FoldedOtfs::leak`]).
     pub fold_leak: f64,
@@ -406,13 +409,17 @@ pub fn mem_tiled(
     drop(tv_views);
     drop(folded);
     let mut sink = MemSink::new(Grid::new(field, voxel_um)?);
-    let mut iterations = 0;
     let quiet = Job::silent();
     let mut buf: Vec<Array3<f32>> = (0..data.len()).map(|_| Array3::zeros(ts)).collect();
     // the untiled solve's periodic grid: the stacks, then the OTFs' zero padding, repeated
     let period = [pad[1], pad[2]];
+    // TV: the central tile first, at the options' tolerance; the others then run its
+    // iteration count (tolerance 0), so tiles stop together and agree at their seams
+    let mut order: Vec<usize> = (0..l.count()).collect();
+    order.swap(0, l.central());
+    let mut common_iterations = None;
     job.start("tiles", l.count() as u64);
-    for idx in 0..l.count() {
+    for idx in order {
         job.check()?;
         let t = l.tile(idx);
         let rows = super::read_runs(t.tile_origin[0], ts[1], ny, Some(period[0]));
@@ -435,9 +442,12 @@ pub fn mem_tiled(
             MemSolver::Tv(o) => {
                 // the field's objective in every tile: the background only outside the
                 // field (the period's gaps), the data scale the probe's
+                let (max_iter, tol) = common_iterations.map_or((o.max_iter, o.tol), |n| (n, 0.0));
                 let o = TvOptions {
                     voxel_um,
                     warm_alpha: Alpha::Fixed(c.alpha),
+                    max_iter,
+                    tol,
                     window: Some(super::FieldWindow {
                         origin: t.tile_origin,
                         field: [ny, nx],
@@ -447,7 +457,7 @@ pub fn mem_tiled(
                     ..o.clone()
                 };
                 let r = tv(&tplan, &v, &o, &quiet)?;
-                iterations = iterations.max(r.iterations);
+                common_iterations.get_or_insert(r.iterations);
                 r.x
             }
         };
@@ -467,7 +477,7 @@ pub fn mem_tiled(
         x: sink.into_volume()?.into_array(),
         plan,
         alpha: (c.alpha, c.alpha_rel),
-        iterations,
+        iterations: common_iterations.unwrap_or(0),
         fold_leak,
         tile_solve_shape: sg,
     }))
