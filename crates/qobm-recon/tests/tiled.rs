@@ -461,6 +461,70 @@ fn tiled_tv_matches_untiled() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// TV at its default stopping tolerance (cap 40) on a field whose tiles converge apart
+/// (beads on one side only): every tile runs the central tile's iteration count, so the
+/// tiled volume is the untiled solve run for that count, within the tolerance.
+#[test]
+fn tiled_tv_at_the_default_tolerance_stops_every_tile_together() {
+    let grid = Grid::new([12, 384, 384], VOXEL).unwrap();
+    let mut truth = bead_field(&grid, 150, 606);
+    truth.slice_mut(s![.., .., 128..]).fill(0.0);
+    let dir = write_acquisition(&tmp("tv-tol"), &truth);
+    let job = Job::silent();
+    let tv = TvOptions {
+        max_iter: 40,
+        ..Default::default()
+    };
+    let at_tol = reconstruct(
+        &dir,
+        &ReconOptions {
+            tv: tv.clone(),
+            ..base_opts(Method::Tv, Alpha::Gcv)
+        },
+        &job,
+    )
+    .unwrap();
+    let alpha = Alpha::Fixed(at_tol.alpha.0);
+    let req = forced(128);
+    let o = ReconOptions {
+        tiling: Some(req.clone()),
+        tv,
+        ..base_opts(Method::Tv, alpha)
+    };
+    let acq = Acquisition::read(&dir).unwrap();
+    let t = Tiled::prepare(&acq, &o, &req, None, &job).unwrap().unwrap();
+    let tiled = reconstruct(&dir, &o, &job).unwrap();
+    assert!(t.plan().layout.count() >= 4);
+    assert!(tiled.iterations < 40, "the tolerance stopped nothing");
+    // the untiled solve for the tiles' count (tol 0)
+    let same_count = ReconOptions {
+        tv: TvOptions {
+            max_iter: tiled.iterations,
+            tol: 0.0,
+            ..Default::default()
+        },
+        ..base_opts(Method::Tv, alpha)
+    };
+    let untiled = reconstruct(&dir, &same_count, &job).unwrap();
+    let ov = t
+        .tv_overlap_checks()
+        .first()
+        .map_or(t.plan().layout.overlap()[0], |c| c.0);
+    let err = rel_l2(tiled.dn.view(), untiled.dn.view(), ov);
+    eprintln!(
+        "TV at tol {:.0e}, cap 40: untiled {} iterations, tiles {} ({} tiles, overlap {}): rel L2 against the untiled solve of {} iterations {err:.2e} (border {ov}); against the untiled solve at the tolerance {:.2e}",
+        o.tv.tol,
+        at_tol.iterations,
+        tiled.iterations,
+        t.plan().layout.count(),
+        t.plan().layout.overlap()[0],
+        untiled.iterations,
+        rel_l2(tiled.dn.view(), at_tol.dn.view(), ov)
+    );
+    assert!(err <= qobm_recon::tile::DEFAULT_TOLERANCE, "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn a_request_that_needs_no_tiling_leaves_the_untiled_output_bitwise_the_same() {
     let grid = Grid::new([8, 256, 256], VOXEL).unwrap();

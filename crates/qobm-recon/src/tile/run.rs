@@ -132,6 +132,9 @@ pub struct Tiled<'a> {
     /// TV's overlap checks, one per overlap tried: (overlap, the checked tile's RMS
     /// difference from the solve with twice that overlap, relative; [`Tiled::tv_overlap_check`]).
     tv_checks: Vec<(usize, f64)>,
+    /// TV's iteration count for every tile: the central tile's at the options' tolerance
+    /// (`None` while it is not known, and with tolerance 0: every tile runs the cap).
+    tv_iterations: Option<usize>,
     /// [`TileRequest::beside_bytes`] and [`TileRequest::budget`] of the request planned for.
     held_bytes: u64,
     budget: u64,
@@ -428,6 +431,7 @@ impl<'a> Tiled<'a> {
                 Method::Stack2d => None,
             },
             tv_checks: Vec::new(),
+            tv_iterations: None,
             held_bytes: req.beside_bytes(),
             budget: req.budget,
         };
@@ -488,6 +492,7 @@ impl<'a> Tiled<'a> {
             );
             overlap = next;
         }
+        me.common_tv_iterations(job)?;
         me.otf_seconds = stage_done("otf (total)", t0);
         Ok(Some(me))
     }
@@ -511,6 +516,8 @@ impl<'a> Tiled<'a> {
         job: &Job,
     ) -> Result<Option<f64>> {
         let (acq, opts) = (self.acq, self.opts);
+        // the check below solves its tile at the options' tolerance and sets the count
+        self.tv_iterations = None;
         let l = &plan.layout;
         let ov = l.overlap()[0].max(l.overlap()[1]);
         let pad_xy = super::tile_pad_xy(
@@ -1138,10 +1145,16 @@ impl<'a> Tiled<'a> {
     /// The TV options of a solve whose data voxel `[0, 0]` is field voxel `origin` (the
     /// background rule pins only voxels outside the field), warm-started at `alpha`, with
     /// the data scale S (the probe's max Σ|T|², the untiled solve's when the probe covers
-    /// the field): every tile solves the field's objective.
+    /// the field): every tile solves the field's objective. Once the tiles' common
+    /// iteration count is known ([`Tiled::common_tv_iterations`]), exactly that many.
     fn tv_options(&self, origin: [i64; 2], alpha: Alpha, data_scale: Option<f64>) -> TvOptions {
         let [_, ny, nx] = self.field.shape();
+        let (max_iter, tol) = self
+            .tv_iterations
+            .map_or((self.opts.tv.max_iter, self.opts.tv.tol), |n| (n, 0.0));
         TvOptions {
+            max_iter,
+            tol,
             voxel_um: self.field.voxel_um(),
             warm_alpha: alpha,
             constraint: Constraint::NonNegative,
@@ -1287,7 +1300,8 @@ impl<'a> Tiled<'a> {
         };
         let tile_origin = l.tile(index).tile_origin;
         let (d, _) = self.differences(index)?;
-        let (x, _, _) = self.solve(index, &d, Alpha::Fixed(self.alpha.0))?;
+        let (x, _, iterations) = self.solve(index, &d, Alpha::Fixed(self.alpha.0))?;
+        self.tv_iterations = Some(iterations);
         job.check()?;
         let o = self.plan.layout.overlap();
         let [_, ny, nx] = self.field.shape();
@@ -1495,6 +1509,34 @@ impl<'a> Tiled<'a> {
             }
         };
         Ok((alpha, radius, shape))
+    }
+
+    /// TV's tiles stop together: the central tile's iteration count at the options'
+    /// tolerance (from the overlap check's solve of it when one ran on this layout, else
+    /// solved here, one tile's extra work) is the count of every tile, so tiles never stop
+    /// at different points of the same objective. Nothing to do for other methods or
+    /// tolerance 0.
+    fn common_tv_iterations(&mut self, job: &Job) -> Result<()> {
+        if self.opts.method != Method::Tv || self.opts.tv.tol <= 0.0 {
+            self.tv_iterations = None;
+            return Ok(());
+        }
+        if self.tv_iterations.is_none() {
+            let t = Instant::now();
+            let index = self.plan.layout.central();
+            let (d, _) = self.differences(index)?;
+            job.check()?;
+            let (_, _, n) = self.solve(index, &d, Alpha::Fixed(self.alpha.0))?;
+            self.tv_iterations = Some(n);
+            stage_done("tv central tile (iteration count)", t);
+        }
+        tracing::info!(
+            iterations = self.tv_iterations,
+            cap = self.opts.tv.max_iter,
+            tol = self.opts.tv.tol,
+            "tiled TV: every tile runs the central tile's iteration count at the tolerance"
+        );
+        Ok(())
     }
 
     /// Solves one tile's differences with `alpha`; returns x on the tile shape, the α used
