@@ -1,8 +1,9 @@
 //! The tiled solve: stacks read region by region, opposed pairs subtracted per tile, one
 //! solver plan (OTFs on the tile grid, for Tikhonov the field's folded onto it) for every
 //! tile, α chosen once on the central region (and for TV one iteration count, the central
-//! tile's at the options' tolerance), each tile's core written to the `dn` and `ri` sinks. A Tikhonov field whose band-limited whole-field solve ([`BandedPlan`]) fits the
-//! budget is solved that way instead, and written in blocks through the same sinks.
+//! tile's at the options' tolerance), each tile's core written to the `dn` and `ri` sinks.
+//! A Tikhonov field whose band-limited whole-field solve ([`BandedPlan`]) fits the budget
+//! is solved that way instead, and written in blocks through the same sinks.
 //!
 //! [`Tiled::prepare`] plans the tiling (PSF radius, memory budget) and builds the OTFs;
 //! the caller then opens its sinks with the core pitch as block pitch
