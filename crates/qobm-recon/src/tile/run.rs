@@ -299,7 +299,7 @@ fn pair_otf(
 /// tolerance: it measures one tile, and the tiles of one field differ from their
 /// twice-overlap solve by different amounts (on the multi-slice 8 × 384² scene the four
 /// tiles' cores by 4.4e-4 to 7.6e-4, a factor 1.7: BENCHMARKS session 11).
-const TV_CHECK_MARGIN: f64 = 2.0;
+pub const TV_CHECK_MARGIN: f64 = 2.0;
 
 /// The most overlaps TV's overlap check tries ([`Tiled::prepare`]): the rule's, then each
 /// half as large again.
