@@ -346,14 +346,20 @@ fn tiled_vs_untiled_by(
     assert!(t.plan().layout.count() >= 4);
     // TV's check at the overlap used (one tile against the solve with twice its overlap,
     // over its core less the field's border): reported, and within the tolerance where the
-    // whole-volume comparison is
+    // whole-volume comparison is. An overlap grown to where the check's own region passes
+    // what the field's OTFs fold onto has no check (the run logs it); one ran before it.
     if method == Method::Tv {
-        let c = t.tv_overlap_check().expect("TV overlap check");
         let tol = qobm_recon::tile::DEFAULT_TOLERANCE;
-        assert!(
-            c.is_finite() && (err > tol || c <= tol),
-            "{what}: check {c:.2e}, tiled vs untiled {err:.2e}"
-        );
+        match t.tv_overlap_check() {
+            Some(c) => assert!(
+                c.is_finite() && (err > tol || c <= tol),
+                "{what}: check {c:.2e}, tiled vs untiled {err:.2e}"
+            ),
+            None => assert!(
+                !t.tv_overlap_checks().is_empty(),
+                "{what}: no TV overlap check ran"
+            ),
+        }
     }
     (
         err,
@@ -557,10 +563,10 @@ fn a_request_that_needs_no_tiling_leaves_the_untiled_output_bitwise_the_same() {
 
 /// The issue's example size, 64 × 1024², first-Born data of a bead field not used for any
 /// rule or bound: tiled Tikhonov with 512² and 256² cores against the default untiled solve,
-/// over the volume less one overlap. Heavy for the suite (about 3 minutes in the test
-/// profile), so run on demand; BENCHMARKS records its figures.
+/// over the volume less one overlap. Heavy for the suite, so run on demand; BENCHMARKS
+/// records its figures.
 #[test]
-#[ignore = "the issue's own example size takes about 3 minutes, past the suite's CI time budget; run: cargo test -p qobm-recon --test tiled issue_size -- --ignored --nocapture"]
+#[ignore = "the issue's own example size: 314 s in release (measured, beside other tests), past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled issue_size_tiled_tikhonov -- --ignored --nocapture"]
 fn issue_size_tiled_tikhonov_matches_untiled() {
     let grid = Grid::new([64, 1024, 1024], VOXEL).unwrap();
     let truth = bead_field(&grid, 1500, 31337);
@@ -581,7 +587,7 @@ fn issue_size_tiled_tikhonov_matches_untiled() {
 /// peaks near 15 GB. (Multi-slice data of this size: `multislice_issue_size` below.) Heavy,
 /// so run on demand.
 #[test]
-#[ignore = "the issue's own example size for TV takes about 40 minutes and 15 GB, past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled issue_size_tv -- --ignored --nocapture"]
+#[ignore = "the issue's own example size for TV: 785 s in release (measured, beside other tests), tiles of 1364² and a peak near 15 GB (session 11), past the suite's CI time budget; run: cargo test --release -p qobm-recon --test tiled issue_size_tv -- --ignored --nocapture"]
 fn issue_size_tv_tiled_matches_untiled() {
     let grid = Grid::new([64, 1024, 1024], VOXEL).unwrap();
     let truth = bead_field(&grid, 1500, 31337);
