@@ -440,9 +440,9 @@ pub fn mem_tiled(
         let x = match solver {
             MemSolver::Tikhonov => tplan.solve(&v, Alpha::Fixed(c.alpha), &quiet)?.0,
             MemSolver::Tv(o) => {
+                let (max_iter, tol) = common_iterations.map_or((o.max_iter, o.tol), |n| (n, 0.0));
                 // the field's objective in every tile: the background only outside the
                 // field (the period's gaps), the data scale the probe's
-                let (max_iter, tol) = common_iterations.map_or((o.max_iter, o.tol), |n| (n, 0.0));
                 let o = TvOptions {
                     voxel_um,
                     warm_alpha: Alpha::Fixed(c.alpha),
