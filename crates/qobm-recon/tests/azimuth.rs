@@ -354,25 +354,28 @@ fn tempfile_dir() -> std::path::PathBuf {
 fn estimate_costs_a_few_2d_ffts_of_the_stack() {
     let r = sim("weak-bead", 0.5, Model::Born, vec![30.0, 210.0], 5, None);
     let d = qobm_recon::subtract(&r.stacks[0], &r.stacks[1], &Default::default()).unwrap();
-    // Each time is the fastest of `reps` runs: robust to a busy machine's scheduling spikes.
-    let reps = 7;
-    let fastest = |f: &mut dyn FnMut()| {
-        (0..reps)
-            .map(|_| {
-                let t = std::time::Instant::now();
-                f();
-                t.elapsed().as_secs_f64()
-            })
-            .fold(f64::INFINITY, f64::min)
+    // Each time is the fastest of `reps` runs, the three measured in turn within each rep so
+    // that a load from the suite's other tests falls on all of them alike
+    let reps = 11;
+    let time = |f: &mut dyn FnMut()| {
+        let t = std::time::Instant::now();
+        f();
+        t.elapsed().as_secs_f64()
     };
     let mut c = d.view().mapv(|v| qobm_core::C32::new(v, 0.0));
-    let t2 =
-        fastest(&mut || qobm_core::fft::fft2_planes(&mut c, qobm_core::fft::Direction::Forward));
-    let t3 = fastest(&mut || qobm_core::fft::fft3(&mut c, qobm_core::fft::Direction::Forward));
     let o = AzimuthOptions::for_optics(&r.optics);
-    let te = fastest(&mut || {
-        estimate_azimuth(&d, Some(&d), &o, &Job::silent()).unwrap();
-    });
+    let (mut t2, mut t3, mut te) = (f64::INFINITY, f64::INFINITY, f64::INFINITY);
+    for _ in 0..reps {
+        t2 = t2.min(time(&mut || {
+            qobm_core::fft::fft2_planes(&mut c, qobm_core::fft::Direction::Forward)
+        }));
+        t3 = t3.min(time(&mut || {
+            qobm_core::fft::fft3(&mut c, qobm_core::fft::Direction::Forward)
+        }));
+        te = te.min(time(&mut || {
+            estimate_azimuth(&d, Some(&d), &o, &Job::silent()).unwrap();
+        }));
+    }
     eprintln!(
         "stack {:?}: estimate {:.2} ms = {:.1} × one 2D FFT of the planes ({:.2} ms), {:.1} × one 3D FFT ({:.2} ms)",
         d.shape(), te * 1e3, te / t2, t2 * 1e3, te / t3, t3 * 1e3
