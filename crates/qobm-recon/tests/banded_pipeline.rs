@@ -88,15 +88,19 @@ fn over_budget_tikhonov_runs_the_exact_untiled_solve_on_the_band() {
     drop(t);
     // The pipeline's tiled branch plans for what this process holds (its band solve also
     // for the dn and ri volumes it returns): the untiled peak still just over what is left
-    let held = qobm_recon::tile::process_held_bytes().expect("/proc/self/status");
-    let in_memory = TileRequest {
-        budget: req.budget + held,
-        ..req.clone()
+    // (read just before each run: what the process holds grows with the volumes this test
+    // keeps, and moves with what the allocator retains)
+    let in_memory_now = || {
+        let held = qobm_recon::tile::process_held_bytes().expect("/proc/self/status");
+        TileRequest {
+            budget: req.budget + held,
+            ..req.clone()
+        }
     };
     let banded = reconstruct(
         &dir,
         &ReconOptions {
-            tiling: Some(in_memory.clone()),
+            tiling: Some(in_memory_now()),
             ..opts.clone()
         },
         &job,
@@ -127,7 +131,14 @@ fn over_budget_tikhonov_runs_the_exact_untiled_solve_on_the_band() {
         ..opts.clone()
     };
     let a = reconstruct(&dir, &fixed(None), &job).unwrap();
-    let b = reconstruct(&dir, &fixed(Some(in_memory)), &job).unwrap();
+    let b = reconstruct(&dir, &fixed(Some(in_memory_now())), &job).unwrap();
+    assert!(
+        b.dn.meta()
+            .get("tiles")
+            .is_some_and(|t| t.starts_with("none")),
+        "fixed α: not solved on the band: {:?}",
+        b.dn.meta().get("tiles")
+    );
     assert!(
         a.dn.view()
             .iter()
